@@ -1,0 +1,1 @@
+"""The viser application (the only place that imports viser)."""

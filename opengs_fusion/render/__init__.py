@@ -1,0 +1,1 @@
+"""Differentiable Gaussian rasterisation (C++ CPU kernel, pure PyTorch, gsplat on CUDA)."""

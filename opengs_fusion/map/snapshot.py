@@ -88,6 +88,7 @@ class KeyframeInfo:
         region_labels: int32 [H, W] the extractor's region label map (0 = none) or None without semantics.
         region_embeddings: float16 [K, D] the extractor's region embeddings or None.
         region_confidences: float32 [K] or None.
+        rgb: uint8 [H, W, 3] colour (the mapper optimises against it) or None.
     """
 
     frame_index: int
@@ -99,6 +100,7 @@ class KeyframeInfo:
     region_labels: np.ndarray | None = None
     region_embeddings: np.ndarray | None = None
     region_confidences: np.ndarray | None = None
+    rgb: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)

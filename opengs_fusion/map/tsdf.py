@@ -1,0 +1,214 @@
+"""TSDF fusion on Open3D's sparse ``VoxelBlockGrid`` (paper Sec. III-C.1, eq. 3).
+
+Open3D's integration keeps a running mean with an unbounded weight; we cap the weight at ``w_max`` after every
+integration on exactly the blocks the frame touched, which makes each new observation count ``1 / (w_max + 1)``
+once a voxel is saturated -- the VDBFusion behaviour the paper adopts (eq. 3). TSDF values are stored by Open3D
+normalised by the truncation distance; :meth:`TSDFVolume.lookup` returns metres.
+
+Voxel centres lie at integer multiples of ``voxel_size`` (Open3D's convention), so the voxel of a point ``p`` is
+``floor(p / voxel_size + 0.5)`` -- the same rule as :mod:`opengs_fusion.map.voxels`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from opengs_fusion.map.voxels import voxel_coords
+
+
+@dataclasses.dataclass
+class TSDFConfig:
+    """TSDF parameters.
+
+    Attributes:
+        voxel_size: voxel edge in metres (paper: 0.05).
+        truncation: truncation distance in metres (paper: 0.07).
+        w_max: weight cap of eq. (3) (assumption: 64; the paper names w_max without a value).
+        depth_max: ignore depth beyond this (metres; assumption: 8.0).
+        block_resolution: voxels per block edge (Open3D; 8).
+        initial_blocks: hash-map capacity to start with; Open3D grows it on demand (assumption: 20000).
+        device: Open3D device string, "CPU:0" or "CUDA:0".
+        integrate_color: also fuse RGB per voxel (needed for coloured meshes; small cost).
+    """
+
+    voxel_size: float = 0.05
+    truncation: float = 0.07
+    w_max: float = 64.0
+    depth_max: float = 8.0
+    block_resolution: int = 8
+    initial_blocks: int = 20000
+    device: str = "CPU:0"
+    integrate_color: bool = True
+
+    def __post_init__(self) -> None:
+        if self.voxel_size <= 0 or self.truncation <= 0:
+            raise ValueError("voxel_size and truncation must be positive")
+        if self.w_max < 1:
+            raise ValueError("w_max must be >= 1")
+
+
+@dataclasses.dataclass
+class VoxelLookup:
+    """Result of :meth:`TSDFVolume.lookup` for P query points.
+
+    Attributes:
+        tsdf: float32 [P] signed distance in metres (positive in front of the surface), ``truncation`` where unknown.
+        weight: float32 [P] integration weight, 0 where the voxel was never observed.
+        observed: bool [P] the voxel exists and has weight > 0.
+    """
+
+    tsdf: np.ndarray
+    weight: np.ndarray
+    observed: np.ndarray
+
+
+class TSDFVolume:
+    """A sparse TSDF volume with a weight cap.
+
+    Not thread-safe by itself: :class:`~opengs_fusion.map.hybrid.HybridMap` serialises access.
+    """
+
+    def __init__(self, config: TSDFConfig | None = None) -> None:
+        self.config = config or TSDFConfig()
+        c = self.config
+        self.device = o3c.Device(c.device)
+        names: tuple[str, ...] = ("tsdf", "weight")
+        dtypes: tuple = (o3c.float32, o3c.float32)
+        channels: tuple = (1, 1)
+        if c.integrate_color:
+            names += ("color",)
+            dtypes += (o3c.float32,)
+            channels += (3,)
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=names,
+            attr_dtypes=dtypes,
+            attr_channels=channels,
+            voxel_size=c.voxel_size,
+            block_resolution=c.block_resolution,
+            block_count=c.initial_blocks,
+            device=self.device,
+        )
+        self.frames_integrated = 0
+        self._trunc_mult = c.truncation / c.voxel_size
+
+    # ------------------------------------------------------------------------------------------------------------
+    def integrate(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray, rgb: np.ndarray | None = None) -> None:
+        """Fuse one frame.
+
+        Args:
+            depth: float32 [H, W] metres, 0 = invalid.
+            K: [3, 3] intrinsics.
+            T_wc: [4, 4] camera-to-world.
+            rgb: optional uint8 [H, W, 3] (used when ``integrate_color``).
+        """
+        c = self.config
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, dtype=np.float32))).to(self.device)
+        intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
+        extr = o3c.Tensor(np.linalg.inv(np.asarray(T_wc, dtype=np.float64)))  # Open3D wants world-to-camera
+        blocks = self.grid.compute_unique_block_coordinates(
+            depth_img, intr, extr, depth_scale=1.0, depth_max=c.depth_max, trunc_voxel_multiplier=self._trunc_mult
+        )
+        if c.integrate_color:
+            if rgb is None:
+                rgb = np.zeros((*depth.shape, 3), np.uint8)
+            col = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0)).to(self.device)
+            self.grid.integrate(blocks, depth_img, col, intr, intr, extr, 1.0, c.depth_max, self._trunc_mult)
+        else:
+            self.grid.integrate(blocks, depth_img, intr, extr, 1.0, c.depth_max, self._trunc_mult)
+        self._cap_weights(blocks)
+        self.frames_integrated += 1
+
+    def _cap_weights(self, blocks: o3c.Tensor) -> None:
+        """Clamp the weight of the touched blocks to w_max (eq. 3)."""
+        if blocks.shape[0] == 0:
+            return
+        buf, _ = self.grid.hashmap().find(blocks)
+        buf = buf.to(o3c.int64)
+        w = self.grid.attribute("weight")
+        w2 = w.reshape((w.shape[0], -1))  # a view: [block_count, res^3]
+        w2[buf] = w2[buf].clip(0.0, self.config.w_max)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def lookup(self, points: np.ndarray) -> VoxelLookup:
+        """TSDF value and weight of the voxels containing ``points``.
+
+        Args:
+            points: float [P, 3] world coordinates, metres.
+        Returns:
+            :class:`VoxelLookup` (unobserved voxels: tsdf = +truncation, weight 0).
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        P = p.shape[0]
+        tsdf = np.full(P, self.config.truncation, np.float32)
+        weight = np.zeros(P, np.float32)
+        if P == 0:
+            return VoxelLookup(tsdf, weight, np.zeros(0, bool))
+        res = self.config.block_resolution
+        v = voxel_coords(p, self.config.voxel_size)
+        blk = np.floor_divide(v, res)
+        loc = v - blk * res
+        keys = o3c.Tensor(blk.astype(np.int32)).to(self.device)
+        buf, found = self.grid.hashmap().find(keys)
+        buf_np = buf.cpu().numpy().astype(np.int64)
+        found_np = found.cpu().numpy().astype(bool)
+        lin = buf_np * res**3 + loc[:, 0] + res * loc[:, 1] + res * res * loc[:, 2]
+        lin_f = lin[found_np]
+        t_all = self.grid.attribute("tsdf").reshape((-1,))
+        w_all = self.grid.attribute("weight").reshape((-1,))
+        if lin_f.size:
+            idx = o3c.Tensor(lin_f).to(self.device)
+            tsdf[found_np] = t_all[idx].cpu().numpy() * self.config.truncation
+            weight[found_np] = w_all[idx].cpu().numpy()
+        observed = weight > 0
+        tsdf[~observed] = self.config.truncation
+        return VoxelLookup(tsdf=tsdf, weight=weight, observed=observed)
+
+    def num_blocks(self) -> int:
+        """Number of allocated voxel blocks."""
+        return int(self.grid.hashmap().size())
+
+    def extract_mesh(self, weight_threshold: float = 1.0) -> o3d.geometry.TriangleMesh:
+        """Marching-cubes mesh (legacy Open3D TriangleMesh, world frame, metres; vertex colours when fused)."""
+        if self.num_blocks() == 0:
+            return o3d.geometry.TriangleMesh()
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=weight_threshold)
+        return mesh.to_legacy()
+
+    def extract_points(self, weight_threshold: float = 1.0) -> np.ndarray:
+        """Zero-crossing surface points float32 [P, 3]."""
+        if self.num_blocks() == 0:
+            return np.zeros((0, 3), np.float32)
+        pcd = self.grid.extract_point_cloud(weight_threshold=weight_threshold)
+        return pcd.point.positions.cpu().numpy().astype(np.float32)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Active blocks and their voxel data, for checkpoints: keys int32 [B, 3] and per-attribute arrays."""
+        hm = self.grid.hashmap()
+        active = hm.active_buf_indices().to(o3c.int64)
+        keys = hm.key_tensor()[active].cpu().numpy().astype(np.int32)
+        out = {"block_keys": keys, "frames_integrated": np.array(self.frames_integrated, np.int64)}
+        for name in ("tsdf", "weight", "color"):
+            try:
+                out[name] = self.grid.attribute(name)[active].cpu().numpy()
+            except RuntimeError:
+                continue
+        return out
+
+    def load_state_arrays(self, state: dict[str, np.ndarray]) -> None:
+        """Restore from :meth:`state_arrays` (the volume must have been built with the same config)."""
+        keys = o3c.Tensor(np.ascontiguousarray(state["block_keys"], dtype=np.int32)).to(self.device)
+        if keys.shape[0]:
+            hm = self.grid.hashmap()
+            hm.reserve(max(int(keys.shape[0]) * 2, self.config.initial_blocks))
+            buf, _ = hm.activate(keys)
+            buf = buf.to(o3c.int64)
+            for name in ("tsdf", "weight", "color"):
+                if name in state:
+                    attr = self.grid.attribute(name)
+                    attr[buf] = o3c.Tensor(np.ascontiguousarray(state[name])).to(self.device)
+        self.frames_integrated = int(state.get("frames_integrated", 0))

@@ -1,0 +1,55 @@
+"""Photometric and geometric losses (GS-ICP SLAM's mapping loss) and SSIM."""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+
+
+@functools.lru_cache(maxsize=4)
+def _gauss_window(size: int, sigma: float, device: str) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float32, device=device) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]  # [1, 1, s, s]
+
+
+def ssim(img1: torch.Tensor, img2: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Mean SSIM of two images float [H, W, 3] in [0, 1] (Gaussian window 11, sigma 1.5; Wang et al. 2004)."""
+    a = img1.permute(2, 0, 1)[:, None]  # [3, 1, H, W]
+    b = img2.permute(2, 0, 1)[:, None]
+    w = _gauss_window(window, sigma, str(a.device))
+    pad = window // 2
+    mu1 = F.conv2d(a, w, padding=pad)
+    mu2 = F.conv2d(b, w, padding=pad)
+    s11 = F.conv2d(a * a, w, padding=pad) - mu1 * mu1
+    s22 = F.conv2d(b * b, w, padding=pad) - mu2 * mu2
+    s12 = F.conv2d(a * b, w, padding=pad) - mu1 * mu2
+    c1, c2 = 0.01**2, 0.03**2
+    m = ((2 * mu1 * mu2 + c1) * (2 * s12 + c2)) / ((mu1 * mu1 + mu2 * mu2 + c1) * (s11 + s22 + c2))
+    return m.mean()
+
+
+def mapping_loss(
+    color: torch.Tensor,
+    depth: torch.Tensor,
+    gt_color: torch.Tensor,
+    gt_depth: torch.Tensor,
+    w_l1: float = 0.8,
+    w_ssim: float = 0.2,
+    w_depth: float = 0.1,
+    depth_div: float = 10.0,
+) -> torch.Tensor:
+    """GS-ICP loss: w_l1 L1(rgb) + w_ssim (1 - SSIM) + w_depth L1(depth / depth_div), masked where gt depth = 0.
+
+    Args:
+        color, gt_color: float32 [H, W, 3] in [0, 1]. depth, gt_depth: float32 [H, W] metres (gt 0 = invalid).
+    """
+    valid = (gt_depth > 0).to(color.dtype)
+    n = valid.sum().clamp_min(1.0)
+    l1 = ((color - gt_color).abs().mean(-1) * valid).sum() / n
+    d = ((depth - gt_depth).abs() / depth_div * valid).sum() / n
+    s = ssim(color * valid[..., None], gt_color * valid[..., None])
+    return w_l1 * l1 + w_ssim * (1.0 - s) + w_depth * d

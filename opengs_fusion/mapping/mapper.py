@@ -1,0 +1,347 @@
+"""The online mapper: ``Mapper.step(frame)`` (paper Sec. III-C; DESIGN.md pipeline steps 2-6).
+
+Per frame: TSDF fusion. Per keyframe: 2D regions (when a semantic extractor is set), densification from the
+downsampled depth with G-ICP covariances, TSDF gating and overlap rejection, semantic fusion (eq. 4) of every gated
+back-projected point into its voxel, optimisation of the Gaussians with the GS-ICP loss on the new keyframe and on
+random keyframes of the window, and pruning by voxel TSDF, opacity and size. Poses come from the dataset.
+
+The mapper is synchronous and thread-agnostic: a viewer runs it in a background thread and reads the map through
+``HybridMap.snapshot()``; every write happens under the map's lock, one optimisation iteration at a time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+import torch
+
+from opengs_fusion.datasets.base import Frame
+from opengs_fusion.map.gaussians import AdamConfig
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.map.snapshot import KeyframeInfo
+from opengs_fusion.map.tsdf import TSDFConfig
+from opengs_fusion.mapping.densify import backproject, gicp_covariances, overlap_mask, per_voxel_cap
+from opengs_fusion.mapping.losses import mapping_loss
+from opengs_fusion.semantics.base import RegionExtractor
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class MapperConfig:
+    """Mapper settings.
+
+    Attributes:
+        tsdf: TSDF settings (paper: voxel 0.05 m, truncation 0.07 m).
+        keyframe_every: a keyframe every N frames (paper: 10 on Replica-like data, 8 on ScanNet-like data).
+        keyframe_translation: also a keyframe when the camera moved this far (metres) since the last one
+            (assumption: 0.3).
+        keyframe_rotation_deg: ... or turned this much (degrees; assumption: 20).
+        downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 8).
+        knn: neighbours for the G-ICP covariance (10).
+        init_opacity: opacity of new Gaussians (paper: 0.5).
+        tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
+        gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
+        w_min: gate on the voxel's TSDF weight >= w_min (assumption: 2).
+        overlap_radius: reject a new Gaussian when an existing centre is this close (assumption: voxel / 2;
+            None = that).
+        max_per_voxel: at most M Gaussians per voxel (assumption: 8).
+        prune_theta: prune Gaussians in voxels whose TSDF < theta (assumption: -truncation / 2; None = that).
+        prune_min_opacity: prune below this opacity (0.005).
+        prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
+        iters_new: optimisation iterations on the new keyframe (assumption: 8).
+        iters_window: further iterations on random keyframes of the window (assumption: 12).
+        window_size: the window is the last W keyframes (assumption: 12).
+        adam: learning rates (GS-ICP's).
+        loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
+        render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
+        semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
+        refine_iterations: iterations of the optional global refinement over all keyframes after the last frame
+            (paper follows MonoGS/GSFusion; 0 = off).
+        seed: seed of the keyframe sampling (determinism, resumable).
+        device: torch device for the Gaussians.
+    """
+
+    tsdf: TSDFConfig = dataclasses.field(default_factory=TSDFConfig)
+    keyframe_every: int = 10
+    keyframe_translation: float = 0.3
+    keyframe_rotation_deg: float = 20.0
+    downsample: int = 8
+    knn: int = 10
+    init_opacity: float = 0.5
+    tsdf_gating: bool = True
+    gamma: float | None = None
+    w_min: float = 2.0
+    overlap_radius: float | None = None
+    max_per_voxel: int = 8
+    prune_theta: float | None = None
+    prune_min_opacity: float = 0.005
+    prune_max_scale: float = 0.3
+    iters_new: int = 8
+    iters_window: int = 12
+    window_size: int = 12
+    adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
+    loss_l1: float = 0.8
+    loss_ssim: float = 0.2
+    loss_depth: float = 0.1
+    depth_div: float = 10.0
+    render_backend: str = "auto"
+    semantic_downsample: int | None = None
+    refine_iterations: int = 0
+    seed: int = 0
+    device: str = "cpu"
+
+    @property
+    def gamma_m(self) -> float:
+        return self.gamma if self.gamma is not None else 0.5 * self.tsdf.truncation
+
+    @property
+    def overlap_m(self) -> float:
+        return self.overlap_radius if self.overlap_radius is not None else 0.5 * self.tsdf.voxel_size
+
+    @property
+    def theta_m(self) -> float:
+        return self.prune_theta if self.prune_theta is not None else -0.5 * self.tsdf.truncation
+
+    @staticmethod
+    def for_format(fmt: str, **overrides: object) -> MapperConfig:
+        """Defaults per dataset family: keyframe every 8 frames on ScanNet-like data, 10 elsewhere (paper)."""
+        cfg = MapperConfig(keyframe_every=8 if fmt in ("scannet", "tum", "7scenes") else 10)
+        return dataclasses.replace(cfg, **overrides)
+
+
+@dataclasses.dataclass
+class StepInfo:
+    """What one ``step`` did.
+
+    Attributes:
+        frame_index: source index of the frame. keyframe: whether it became a keyframe.
+        added: Gaussians added. pruned: Gaussians pruned. rejected_gate / rejected_overlap: candidates rejected.
+        semantic_points: points fused into semantic voxels. loss: last optimisation loss (nan if none).
+        seconds: wall time of the step by phase (tsdf, semantics, densify, optimise, prune).
+    """
+
+    frame_index: int
+    keyframe: bool
+    added: int = 0
+    pruned: int = 0
+    rejected_gate: int = 0
+    rejected_overlap: int = 0
+    semantic_points: int = 0
+    loss: float = float("nan")
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+class Mapper:
+    """Builds a :class:`HybridMap` from posed RGB-D frames.
+
+    Args:
+        config: mapper settings.
+        semantics: a region extractor (oracle, ONNX CLIP+SAM, ...) or None for geometry only.
+        hybrid_map: map to extend (e.g. loaded from a checkpoint); a new one otherwise.
+    """
+
+    def __init__(
+        self,
+        config: MapperConfig | None = None,
+        semantics: RegionExtractor | None = None,
+        hybrid_map: HybridMap | None = None,
+    ) -> None:
+        self.config = config or MapperConfig()
+        self.semantics = semantics
+        self.map = hybrid_map or HybridMap(self.config.tsdf, self.config.device)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.frames_seen = 0
+        self._last_kf_pose: np.ndarray | None = None
+        self._since_kf = 0
+        self._backend: str | None = None
+
+    # ------------------------------------------------------------------------------------------------------------
+    def step(self, frame: Frame) -> StepInfo:
+        """Process one frame (TSDF always; densify, fuse semantics, optimise, prune on keyframes)."""
+        frame.validate(f"frame {frame.index}")
+        t0 = time.perf_counter()
+        self.map.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
+        secs = {"tsdf": time.perf_counter() - t0}
+        self.frames_seen += 1
+        is_kf = self._is_keyframe(frame)
+        info = StepInfo(frame_index=frame.index, keyframe=is_kf, seconds=secs)
+        if not is_kf:
+            self._since_kf += 1
+            return info
+        self._since_kf = 1
+        self._last_kf_pose = frame.T_wc.copy()
+        self._keyframe(frame, info)
+        return info
+
+    def _is_keyframe(self, frame: Frame) -> bool:
+        c = self.config
+        if self._last_kf_pose is None:
+            return True
+        if self._since_kf >= c.keyframe_every:
+            return True
+        d = frame.T_wc[:3, 3] - self._last_kf_pose[:3, 3]
+        R = self._last_kf_pose[:3, :3].T @ frame.T_wc[:3, :3]
+        ang = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(d) > c.keyframe_translation or ang > c.keyframe_rotation_deg)
+
+    def _keyframe(self, frame: Frame, info: StepInfo) -> None:
+        c = self.config
+        m = self.map
+        t = time.perf_counter()
+        regions = self.semantics.extract(frame) if self.semantics is not None else None
+        info.seconds["semantics"] = time.perf_counter() - t
+        kf = KeyframeInfo(
+            frame_index=frame.index,
+            T_wc=frame.T_wc.copy(),
+            K=frame.K.copy(),
+            width=frame.width,
+            height=frame.height,
+            depth=frame.depth.copy(),
+            region_labels=None if regions is None else regions.label_map,
+            region_embeddings=None if regions is None else regions.embeddings,
+            region_confidences=None if regions is None else regions.confidences,
+            rgb=frame.rgb.copy(),
+        )
+        kf_index = m.add_keyframe(kf)
+
+        t = time.perf_counter()
+        pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample)
+        look = m.lookup(pts.points)
+        gate = np.ones(len(pts), bool)
+        if c.tsdf_gating:
+            gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
+        info.rejected_gate = int((~gate).sum())
+        # Semantic fusion: every gated back-projected point carries its pixel's region embedding (eq. 4).
+        if regions is not None:
+            sp = pts
+            sgate = gate
+            if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
+                sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
+                sl = m.lookup(sp.points)
+                sgate = (
+                    (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
+                )
+            ok, emb, conf = regions.pixel_embeddings(sp.v[sgate], sp.u[sgate])
+            vox = m.voxel_ids(sp.points[sgate][ok])
+            m.fuse_semantics(vox, emb, conf)
+            info.semantic_points = int(ok.sum())
+        cand = pts.select(gate)
+        # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
+        R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn)
+        R_c, s_c = R_all[gate], s_all[gate]
+        with m.lock:
+            existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
+            existing_vox = m.gaussians.voxel_ids.cpu().numpy()
+        free = overlap_mask(cand.points, existing, c.overlap_m)
+        vox = m.voxel_ids(cand.points)
+        uniq_e, cnt_e = np.unique(existing_vox, return_counts=True)
+        pos = np.searchsorted(uniq_e, vox)
+        pos_c = np.minimum(pos, max(len(uniq_e) - 1, 0))
+        counts = np.where((len(uniq_e) > 0) & (uniq_e[pos_c] == vox) if len(uniq_e) else False, cnt_e[pos_c], 0)
+        keep = free & per_voxel_cap(vox, counts, c.max_per_voxel)
+        info.rejected_overlap = int((~keep).sum())
+        if keep.any():
+            quats = _rotmats_to_quats(R_c[keep])
+            with m.mutate():
+                m.gaussians.add(
+                    means=cand.points[keep].astype(np.float32),
+                    quats=quats,
+                    scales=s_c[keep],
+                    opacities=np.full(int(keep.sum()), c.init_opacity, np.float32),
+                    colors=cand.colors[keep],
+                    voxel_ids=vox[keep],
+                    keyframe=kf_index,
+                )
+        info.added = int(keep.sum())
+        info.seconds["densify"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        window = list(range(max(0, len(m.keyframes) - c.window_size), len(m.keyframes)))
+        schedule = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
+        info.loss = self.optimise(schedule)
+        info.seconds["optimise"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        info.pruned = self.prune()
+        info.seconds["prune"] = time.perf_counter() - t
+
+    # ------------------------------------------------------------------------------------------------------------
+    def optimise(self, keyframe_indices: list[int]) -> float:
+        """One Adam iteration per listed keyframe (GS-ICP loss); returns the last loss."""
+        from opengs_fusion.render.rasterize import camera_from, render
+
+        c = self.config
+        m = self.map
+        loss_v = float("nan")
+        for k in keyframe_indices:
+            kf = m.keyframes[k]
+            with m.mutate():
+                if len(m.gaussians) == 0:
+                    return loss_v
+                m.gaussians.leaf_params()
+                a = m.gaussians.activated()
+                cam = camera_from(kf.K, kf.T_wc, kf.width, kf.height)
+                out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam,
+                             backend=c.render_backend)
+                gt_c = torch.from_numpy(kf.rgb).to(out.color.device, torch.float32) / 255.0
+                gt_d = torch.from_numpy(kf.depth).to(out.color.device)
+                loss = mapping_loss(out.color, out.depth, gt_c, gt_d, c.loss_l1, c.loss_ssim, c.loss_depth,
+                                    c.depth_div)
+                loss.backward()
+                m.gaussians.adam_step(c.adam)
+                loss_v = float(loss.detach())
+        return loss_v
+
+    def prune(self) -> int:
+        """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent or oversized."""
+        c = self.config
+        m = self.map
+        with m.mutate():
+            g = m.gaussians
+            if len(g) == 0:
+                return 0
+            with torch.no_grad():
+                means = g.means.detach().cpu().numpy()
+                op = torch.sigmoid(g.params["opacity_logits"]).cpu().numpy()
+                smax = torch.exp(g.params["log_scales"]).max(-1).values.cpu().numpy()
+            look = m.tsdf.lookup(means)
+            behind = look.observed & (look.tsdf < c.theta_m)
+            bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale)
+            return g.keep(torch.from_numpy(~bad))
+
+    def refine(self, iterations: int | None = None) -> float:
+        """Global refinement over all keyframes after the last frame (random keyframe per iteration)."""
+        n = self.config.refine_iterations if iterations is None else iterations
+        if n <= 0 or not self.map.keyframes:
+            return float("nan")
+        sched = [int(self.rng.integers(len(self.map.keyframes))) for _ in range(n)]
+        loss = self.optimise(sched)
+        self.prune()
+        return loss
+
+    # ------------------------------------------------------------------------------------------------------------
+    def state(self) -> dict[str, object]:
+        """Mapper-private state for checkpoints (rng, keyframe bookkeeping)."""
+        return {
+            "rng": self.rng.bit_generator.state,
+            "frames_seen": self.frames_seen,
+            "since_kf": self._since_kf,
+            "last_kf_pose": None if self._last_kf_pose is None else self._last_kf_pose.tolist(),
+        }
+
+    def load_state(self, state: dict[str, object]) -> None:
+        self.rng.bit_generator.state = state["rng"]  # type: ignore[assignment]
+        self.frames_seen = int(state["frames_seen"])  # type: ignore[arg-type]
+        self._since_kf = int(state["since_kf"])  # type: ignore[arg-type]
+        lp = state.get("last_kf_pose")
+        self._last_kf_pose = None if lp is None else np.asarray(lp, np.float64)
+
+
+def _rotmats_to_quats(R: np.ndarray) -> np.ndarray:
+    from opengs_fusion.map.gaussians import rotmat_to_quat
+
+    return rotmat_to_quat(torch.from_numpy(np.ascontiguousarray(R, dtype=np.float32))).numpy()

@@ -1,0 +1,360 @@
+"""MLLM-assisted adaptive thresholding, all four stages (paper Sec. III-D, Fig. 3).
+
+Stage 1: Gaussians with normalised similarity >= delta1 -> DBSCAN on their centres -> clusters B_l (every
+instance). Stage 2: per cluster, keyframes scored E = Cov / (d + eps); keep u. Stage 3: threshold window TW,
+``samples`` uniform thresholds; each candidate = the cluster-neighbourhood Gaussians at or above the threshold,
+rendered alone (plain background) from each chosen keyframe, cropped around the candidates. Stage 4: a judge
+picks one candidate per view; the picks are aggregated (median) into delta; TW = [delta - xi, delta + xi] clipped
+to [0, 1]; back to Stage 3 for ``iterations`` rounds. Each cluster ends with its own threshold; its object is the
+neighbourhood Gaussians above it, cleaned by DBSCAN keeping the component(s) that contain seed Gaussians.
+Clusters that merge at lower thresholds do not produce duplicate objects: a cluster whose seed is already mostly
+claimed by an earlier (larger) cluster's object is skipped, and objects are kept disjoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from opengs_fusion.map.snapshot import MapSnapshot
+from opengs_fusion.query.clustering import dbscan_clusters, keep_seed_components
+from opengs_fusion.query.judges.base import Judge, JudgeContext, JudgeError
+from opengs_fusion.query.rendering import crop_window, paste_mask, render_candidate
+from opengs_fusion.query.views import score_keyframes, select_views
+
+
+class QueryCancelled(RuntimeError):
+    """The caller's cancel flag was set; the query stopped between two steps."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptiveConfig:
+    """Adaptive-threshold settings.
+
+    Attributes:
+        delta1: Stage-1 threshold on the normalised similarity (paper: 0.8).
+        dbscan_eps_voxels: DBSCAN radius in voxel edges (assumption: 2 -> 0.1 m at 5 cm voxels).
+        dbscan_min_samples: DBSCAN core size (assumption: 10).
+        num_views: u, keyframes per cluster (paper: 3).
+        depth_tolerance_voxels: occlusion test tolerance in voxel edges against the stored measured depth
+            (assumption: 2).
+        score_eps: eps of E = Cov / (d + eps), metres (assumption: 1e-6).
+        min_coverage: a keyframe must see at least this fraction of the cluster to be used (assumption: 0.05).
+        window: initial threshold window TW (paper: [0.5, 1.0]).
+        samples: thresholds sampled uniformly in the window, end points included (paper: 5).
+        xi: half-width of the refined window (paper: 0.2).
+        xi_decay: factor applied to xi after each iteration (assumption: 1.0, the paper's constant window).
+        iterations: refinement rounds (paper: 2-3; default 3).
+        neighbourhood_margin: candidate Gaussians lie within this margin (metres) of the seed cluster's
+            axis-aligned bounding box (assumption: 0.3).
+        render_max_side: keyframes are rendered at a scale with max(width, height) <= this (assumption: 640).
+        crop_margin: crop = candidates' 2D bounding box grown by this fraction per side (assumption: 0.15).
+        background: render background RGB in [0, 1] (assumption: black).
+        fallback_threshold: used when a cluster has no usable keyframe or no judge is configured (assumption:
+            0.6, the paper's fixed-threshold baseline).
+        dedupe_overlap: a cluster whose seed Gaussians are at least this fraction inside earlier objects is
+            skipped as a duplicate (assumption: 0.5).
+        on_judge_error: "raise" (propagate :class:`JudgeError`) or "fallback" (stop calling the judge for this
+            query and use ``fallback_threshold``) (assumption: "raise").
+    """
+
+    delta1: float = 0.8
+    dbscan_eps_voxels: float = 2.0
+    dbscan_min_samples: int = 10
+    num_views: int = 3
+    depth_tolerance_voxels: float = 2.0
+    score_eps: float = 1e-6
+    min_coverage: float = 0.05
+    window: tuple[float, float] = (0.5, 1.0)
+    samples: int = 5
+    xi: float = 0.2
+    xi_decay: float = 1.0
+    iterations: int = 3
+    neighbourhood_margin: float = 0.3
+    render_max_side: int = 640
+    crop_margin: float = 0.15
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fallback_threshold: float = 0.6
+    dedupe_overlap: float = 0.5
+    on_judge_error: str = "raise"
+
+    def validate(self) -> None:
+        lo, hi = self.window
+        if not (0.0 <= lo <= hi <= 1.0):
+            raise ValueError(f"AdaptiveConfig.window must satisfy 0 <= lo <= hi <= 1, got {self.window}")
+        if self.samples < 2 or self.iterations < 1 or self.num_views < 1:
+            raise ValueError("AdaptiveConfig needs samples >= 2, iterations >= 1 and num_views >= 1")
+        if self.on_judge_error not in ("raise", "fallback"):
+            raise ValueError(
+                f"AdaptiveConfig.on_judge_error must be 'raise' or 'fallback', got {self.on_judge_error!r}"
+            )
+
+
+@dataclasses.dataclass
+class QueryProgress:
+    """One progress event (the viewer shows them live).
+
+    Attributes:
+        stage: 1-4 (paper stages); 0 for the final "done" event.
+        iteration: refinement iteration (0-based), or -1 outside the loop.
+        cluster_index: Stage-1 cluster index, or -1.
+        num_clusters: number of Stage-1 clusters (known from the end of Stage 1).
+        message: one line for humans.
+        thresholds: candidate thresholds of this round (Stage 3/4) or None.
+        images: candidate renders, uint8 [h, w, 3] each (Stage 3/4) or None.
+        keyframe_index: the view being judged, or None.
+        chosen_threshold: the judge's pick (Stage 4, per view) or the aggregated threshold (end of an iteration).
+    """
+
+    stage: int
+    iteration: int
+    cluster_index: int
+    num_clusters: int
+    message: str
+    thresholds: list[float] | None = None
+    images: list[np.ndarray] | None = None
+    keyframe_index: int | None = None
+    chosen_threshold: float | None = None
+
+
+def is_cancelled(cancel: threading.Event | Callable[[], bool] | None) -> bool:
+    if cancel is None:
+        return False
+    if isinstance(cancel, threading.Event):
+        return cancel.is_set()
+    return bool(cancel())
+
+
+@dataclasses.dataclass
+class ClusterResult:
+    """Outcome of one Stage-1 cluster.
+
+    Attributes:
+        cluster_index: Stage-1 index.
+        seed: int64 row indices of the seed Gaussians (>= delta1).
+        indices: int64 row indices of the final object's Gaussians (empty when skipped as a duplicate).
+        threshold: final threshold.
+        source: "adaptive" or "adaptive-fallback".
+        history: aggregated threshold after each iteration.
+        skipped: True when the cluster duplicated an earlier object.
+    """
+
+    cluster_index: int
+    seed: np.ndarray
+    indices: np.ndarray
+    threshold: float
+    source: str
+    history: list[float]
+    skipped: bool = False
+
+
+@dataclasses.dataclass
+class AdaptiveOutcome:
+    clusters: list[ClusterResult]
+    judge_calls: int
+    judge_fallbacks: int
+    timings: dict[str, float]
+
+
+def run_adaptive(
+    snapshot: MapSnapshot,
+    gaussian_sim: np.ndarray,
+    query: str,
+    query_embedding: np.ndarray,
+    judge: Judge | None,
+    config: AdaptiveConfig,
+    on_progress: Callable[[QueryProgress], None] | None = None,
+    cancel: threading.Event | Callable[[], bool] | None = None,
+) -> AdaptiveOutcome:
+    """Run the four stages on one snapshot.
+
+    Args:
+        snapshot: the map.
+        gaussian_sim: float32 [N] normalised similarity per Gaussian (row order of ``snapshot.gaussians``).
+        query: the text (passed to the judge).
+        query_embedding: float32 [D] normalised.
+        judge: picks candidates; None -> every cluster uses ``config.fallback_threshold``.
+        config: settings.
+        on_progress: called with :class:`QueryProgress` events.
+        cancel: Event or callable; checked between steps (raises :class:`QueryCancelled`).
+    """
+    config.validate()
+    g = snapshot.gaussians
+    means = np.asarray(g.means, dtype=np.float64)
+    vs = float(snapshot.voxel_size)
+    eps = config.dbscan_eps_voxels * vs
+    timings = {"stage1_ms": 0.0, "stage2_ms": 0.0, "render_ms": 0.0, "judge_ms": 0.0}
+    judge_calls = 0
+    judge_fallbacks = 0
+    judge_broken = False
+
+    def emit(ev: QueryProgress) -> None:
+        if on_progress is not None:
+            on_progress(ev)
+
+    def check() -> None:
+        if is_cancelled(cancel):
+            raise QueryCancelled("query cancelled")
+
+    # Stage 1
+    t0 = time.perf_counter()
+    sel1 = np.flatnonzero(gaussian_sim >= config.delta1)
+    seeds = [sel1[c] for c in dbscan_clusters(means[sel1], eps, config.dbscan_min_samples)]
+    timings["stage1_ms"] = (time.perf_counter() - t0) * 1e3
+    nc = len(seeds)
+    emit(QueryProgress(1, -1, -1, nc, f"stage 1: {sel1.size} Gaussians >= {config.delta1:g} -> {nc} clusters"))
+
+    claimed = np.zeros(len(g), dtype=bool)
+    results: list[ClusterResult] = []
+    for l, seed in enumerate(seeds):
+        check()
+        if claimed[seed].mean() >= config.dedupe_overlap:
+            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float("nan"), "adaptive", [], skipped=True))
+            emit(QueryProgress(2, -1, l, nc, f"cluster {l}: merged into an earlier object, skipped"))
+            continue
+        lo_b = means[seed].min(axis=0) - config.neighbourhood_margin
+        hi_b = means[seed].max(axis=0) + config.neighbourhood_margin
+        nb = np.flatnonzero(np.all((means >= lo_b) & (means <= hi_b), axis=1))
+        nb_sim = gaussian_sim[nb]
+        centroid = means[seed].mean(axis=0)
+
+        # Stage 2
+        t0 = time.perf_counter()
+        views = select_views(
+            score_keyframes(means[seed], snapshot.keyframes, config.depth_tolerance_voxels * vs, config.score_eps),
+            config.num_views,
+            config.min_coverage,
+        )
+        timings["stage2_ms"] += (time.perf_counter() - t0) * 1e3
+        emit(
+            QueryProgress(
+                2,
+                -1,
+                l,
+                nc,
+                f"cluster {l}: {seed.size} seed Gaussians, views "
+                + (", ".join(f"kf{v.keyframe_index} (E={v.score:.3g}, cov={v.coverage:.2f})" for v in views) or "none"),
+            )
+        )
+
+        history: list[float] = []
+        source = "adaptive"
+        if not views or judge is None or judge_broken:
+            delta = config.fallback_threshold
+            source = "adaptive-fallback"
+        else:
+            lo_w, hi_w = config.window
+            decisions = 0
+            fallbacks_here = 0
+            delta = config.fallback_threshold
+            for it in range(config.iterations):
+                thresholds = np.linspace(lo_w, hi_w, config.samples)
+                cands = [nb[nb_sim >= t] for t in thresholds]
+                superset = cands[0] if cands[0].size else seed
+                picks: list[float] = []
+                for v in views:
+                    check()
+                    kf = snapshot.keyframes[v.keyframe_index]
+                    win = crop_window(means[superset], kf, config.render_max_side, config.crop_margin)
+                    if win is None:
+                        continue
+                    t0 = time.perf_counter()
+                    rendered = [render_candidate(g.select(c), kf, win, config.background) for c in cands]
+                    _, seed_alpha = render_candidate(g.select(seed), kf, win, config.background)
+                    timings["render_ms"] += (time.perf_counter() - t0) * 1e3
+                    images = [im for im, _ in rendered]
+                    ctx = JudgeContext(
+                        thresholds=thresholds.copy(),
+                        keyframe=kf,
+                        keyframe_index=v.keyframe_index,
+                        masks=[paste_mask(a > 0.5, win) for _, a in rendered],
+                        seed_mask=paste_mask(seed_alpha > 0.5, win),
+                        crop=(win.x0, win.y0, win.x1, win.y1),
+                        scale=win.scale,
+                        query_embedding=np.asarray(query_embedding, dtype=np.float32),
+                        cluster_index=l,
+                        cluster_centroid=centroid.copy(),
+                        iteration=it,
+                    )
+                    emit(
+                        QueryProgress(
+                            3,
+                            it,
+                            l,
+                            nc,
+                            f"cluster {l}, iteration {it + 1}: {len(images)} candidates from kf{v.keyframe_index}",
+                            thresholds=[float(x) for x in thresholds],
+                            images=images,
+                            keyframe_index=v.keyframe_index,
+                        )
+                    )
+                    check()
+                    t0 = time.perf_counter()
+                    try:
+                        dec = judge.pick(query, images, ctx)
+                    except JudgeError:
+                        if config.on_judge_error == "raise":
+                            raise
+                        judge_broken = True
+                        break
+                    finally:
+                        timings["judge_ms"] += (time.perf_counter() - t0) * 1e3
+                    judge_calls += 1
+                    decisions += 1
+                    if not 0 <= dec.index < len(images):
+                        raise ValueError(f"judge returned index {dec.index} for {len(images)} candidates")
+                    if dec.fallback:
+                        judge_fallbacks += 1
+                        fallbacks_here += 1
+                    picks.append(float(thresholds[dec.index]))
+                    emit(
+                        QueryProgress(
+                            4,
+                            it,
+                            l,
+                            nc,
+                            f"cluster {l}, iteration {it + 1}: kf{v.keyframe_index} picked {thresholds[dec.index]:.3f}"
+                            + (" (fallback)" if dec.fallback else ""),
+                            thresholds=[float(x) for x in thresholds],
+                            images=images,
+                            keyframe_index=v.keyframe_index,
+                            chosen_threshold=float(thresholds[dec.index]),
+                        )
+                    )
+                if judge_broken or not picks:
+                    break
+                delta = float(np.median(picks))
+                history.append(delta)
+                xi = config.xi * config.xi_decay**it
+                lo_w, hi_w = max(0.0, delta - xi), min(1.0, delta + xi)
+                emit(
+                    QueryProgress(
+                        4,
+                        it,
+                        l,
+                        nc,
+                        f"cluster {l}, iteration {it + 1}: threshold {delta:.3f}, window [{lo_w:.3f}, {hi_w:.3f}]",
+                        chosen_threshold=delta,
+                    )
+                )
+            if not history:
+                delta, source = config.fallback_threshold, "adaptive-fallback"
+            elif decisions and fallbacks_here == decisions:
+                source = "adaptive-fallback"
+
+        check()
+        final = nb[nb_sim >= delta]
+        if final.size:
+            keep = keep_seed_components(means[final], np.isin(final, seed), eps, config.dbscan_min_samples)
+            final = final[keep]
+        if final.size == 0:
+            final = seed
+        final = final[~claimed[final]]
+        claimed[final] = True
+        results.append(ClusterResult(l, seed, final, float(delta), source, history))
+    emit(QueryProgress(0, -1, -1, nc, f"done: {sum(not r.skipped for r in results)} objects"))
+    return AdaptiveOutcome(results, judge_calls, judge_fallbacks, timings)

@@ -1,0 +1,91 @@
+"""The judge interface: pick the best of n candidate renders of one cluster in one keyframe (paper Stage 4)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from opengs_fusion.map.snapshot import KeyframeInfo
+
+
+class JudgeError(RuntimeError):
+    """The judge could not answer at all (e.g. endpoint unreachable after retries); message is one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class JudgeContext:
+    """What a judge may look at besides the images.
+
+    Attributes:
+        thresholds: float [n] candidate thresholds, ascending, same order as the images.
+        keyframe: the keyframe the candidates were rendered from.
+        keyframe_index: its index in ``MapSnapshot.keyframes``.
+        masks: n bool [H', W'] candidate masks (rendered alpha > 0.5) in the *scaled full keyframe image*
+            (H' = round(height * scale), W' likewise; zeros outside the crop window).
+        seed_mask: bool [H', W'] rendered mask of the cluster's seed Gaussians (the Stage-1 cluster), or None.
+        crop: (x0, y0, x1, y1) crop window of the images in scaled pixels.
+        scale: scale of the masks relative to the keyframe resolution.
+        query_embedding: float32 [D] L2-normalised text embedding of the query.
+        cluster_index: index of the Stage-1 cluster.
+        cluster_centroid: float64 [3] world centroid of the seed cluster, metres.
+        iteration: refinement iteration (0-based).
+    """
+
+    thresholds: np.ndarray
+    keyframe: KeyframeInfo
+    keyframe_index: int
+    masks: list[np.ndarray]
+    seed_mask: np.ndarray | None
+    crop: tuple[int, int, int, int]
+    scale: float
+    query_embedding: np.ndarray
+    cluster_index: int = 0
+    cluster_centroid: np.ndarray | None = None
+    iteration: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class JudgeDecision:
+    """A judge's answer.
+
+    Attributes:
+        index: chosen candidate, 0-based.
+        fallback: True when the judge could not decide from evidence (unparseable answer, no regions, ...) and
+            used its documented default.
+        raw: the raw answer text (MLLM) or a short explanation, or None.
+    """
+
+    index: int
+    fallback: bool = False
+    raw: str | None = None
+
+
+@runtime_checkable
+class Judge(Protocol):
+    """Picks one candidate image per view."""
+
+    def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision: ...
+
+
+def middle_index(n: int) -> int:
+    """The documented fallback candidate: the middle one (index n // 2)."""
+    return max(0, n // 2)
+
+
+def resample_nearest(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resample of a 2D array to ``shape`` (pixel-centre aligned)."""
+    h, w = labels.shape[:2]
+    H, W = shape
+    if (h, w) == (H, W):
+        return labels
+    rows = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(W) + 0.5) * w / W).astype(np.int64), w - 1)
+    return labels[rows[:, None], cols[None, :]]
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two bool masks of equal shape (0 when both are empty)."""
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b)) / union if union else 0.0

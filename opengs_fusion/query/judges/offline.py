@@ -1,0 +1,121 @@
+"""An offline judge: no network, no ground truth; it picks from image evidence the map already stores.
+
+Criterion ("agreement with the keyframe's own 2D segmentation"):
+
+1. Relevant regions. The keyframe stores the extractor's region label map and one embedding per region. A region
+   is *relevant* to the query when the cosine of its embedding with the query embedding is within ``margin`` of the
+   best region in that view (the view's own best match defines the scale, so the rule works for CLIP-like and
+   sentence-encoder spaces alike).
+2. Target. Of the relevant regions, those that overlap the cluster's footprint (the rendered seed cluster, or the
+   union of the candidate masks when there is no seed mask) with overlap coefficient
+   |R & S| / min(|R|, |S|) >= ``min_overlap`` form the target T (their union). If none qualifies, the single
+   region with the largest overlap coefficient times cosine is the target, if it overlaps at all.
+3. Score. score(q) = IoU(M_q, T), where M_q is candidate q's rendered mask. A threshold that is too low spills
+   into neighbouring surfaces (the union grows, IoU drops); one that is too high leaves holes (the intersection
+   shrinks). Ties go to the higher threshold (the less inclusive selection).
+
+Fallback (``fallback=True``): when the keyframe has no regions, or no region overlaps the footprint, the score is
+coverage x solidity, coverage = |M_q & S| / |S| (how much of the confident seed footprint the candidate shows) and
+solidity = |M_q| / area of M_q's bounding box (scattered spill lowers it); S = seed mask (or union of masks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, resample_nearest
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineJudgeConfig:
+    """Attributes:
+    margin: cosine margin below the view's best region for a region to count as relevant (assumption: 0.05).
+    min_overlap: overlap coefficient with the cluster footprint for a relevant region to join the target
+        (assumption: 0.3).
+    """
+
+    margin: float = 0.05
+    min_overlap: float = 0.3
+
+
+def _pick_best(scores: np.ndarray) -> int:
+    """argmax with ties to the highest index (= highest threshold, thresholds are ascending)."""
+    s = np.asarray(scores, dtype=np.float64)
+    best = s.max()
+    return int(np.flatnonzero(s >= best - 1e-12)[-1])
+
+
+def _bbox_solidity(mask: np.ndarray) -> float:
+    ys, xs = np.nonzero(mask)
+    if ys.size == 0:
+        return 0.0
+    area = (ys.max() - ys.min() + 1) * (xs.max() - xs.min() + 1)
+    return float(ys.size) / float(area)
+
+
+class OfflineJudge:
+    """Picks the candidate whose rendered mask best agrees with the stored 2D regions relevant to the query."""
+
+    def __init__(self, config: OfflineJudgeConfig | None = None) -> None:
+        self.config = config or OfflineJudgeConfig()
+
+    def __repr__(self) -> str:
+        return f"OfflineJudge({self.config})"
+
+    def target_mask(self, context: JudgeContext, footprint: np.ndarray) -> np.ndarray | None:
+        """Union of the relevant regions overlapping ``footprint`` (bool, mask resolution), or None."""
+        kf = context.keyframe
+        if kf.region_labels is None or kf.region_embeddings is None or len(kf.region_embeddings) == 0:
+            return None
+        labels = resample_nearest(np.asarray(kf.region_labels), footprint.shape)
+        emb = np.asarray(kf.region_embeddings, dtype=np.float32)
+        emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+        q = np.asarray(context.query_embedding, dtype=np.float32).reshape(-1)
+        q = q / max(float(np.linalg.norm(q)), 1e-12)
+        if emb.shape[1] != q.shape[0]:
+            raise ValueError(f"region embeddings have D={emb.shape[1]}, query embedding has D={q.shape[0]}")
+        cos = emb @ q
+        present = np.unique(labels[labels > 0]) - 1
+        if present.size == 0:
+            return None
+        best_cos = float(cos[present].max())
+        fp_area = max(1, int(np.count_nonzero(footprint)))
+        target = np.zeros_like(footprint)
+        fallback_region, fallback_score = -1, 0.0
+        for r in present:
+            region = labels == (r + 1)
+            inter = int(np.count_nonzero(region & footprint))
+            if inter == 0:
+                continue
+            coeff = inter / min(int(np.count_nonzero(region)), fp_area)
+            if cos[r] >= best_cos - self.config.margin and coeff >= self.config.min_overlap:
+                target |= region
+            elif coeff * float(cos[r]) > fallback_score:
+                fallback_region, fallback_score = int(r), coeff * float(cos[r])
+        if target.any():
+            return target
+        if fallback_region >= 0:
+            return labels == (fallback_region + 1)
+        return None
+
+    def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
+        masks = [np.asarray(m, dtype=bool) for m in context.masks]
+        if not masks:
+            raise ValueError("OfflineJudge.pick needs the candidate masks in the context")
+        footprint = context.seed_mask if context.seed_mask is not None and context.seed_mask.any() else None
+        if footprint is None:
+            footprint = np.logical_or.reduce(masks)
+        target = self.target_mask(context, footprint) if footprint.any() else None
+        if target is not None:
+            scores = np.array([iou(m, target) for m in masks])
+            if scores.max() > 0:
+                i = _pick_best(scores)
+                return JudgeDecision(index=i, fallback=False, raw=f"region IoU {np.round(scores, 3).tolist()}")
+        fp = max(1, int(np.count_nonzero(footprint)))
+        scores = np.array([np.count_nonzero(m & footprint) / fp * _bbox_solidity(m) for m in masks])
+        i = _pick_best(scores)
+        return JudgeDecision(
+            index=i, fallback=True, raw=f"no matching regions; coverage*solidity {np.round(scores, 3).tolist()}"
+        )

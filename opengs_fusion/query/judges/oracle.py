@@ -1,0 +1,44 @@
+"""ORACLE judge, for benchmarks only: an UPPER BOUND on what any judge can achieve, because it reads ground truth.
+
+It is constructed with a callable that returns the ground-truth instance mask of the target instance in the
+keyframe of a given context (the caller decides which GT instance a cluster corresponds to, e.g. from
+``context.cluster_centroid``), and picks the candidate whose rendered mask has the highest IoU with it (ties: the
+higher threshold). Never use it for reported "adaptive" results without naming it as the oracle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, middle_index, resample_nearest
+
+GtMaskFn = Callable[[JudgeContext], "np.ndarray | None"]
+
+
+class OracleJudge:
+    """Ground-truth upper-bound judge (benchmarks only).
+
+    Args:
+        gt_mask: context -> bool [H, W] GT instance mask in the keyframe (any resolution; resampled to the
+            candidate masks' resolution), or None when the instance is not known there (-> middle candidate,
+            fallback=True).
+    """
+
+    def __init__(self, gt_mask: GtMaskFn) -> None:
+        self._gt_mask = gt_mask
+
+    def __repr__(self) -> str:
+        return "OracleJudge(<ground-truth mask callable>)"
+
+    def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
+        n = len(context.masks)
+        gt = self._gt_mask(context)
+        if gt is None or n == 0:
+            return JudgeDecision(index=middle_index(max(n, len(images))), fallback=True, raw="no GT mask")
+        gt = resample_nearest(np.asarray(gt).astype(bool), context.masks[0].shape)
+        scores = np.array([iou(np.asarray(m, dtype=bool), gt) for m in context.masks])
+        best = scores.max()
+        i = int(np.flatnonzero(scores >= best - 1e-12)[-1])
+        return JudgeDecision(index=i, fallback=False, raw=f"oracle IoU {np.round(scores, 3).tolist()}")

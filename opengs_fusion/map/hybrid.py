@@ -97,17 +97,19 @@ class HybridMap:
                 return
             old_vox = self.gaussians.voxel_ids[rows].cpu().numpy()
             self.gaussians.transform_rows(rows, A, t, pivot)
-            new_means = self.gaussians.params["means"][rows].detach().cpu().numpy()
-            new_vox = voxel_ids(new_means, self.voxel_size)
-            exclusive = self._exclusive_voxels(rows, old_vox)
-            if exclusive.any():
-                # each exclusive voxel moves to the voxel of its transformed centre
-                src = np.unique(old_vox[exclusive])
-                c = voxel_centers(src, self.voxel_size)
-                pv = np.zeros(3) if pivot is None else np.asarray(pivot, np.float64)
-                moved = (c - pv) @ np.asarray(A, np.float64).T + pv + np.asarray(t, np.float64)
-                self.semantics.move(src, voxel_ids(moved, self.voxel_size))
-            self.gaussians.voxel_ids[rows] = torch.as_tensor(new_vox, device=self.gaussians.device)
+            # Links follow the transformed voxel centres, so a Gaussian and its embedding stay together.
+            src = np.unique(old_vox)
+            c = voxel_centers(src, self.voxel_size)
+            pv = np.zeros(3) if pivot is None else np.asarray(pivot, np.float64)
+            dst = voxel_ids((c - pv) @ np.asarray(A, np.float64).T + pv + np.asarray(t, np.float64), self.voxel_size)
+            exclusive = self._exclusive_voxels(rows, src)
+            # voxels only this object links to move; voxels shared with other Gaussians are copied
+            self.semantics.move(src[exclusive], dst[exclusive])
+            found, emb, conf = self.semantics.get(src[~exclusive])
+            if found.any():
+                self.semantics.fuse(dst[~exclusive][found], emb[found], conf[found])
+            new_links = dst[np.searchsorted(src, old_vox)]
+            self.gaussians.voxel_ids[rows] = torch.as_tensor(new_links, device=self.gaussians.device)
 
     def remove_gaussians(self, ids: np.ndarray) -> GaussianArrays:
         """Delete Gaussians by stable id (and the semantic voxels no other Gaussian links to).
@@ -128,7 +130,7 @@ class HybridMap:
             return removed
 
     def _exclusive_voxels(self, rows: torch.Tensor, vox: np.ndarray) -> np.ndarray:
-        """bool [len(rows)]: the row's voxel is linked to by no Gaussian outside ``rows``."""
+        """bool [len(vox)]: voxel ``vox[i]`` is linked to by no Gaussian outside ``rows``."""
         others = torch.ones(len(self.gaussians), dtype=torch.bool, device=self.gaussians.device)
         others[rows] = False
         other_vox = self.gaussians.voxel_ids[others].cpu().numpy()

@@ -123,3 +123,12 @@ def per_voxel_cap(voxel: np.ndarray, existing_counts: np.ndarray, cap: int) -> n
     keep = np.empty_like(keep_sorted)
     keep[order] = keep_sorted
     return keep
+
+
+def count_in(population: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """int64 [Q]: how many times each of ``queries`` occurs in ``population`` (both int64 ids)."""
+    if population.size == 0:
+        return np.zeros(queries.shape[0], np.int64)
+    uniq, cnt = np.unique(population, return_counts=True)
+    pos = np.minimum(np.searchsorted(uniq, queries), uniq.size - 1)
+    return np.where(uniq[pos] == queries, cnt[pos], 0)

@@ -23,7 +23,7 @@ from opengs_fusion.map.gaussians import AdamConfig
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.snapshot import KeyframeInfo
 from opengs_fusion.map.tsdf import TSDFConfig
-from opengs_fusion.mapping.densify import backproject, gicp_covariances, overlap_mask, per_voxel_cap
+from opengs_fusion.mapping.densify import backproject, count_in, gicp_covariances, overlap_mask, per_voxel_cap
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.semantics.base import RegionExtractor
 
@@ -45,7 +45,8 @@ class MapperConfig:
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
-        w_min: gate on the voxel's TSDF weight >= w_min (assumption: 2).
+        w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
+            fused first, so a higher value would discard the first keyframe).
         overlap_radius: reject a new Gaussian when an existing centre is this close (assumption: voxel / 2;
             None = that).
         max_per_voxel: at most M Gaussians per voxel (assumption: 8).
@@ -74,7 +75,7 @@ class MapperConfig:
     init_opacity: float = 0.5
     tsdf_gating: bool = True
     gamma: float | None = None
-    w_min: float = 2.0
+    w_min: float = 1.0
     overlap_radius: float | None = None
     max_per_voxel: int = 8
     prune_theta: float | None = None
@@ -238,11 +239,7 @@ class Mapper:
             existing_vox = m.gaussians.voxel_ids.cpu().numpy()
         free = overlap_mask(cand.points, existing, c.overlap_m)
         vox = m.voxel_ids(cand.points)
-        uniq_e, cnt_e = np.unique(existing_vox, return_counts=True)
-        pos = np.searchsorted(uniq_e, vox)
-        pos_c = np.minimum(pos, max(len(uniq_e) - 1, 0))
-        counts = np.where((len(uniq_e) > 0) & (uniq_e[pos_c] == vox) if len(uniq_e) else False, cnt_e[pos_c], 0)
-        keep = free & per_voxel_cap(vox, counts, c.max_per_voxel)
+        keep = free & per_voxel_cap(vox, count_in(existing_vox, vox), c.max_per_voxel)
         info.rejected_overlap = int((~keep).sum())
         if keep.any():
             quats = _rotmats_to_quats(R_c[keep])

@@ -1,0 +1,88 @@
+"""Densification: back-projection, G-ICP covariances, TSDF gating, overlap rejection and the per-voxel cap."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from opengs_fusion.datasets.base import Frame
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.mapping.densify import backproject, gicp_covariances, overlap_mask, per_voxel_cap
+from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+
+K = np.array([[80.0, 0, 32], [0, 80.0, 24], [0, 0, 1]])
+
+
+def test_backproject_pixel_centres_and_pose():
+    depth = np.zeros((48, 64), np.float32)
+    depth[4, 4] = 2.0
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[4, 4] = (255, 0, 0)
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    sp = backproject(depth, rgb, K, T, step=8)
+    assert len(sp) == 1  # only the valid sampled pixel (offset 4)
+    x = (4 + 0.5 - 32) / 80 * 2.0
+    y = (4 + 0.5 - 24) / 80 * 2.0
+    np.testing.assert_allclose(sp.points[0], [x + 1, y + 2, 2.0 + 3], atol=1e-12)
+    np.testing.assert_allclose(sp.colors[0], [1, 0, 0])
+
+
+def test_gicp_covariances_flatten_along_the_plane_normal():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.5, 0.5, (400, 2))
+    pts = np.c_[xy, np.full(400, 1.0)]
+    R, s = gicp_covariances(pts, np.full(400, 0.5), k=10)
+    normal_axis = np.abs(R[:, 2, :]).argmax(1)  # the local axis that points along world z
+    smallest = s.argmin(1)
+    assert np.mean(normal_axis == smallest) > 0.95
+    assert np.all(s.min(1) <= 1.01e-3)  # clamped minimum along the normal
+    assert np.median(s.max(1)) > 0.01
+    assert np.allclose(np.linalg.det(R), 1.0, atol=1e-5)
+
+
+def test_overlap_and_per_voxel_cap():
+    existing = np.array([[0.0, 0, 0]])
+    new = np.array([[0.01, 0, 0], [0.1, 0, 0]])
+    assert overlap_mask(new, existing, 0.025).tolist() == [False, True]
+    vox = np.array([5, 5, 5, 6, 6])
+    assert per_voxel_cap(vox, np.array([1, 1, 1, 0, 0]), cap=2).tolist() == [True, False, False, True, True]
+
+
+def _plane_frame(z: float, index: int = 0) -> Frame:
+    h, w = 48, 64
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    return Frame(rgb=rgb, depth=np.full((h, w), z, np.float32), K=K, T_wc=np.eye(4), index=index)
+
+
+def test_tsdf_gating_rejects_points_behind_surfaces():
+    """A wall at 2 m is fused over many frames; one frame then claims the wall is at 2.3 m (a ghost behind it)."""
+    m = HybridMap()
+    for _ in range(10):
+        m.integrate(_plane_frame(2.0).depth, K, np.eye(4))
+    ghost = backproject(_plane_frame(2.3).depth, _plane_frame(2.3).rgb, K, np.eye(4), 8)
+    real = backproject(_plane_frame(2.0).depth, _plane_frame(2.0).rgb, K, np.eye(4), 8)
+    cfg = MapperConfig()
+    for pts, expect in ((ghost, False), (real, True)):
+        look = m.lookup(pts.points)
+        gate = (np.abs(look.tsdf) <= cfg.gamma_m) & (look.weight >= cfg.w_min)
+        assert gate.mean() == (1.0 if expect else 0.0)
+
+
+def test_mapper_keyframes_overlap_rejection_and_tsdf_pruning_without_optimisation():
+    cfg = MapperConfig(iters_new=0, iters_window=0, keyframe_every=5)
+    mapper = Mapper(cfg)
+    for i in range(5):
+        info = mapper.step(_plane_frame(2.0, i))
+        assert info.keyframe == (i == 0)
+        if i == 0:
+            assert info.added > 0 and info.rejected_gate == 0
+    n = len(mapper.map.gaussians)
+    # a second keyframe on the same wall adds nothing (overlap rejection)
+    info = mapper.step(_plane_frame(2.0, 5))
+    assert info.keyframe and info.added == 0 and info.rejected_overlap > 0 and len(mapper.map.gaussians) == n
+    # the wall is re-observed 5 cm closer for a long time: the old Gaussians end up behind the surface
+    # (their voxels' TSDF drops below theta = -truncation / 2) and are pruned after a keyframe
+    pruned = 0
+    for i in range(6, 80):
+        pruned += mapper.step(_plane_frame(1.95, i)).pruned
+    assert pruned > 0.9 * n

@@ -1,0 +1,454 @@
+"""Map checkpoints: the whole hybrid map, objects, edit history, mapper config and state in one file.
+
+File layout (format version 1, all integers little-endian)::
+
+    offset 0   8 bytes   magic b"OGSFCKPT"
+    offset 8   uint32    format version
+    offset 12  uint32    crc32 of the manifest bytes
+    offset 16  uint64    manifest length L
+    offset 24  L bytes   manifest (UTF-8 JSON)
+    ...        zero padding to a multiple of 64
+    data       the raw C-order bytes of every array, each starting at a multiple of 64 from the data start
+    end        8 bytes   b"OGSF-END"
+
+The manifest holds ``"arrays"`` (name -> dtype, shape, offset, nbytes, crc32) and the JSON-encoded contents; an
+array inside the contents is the reference ``{"__ndarray__": name}``, a dataclass is
+``{"__dataclass__": "module.QualName", "fields": {...}}`` (rebuilt on load; only classes under ``opengs_fusion.``
+are imported), a tuple is ``{"__tuple__": [...]}``. Data is uncompressed for speed.
+
+Writes are atomic: the file is written to a temporary file in the same folder, fsynced and moved over the target
+with ``os.replace`` (then the folder is fsynced), so a crash or a failing save never leaves a half-written file
+at ``path`` and never destroys the previous checkpoint. A truncated, corrupted or foreign file raises
+:class:`CheckpointError` naming the file.
+
+Restored arrays are bit-identical to the saved ones: TSDF blocks (keys, tsdf, weight, colour), semantic voxels,
+Gaussians (raw parameters, Adam moments and step count, ids, voxel ids, keyframe indices, ``next_id``), keyframes
+(poses, intrinsics, rgb, depth, region label maps, embeddings, confidences) and the map version.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from opengs_fusion.map.gaussians import PARAMS
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.map.snapshot import KeyframeInfo, SemanticArrays
+from opengs_fusion.map.tsdf import TSDFConfig
+
+MAGIC = b"OGSFCKPT"
+END_MAGIC = b"OGSF-END"
+FORMAT_VERSION = 1
+_HEADER = struct.Struct("<8sIIQ")  # magic, version, manifest crc32, manifest length
+_ALIGN = 64
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be read or written (the message names the file)."""
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    """What :func:`load_checkpoint` returns.
+
+    Attributes:
+        hmap: the restored map.
+        mapper_config: the rebuilt config dataclass (e.g. ``MapperConfig``) or None.
+        mapper_state: ``Mapper.state()`` as saved (rng state, keyframe bookkeeping) or None.
+        objects: the saved objects (as given to :func:`save_checkpoint`: a list of ``QueryObject`` or an
+            ``ObjectRegistry``) or None.
+        history: the saved edit history (``EditHistory``) or None.
+        extra: free-form JSON metadata (e.g. the dataset and encoder used) or None.
+        format_version: version of the file format read.
+    """
+
+    hmap: HybridMap
+    mapper_config: Any = None
+    mapper_state: dict | None = None
+    objects: Any = None
+    history: Any = None
+    extra: dict | None = None
+    format_version: int = FORMAT_VERSION
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# JSON codec with array references
+
+
+class _Encoder:
+    def __init__(self) -> None:
+        self.arrays: dict[str, np.ndarray] = {}
+
+    def array(self, a: np.ndarray, hint: str) -> dict:
+        name = f"{len(self.arrays):05d}_{hint}"
+        arr = a if a.flags.c_contiguous else np.ascontiguousarray(a)  # (ascontiguousarray turns 0-d into 1-d)
+        if arr.dtype.hasobject:
+            raise CheckpointError(f"cannot store an object array ({hint})")
+        self.arrays[name] = arr
+        return {"__ndarray__": name}
+
+    def encode(self, v: Any, hint: str = "v") -> Any:
+        if v is None or isinstance(v, (bool, str)):
+            return v
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            f = float(v)
+            return f if np.isfinite(f) else {"__float__": repr(f)}
+        if isinstance(v, torch.Tensor):
+            return self.array(v.detach().cpu().numpy().copy(), hint)
+        if isinstance(v, np.ndarray):
+            return self.array(v, hint)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            cls = type(v)
+            fields = {f.name: self.encode(getattr(v, f.name), f"{hint}.{f.name}") for f in dataclasses.fields(v)}
+            return {"__dataclass__": f"{cls.__module__}.{cls.__qualname__}", "fields": fields}
+        if hasattr(v, "__checkpoint_state__"):
+            cls = type(v)
+            return {
+                "__object__": f"{cls.__module__}.{cls.__qualname__}",
+                "state": self.encode(v.__checkpoint_state__(), hint),
+            }
+        if isinstance(v, tuple):
+            return {"__tuple__": [self.encode(x, f"{hint}.{i}") for i, x in enumerate(v)]}
+        if isinstance(v, list):
+            return [self.encode(x, f"{hint}.{i}") for i, x in enumerate(v)]
+        if isinstance(v, dict):
+            out = {}
+            for k, x in v.items():
+                if not isinstance(k, str):
+                    raise CheckpointError(f"cannot store a dict with non-string key {k!r} ({hint})")
+                if k.startswith("__"):
+                    raise CheckpointError(f"cannot store a dict key starting with '__' ({hint}.{k})")
+                out[k] = self.encode(x, f"{hint}.{k}")
+            return out
+        raise CheckpointError(f"cannot store a value of type {type(v).__name__} ({hint})")
+
+
+def _import_class(qualified: str, path: Path) -> type:
+    if not qualified.startswith("opengs_fusion."):
+        raise CheckpointError(f"{path}: refusing to rebuild class {qualified!r} from outside opengs_fusion")
+    module, _, name = qualified.rpartition(".")
+    obj: Any = None
+    # nested qualnames (Outer.Inner) are not used; a plain module attribute is expected
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise CheckpointError(f"{path}: cannot rebuild {qualified!r} ({type(e).__name__}: {e})") from None
+    return obj
+
+
+def _decode(v: Any, arrays: dict[str, np.ndarray], path: Path) -> Any:
+    if isinstance(v, list):
+        return [_decode(x, arrays, path) for x in v]
+    if not isinstance(v, dict):
+        return v
+    if "__ndarray__" in v:
+        try:
+            return arrays[v["__ndarray__"]]
+        except KeyError:
+            raise CheckpointError(f"{path}: manifest references missing array {v['__ndarray__']!r}") from None
+    if "__float__" in v:
+        return float(v["__float__"])
+    if "__tuple__" in v:
+        return tuple(_decode(x, arrays, path) for x in v["__tuple__"])
+    if "__dataclass__" in v:
+        cls = _import_class(v["__dataclass__"], path)
+        if not dataclasses.is_dataclass(cls):
+            raise CheckpointError(f"{path}: {v['__dataclass__']!r} is not a dataclass")
+        fields = {k: _decode(x, arrays, path) for k, x in v["fields"].items()}
+        init = {f.name for f in dataclasses.fields(cls) if f.init}
+        try:
+            obj = cls(**{k: x for k, x in fields.items() if k in init})
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: cannot rebuild {v['__dataclass__']!r}: {e}") from None
+        for k, x in fields.items():  # non-init fields
+            if k not in init:
+                object.__setattr__(obj, k, x)
+        return obj
+    if "__object__" in v:
+        cls = _import_class(v["__object__"], path)
+        if not hasattr(cls, "__from_checkpoint_state__"):
+            raise CheckpointError(f"{path}: {v['__object__']!r} cannot be restored from a checkpoint")
+        return cls.__from_checkpoint_state__(_decode(v["state"], arrays, path))
+    return {k: _decode(x, arrays, path) for k, x in v.items()}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Map state <-> plain structures
+
+
+def _map_state(hmap: HybridMap) -> dict:
+    """Copy everything needed to rebuild ``hmap`` (call under its lock). Arrays are copies."""
+    g = hmap.gaussians
+    sem = hmap.semantics
+    tsdf = hmap.tsdf.state_arrays()
+
+    def t(x: torch.Tensor) -> np.ndarray:
+        return x.detach().cpu().numpy().copy()
+
+    return {
+        "version": int(hmap.version),
+        "tsdf_config": hmap.tsdf_config,
+        "tsdf": {k: v for k, v in tsdf.items()},
+        "semantics": {"arrays": sem.arrays(), "dim": sem.dim, "min_growth": sem.min_growth},
+        "gaussians": {
+            "device": str(g.device),
+            "params": {k: t(g.params[k]) for k in PARAMS},
+            "exp_avg": {k: t(g.exp_avg[k]) for k in PARAMS},
+            "exp_avg_sq": {k: t(g.exp_avg_sq[k]) for k in PARAMS},
+            "adam_steps": int(g.adam_steps),
+            "ids": t(g.ids),
+            "voxel_ids": t(g.voxel_ids),
+            "keyframes": t(g.keyframes),
+            "next_id": int(g.next_id),
+        },
+        "keyframes": list(hmap.keyframes),
+    }
+
+
+def _restore_map(state: dict, path: Path, device: str | None) -> HybridMap:
+    cfg = state["tsdf_config"]
+    if not isinstance(cfg, TSDFConfig):
+        raise CheckpointError(f"{path}: tsdf_config is not a TSDFConfig")
+    gs = state["gaussians"]
+    dev = device or gs["device"]
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        dev = "cpu"
+    hmap = HybridMap(cfg, device=dev)
+    tsdf = {k: (np.asarray(v) if not isinstance(v, np.ndarray) else v) for k, v in state["tsdf"].items()}
+    hmap.tsdf.load_state_arrays(tsdf)
+    s = state["semantics"]
+    hmap.semantics.min_growth = int(s["min_growth"])
+    hmap.semantics.dim = None if s["dim"] is None else int(s["dim"])
+    arrs: SemanticArrays = s["arrays"]
+    hmap.semantics.load(arrs)
+    g = hmap.gaussians
+    tdev = g.device
+
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.array(a, copy=True)).to(tdev)
+
+    g.params = {k: t(gs["params"][k]).contiguous() for k in PARAMS}
+    g.exp_avg = {k: t(gs["exp_avg"][k]) for k in PARAMS}
+    g.exp_avg_sq = {k: t(gs["exp_avg_sq"][k]) for k in PARAMS}
+    g.adam_steps = int(gs["adam_steps"])
+    g.ids = t(gs["ids"])
+    g.voxel_ids = t(gs["voxel_ids"])
+    g.keyframes = t(gs["keyframes"])
+    g.next_id = int(gs["next_id"])
+    n = len(g)
+    for k in PARAMS:
+        for d in (g.params, g.exp_avg, g.exp_avg_sq):
+            if d[k].shape[0] != n:
+                raise CheckpointError(f"{path}: Gaussian array {k} has {d[k].shape[0]} rows, expected {n}")
+    kfs = state["keyframes"]
+    if not all(isinstance(k, KeyframeInfo) for k in kfs):
+        raise CheckpointError(f"{path}: keyframes are not KeyframeInfo records")
+    hmap.keyframes = list(kfs)
+    hmap.version = int(state["version"])
+    return hmap
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Save / load
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    hmap: HybridMap,
+    *,
+    mapper_config: Any = None,
+    mapper_state: dict | None = None,
+    objects: Any = None,
+    history: Any = None,
+    extra: dict | None = None,
+) -> int:
+    """Write a checkpoint atomically; returns the file size in bytes.
+
+    Args:
+        path: target file (conventionally ``*.ogsf``); its folder must exist.
+        hmap: the map (read under its lock; the mapper may keep running afterwards).
+        mapper_config: a config dataclass (e.g. ``MapperConfig``), stored field by field and rebuilt on load.
+        mapper_state: ``Mapper.state()`` (JSON-compatible values and numpy arrays).
+        objects: a list of ``QueryObject`` or an ``ObjectRegistry``.
+        history: an ``EditHistory``.
+        extra: free-form JSON-compatible metadata.
+    Raises:
+        CheckpointError: a value cannot be stored, or the write failed (the previous file at ``path`` is intact).
+    """
+    path = Path(path)
+    enc = _Encoder()
+    with hmap.lock:
+        state = _map_state(hmap)
+        content = {
+            "map": enc.encode(state, "map"),
+            "mapper_config": enc.encode(mapper_config, "mapper_config"),
+            "mapper_state": enc.encode(mapper_state, "mapper_state"),
+            "objects": enc.encode(objects, "objects"),
+            "history": enc.encode(history, "history"),
+            "extra": enc.encode(extra, "extra"),
+        }
+    table: dict[str, dict] = {}
+    off = 0
+    for name, a in enc.arrays.items():
+        table[name] = {
+            "dtype": a.dtype.str,
+            "shape": list(a.shape),
+            "offset": off,
+            "nbytes": int(a.nbytes),
+            "crc32": zlib.crc32(_bytes_of(a)) if a.nbytes else 0,
+        }
+        off += _pad(int(a.nbytes))
+    manifest = {"format": "opengs-fusion-checkpoint", "format_version": FORMAT_VERSION, "arrays": table,
+                "content": content}
+    try:
+        mbytes = json.dumps(manifest, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: cannot encode the manifest ({e})") from None
+    head = _HEADER.pack(MAGIC, FORMAT_VERSION, zlib.crc32(mbytes), len(mbytes)) + mbytes
+    head += b"\0" * (_pad(len(head)) - len(head))
+    return _atomic_write(path, head, enc.arrays, off)
+
+
+def _bytes_of(a: np.ndarray) -> memoryview:
+    """The raw bytes of a C-contiguous array (any ndim, 0-d included)."""
+    return memoryview(a.reshape(-1).view(np.uint8))
+
+
+def _pad(n: int) -> int:
+    return (n + _ALIGN - 1) // _ALIGN * _ALIGN
+
+
+def _atomic_write(path: Path, head: bytes, arrays: dict[str, np.ndarray], data_len: int) -> int:
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise CheckpointError(f"{path}: folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(head)
+            for a in arrays.values():
+                if a.nbytes:
+                    f.write(_bytes_of(a))
+                pad = _pad(int(a.nbytes)) - int(a.nbytes)
+                if pad:
+                    f.write(b"\0" * pad)
+            f.write(END_MAGIC)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(e, OSError):
+            raise CheckpointError(f"{path}: write failed ({e}); the previous file is untouched") from None
+        raise
+    try:  # make the rename durable
+        dfd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+    return len(head) + data_len + len(END_MAGIC)
+
+
+def read_manifest(path: str | os.PathLike) -> tuple[dict, int]:
+    """Validate the header and return (manifest, data offset) without reading the arrays.
+
+    Raises:
+        CheckpointError: missing, foreign, truncated or corrupted file, or a newer format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        raw = f.read(_HEADER.size)
+        if len(raw) < 8 or raw[:8] != MAGIC:
+            raise CheckpointError(
+                f"{path} is not an OpenGS-Fusion checkpoint (bad magic header {raw[:8]!r}, expected {MAGIC!r})"
+            )
+        if len(raw) < _HEADER.size:
+            raise CheckpointError(f"{path}: checkpoint is truncated ({size} bytes, header incomplete)")
+        _, version, mcrc, mlen = _HEADER.unpack(raw)
+        if version > FORMAT_VERSION:
+            raise CheckpointError(
+                f"{path}: checkpoint format version {version} is newer than this build supports ({FORMAT_VERSION})"
+            )
+        mbytes = f.read(mlen)
+    if len(mbytes) < mlen:
+        raise CheckpointError(f"{path}: checkpoint is truncated ({size} bytes, manifest incomplete)")
+    if zlib.crc32(mbytes) != mcrc:
+        raise CheckpointError(f"{path}: checkpoint manifest is corrupted (crc mismatch)")
+    try:
+        manifest = json.loads(mbytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: checkpoint manifest is not valid JSON ({e})") from None
+    data_off = _pad(_HEADER.size + mlen)
+    data_len = sum(_pad(int(a["nbytes"])) for a in manifest.get("arrays", {}).values())
+    expected = data_off + data_len + len(END_MAGIC)
+    if size != expected:
+        raise CheckpointError(f"{path}: checkpoint is truncated or padded ({size} bytes, expected {expected})")
+    return manifest, data_off
+
+
+def load_checkpoint(path: str | os.PathLike, *, device: str | None = None, verify: bool = True) -> Checkpoint:
+    """Read a checkpoint written by :func:`save_checkpoint`.
+
+    Args:
+        path: the file.
+        device: torch device for the Gaussians (default: the saved one, CPU when CUDA is unavailable).
+        verify: check every array's crc32 (cheap: about 1 GB/s).
+    Raises:
+        CheckpointError: missing, foreign, truncated or corrupted file (the message names it).
+    """
+    path = Path(path)
+    manifest, data_off = read_manifest(path)
+    size = path.stat().st_size
+    buf = bytearray(size - data_off)
+    with open(path, "rb") as f:
+        f.seek(data_off)
+        n = f.readinto(buf)
+    if n != len(buf) or bytes(buf[-len(END_MAGIC):]) != END_MAGIC:
+        raise CheckpointError(f"{path}: checkpoint is truncated (end marker missing)")
+    mv = memoryview(buf)
+    arrays: dict[str, np.ndarray] = {}
+    for name, a in manifest["arrays"].items():
+        off, nbytes = int(a["offset"]), int(a["nbytes"])
+        chunk = mv[off : off + nbytes]
+        if verify and nbytes and zlib.crc32(chunk) != int(a["crc32"]):
+            raise CheckpointError(f"{path}: array {name} is corrupted (crc mismatch)")
+        try:
+            arrays[name] = np.frombuffer(chunk, dtype=np.dtype(a["dtype"])).reshape(a["shape"])
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: array {name} has a bad layout ({e})") from None
+    content = manifest["content"]
+    try:
+        state = _decode(content["map"], arrays, path)
+        hmap = _restore_map(state, path, device)
+        return Checkpoint(
+            hmap=hmap,
+            mapper_config=_decode(content.get("mapper_config"), arrays, path),
+            mapper_state=_decode(content.get("mapper_state"), arrays, path),
+            objects=_decode(content.get("objects"), arrays, path),
+            history=_decode(content.get("history"), arrays, path),
+            extra=_decode(content.get("extra"), arrays, path),
+            format_version=int(manifest["format_version"]),
+        )
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: checkpoint content is incomplete ({type(e).__name__}: {e})") from None

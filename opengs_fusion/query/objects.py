@@ -6,8 +6,9 @@ Box conventions (world frame, metres, radians):
   R's columns 0, 1, 2.
 - ``rotation_rpy`` = (roll, pitch, yaw) with R = Rz(yaw) @ Ry(pitch) @ Rx(roll) (intrinsic Z-Y'-X'', i.e. ZYX).
 - ``mode="gravity"`` (default; assumption: maps are z-up, as Replica/ScanNet are after their world alignment):
-  PCA of the horizontal (x, y) coordinates gives the yaw; roll = pitch = 0; l >= w are the horizontal extents
-  (l along the box x axis), h the vertical extent; yaw in (-pi/2, pi/2].
+  the yaw of the minimum-area rectangle enclosing the horizontal (x, y) coordinates (exact for box-like objects,
+  and well defined for square footprints where horizontal PCA is not); roll = pitch = 0; l >= w are the
+  horizontal extents (l along the box x axis), h the vertical extent; yaw in (-pi/2, pi/2].
 - ``mode="pca"``: full 3D PCA; axes in decreasing variance, det(R) = +1; l, w, h are the extents along them.
 The extents are the min/max of the points in the box frame (tight), the centre is the middle of those extents.
 """
@@ -92,6 +93,31 @@ def _box_from_axes(pts: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return R @ ((lo + hi) / 2), hi - lo
 
 
+def _min_area_yaw(xy: np.ndarray) -> float:
+    """Yaw of the minimum-area rectangle enclosing 2D points (rotating calipers over the convex hull edges);
+    PCA direction when the hull is degenerate (fewer than 3 non-collinear points)."""
+    try:
+        from scipy.spatial import ConvexHull
+
+        hull = xy[ConvexHull(xy).vertices]
+    except Exception:  # collinear / too few points: principal direction
+        cov = xy.T @ xy / max(1, xy.shape[0])
+        w, v = np.linalg.eigh(cov)
+        e = v[:, int(np.argmax(w))]
+        return _wrap_half_pi(math.atan2(e[1], e[0]))
+    edges = np.roll(hull, -1, axis=0) - hull
+    angles = np.unique(np.round(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), math.pi / 2), 12))
+    best, best_area = 0.0, np.inf
+    for a in angles:
+        ca, sa = math.cos(a), math.sin(a)
+        u = hull @ np.array([ca, sa])
+        v = hull @ np.array([-sa, ca])
+        area = (u.max() - u.min()) * (v.max() - v.min())
+        if area < best_area - 1e-12:
+            best, best_area = float(a), area
+    return _wrap_half_pi(best)
+
+
 def fit_oriented_box(points: np.ndarray, mode: str = "gravity") -> OrientedBox:
     """Fit a box to points (float [P, 3] world, metres); see the module docstring for conventions.
 
@@ -104,10 +130,7 @@ def fit_oriented_box(points: np.ndarray, mode: str = "gravity") -> OrientedBox:
     mean = pts.mean(axis=0)
     c = pts - mean
     if mode == "gravity":
-        cov = c[:, :2].T @ c[:, :2] / max(1, pts.shape[0])
-        w, v = np.linalg.eigh(cov)
-        e = v[:, int(np.argmax(w))]
-        yaw = _wrap_half_pi(math.atan2(e[1], e[0]))
+        yaw = _min_area_yaw(c[:, :2])
         R = rotation_from_rpy(0.0, 0.0, yaw)
         center, size = _box_from_axes(c, R)
         if size[1] > size[0]:  # keep l >= w: turn the box by 90 degrees

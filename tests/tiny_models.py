@@ -30,7 +30,6 @@ COLOURS: dict[str, tuple[float, float, float]] = {
     "blue": (0.0, 0.0, 1.0),
     "yellow": (1.0, 1.0, 0.0),
     "grey": (1.0, 1.0, 1.0),
-    "purple": (0.6, 0.0, 1.0),
 }
 WORDS = ["[PAD]", "[UNK]", "[BOS]", "[EOS]", *COLOURS, "a", "photo", "of", "thing"]
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)

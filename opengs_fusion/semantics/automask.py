@@ -147,7 +147,7 @@ def filter_masks(logits: np.ndarray, iou_pred: np.ndarray, cfg: AutoMaskConfig) 
     else:
         idx = np.zeros(0, np.int64)
     masks = logits[idx] > cfg.mask_threshold
-    area = masks.reshape(len(idx), -1).sum(axis=1)
+    area = masks.reshape(len(idx), -1).sum(axis=1) if len(idx) else np.zeros(0, np.int64)
     ok = area >= max(cfg.min_mask_area, 1)
     masks, scores = masks[ok], iou_pred[idx][ok].astype(np.float32)
     kept = nms(masks, scores, cfg.nms_thresh, cfg.nms_by)

@@ -160,6 +160,41 @@ class AdaptiveOutcome:
     timings: dict[str, float]
 
 
+def grow_object(
+    means: np.ndarray, above: np.ndarray, seed: np.ndarray, margin: float, eps: float, min_samples: int
+) -> np.ndarray:
+    """The final object of a cluster: DBSCAN components of the above-threshold Gaussians that contain seed points.
+
+    Starts in the seed's bounding box grown by ``margin``; while a kept component reaches the region's border
+    (within ``eps``), the margin doubles (so two seeds that merge at a lower threshold yield one complete object,
+    not one cut at the neighbourhood border), until the region holds the whole map.
+
+    Args:
+        means: float64 [N, 3] Gaussian centres.
+        above: bool [N] similarity >= the cluster's threshold.
+        seed: int64 row indices of the seed cluster.
+        margin, eps: metres; min_samples: DBSCAN core size.
+    Returns:
+        int64 sorted row indices (may be empty).
+    """
+    lo_b, hi_b = means[seed].min(axis=0), means[seed].max(axis=0)
+    map_lo, map_hi = means.min(axis=0), means.max(axis=0)
+    m = max(margin, eps)
+    while True:
+        lo, hi = lo_b - m, hi_b + m
+        cand = np.flatnonzero(above & np.all((means >= lo) & (means <= hi), axis=1))
+        if cand.size == 0:
+            return cand
+        final = cand[keep_seed_components(means[cand], np.isin(cand, seed), eps, min_samples)]
+        whole_map = bool(np.all(lo <= map_lo) and np.all(hi >= map_hi))
+        if final.size == 0 or whole_map:
+            return final
+        fmin, fmax = means[final].min(axis=0), means[final].max(axis=0)
+        if not (np.any(fmin <= lo + eps) or np.any(fmax >= hi - eps)):
+            return final
+        m *= 2.0
+
+
 def run_adaptive(
     snapshot: MapSnapshot,
     gaussian_sim: np.ndarray,
@@ -347,10 +382,9 @@ def run_adaptive(
                 source = "adaptive-fallback"
 
         check()
-        final = nb[nb_sim >= delta]
-        if final.size:
-            keep = keep_seed_components(means[final], np.isin(final, seed), eps, config.dbscan_min_samples)
-            final = final[keep]
+        final = grow_object(
+            means, gaussian_sim >= delta, seed, config.neighbourhood_margin, eps, config.dbscan_min_samples
+        )
         if final.size == 0:
             final = seed
         final = final[~claimed[final]]

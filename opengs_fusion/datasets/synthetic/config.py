@@ -17,8 +17,8 @@ class SyntheticConfig:
         num_frames: number of frames in the trajectory (the trajectory is re-parameterised to this count, so fewer
             frames mean larger steps between frames).
         width, height: image size in pixels (default 320x240).
-        hfov_deg: horizontal field of view in degrees (assumption: 65 deg, between a Kinect v1 (57) and a
-            RealSense D435 colour camera (69)); fy = fx (square pixels), principal point at the image centre.
+        hfov_deg: horizontal field of view in degrees (assumption: 70 deg, like a Kinect v2 (70) or a RealSense
+            D435 colour camera (69)); fy = fx (square pixels), principal point at the image centre.
         depth_noise: add Kinect-like depth noise: Gaussian with sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2 m
             (Nguyen et al. 2012 axial model), pixels on depth edges dropped with probability
             ``edge_drop_prob``, 1 mm quantisation. Off by default (exact float32 z-depth).
@@ -39,7 +39,7 @@ class SyntheticConfig:
     num_frames: int = 300
     width: int = 320
     height: int = 240
-    hfov_deg: float = 65.0
+    hfov_deg: float = 70.0
     depth_noise: bool = False
     pose_noise: bool = False
     depth_max: float = 8.0

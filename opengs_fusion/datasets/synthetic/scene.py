@@ -439,7 +439,7 @@ class _Layout:
             t = float(self.rng.uniform(-room, room))
             n = np.array([math.cos(yaw_n), math.sin(yaw_n)])
             xy = p0 + along * t + n * 0.001
-            obj = self.make("picture", make_T((xy[0], xy[1], float(self.rng.uniform(1.25, 1.5))), yaw_n), parts)
+            obj = self.make("picture", make_T((xy[0], xy[1], float(self.rng.uniform(1.05, 1.3))), yaw_n), parts)
             if self.fits(obj, margin=0.05, wall_gap=0.0):
                 return obj
         return None
@@ -514,13 +514,66 @@ def _structure(lx: float, ly: float, h: float) -> list[tuple[str, Primitive, Ins
     return [(n, p, b) for n, p, b in out]  # type: ignore[misc]
 
 
+COVERAGE_SAMPLES = 100  # trajectory samples used by the layout's visibility check
+COVERAGE_MIN_FRACTION = 0.07  # each object must cover >= 100 px (at 320x240) in this share of the samples
+
+
+def coverage(room: Room, config: SyntheticConfig, samples: int = COVERAGE_SAMPLES, width: int = 160) -> np.ndarray:
+    """Per-instance share of trajectory samples in which the instance covers >= 100 pixels at 320x240.
+
+    Rendered at ``width`` pixels wide (same field of view and aspect as ``config``), with the pixel threshold
+    scaled by the area ratio. Returns float64 [N + 1] indexed by instance id (index 0 = misses).
+    """
+    from .render import RoomRenderer
+    from .trajectory import make_trajectory
+
+    height = max(8, int(round(width * config.height / config.width)))
+    cfg = dataclasses.replace(config, width=width, height=height)
+    K = cfg.intrinsics()
+    thr = 100.0 * (width * height) / (320.0 * 240.0)
+    renderer = RoomRenderer(room)
+    poses = make_trajectory(samples, room.size, config.camera_height, config.seed)
+    hits = np.zeros(len(room.parts) + 1)
+    for T in poses:
+        counts = np.bincount(renderer.render_labels(K, T, width, height).ravel(), minlength=len(room.parts) + 1)
+        hits += counts >= thr
+    return hits / samples
+
+
 def generate_room(config: SyntheticConfig) -> Room:
-    """Build the furnished room for ``config`` (deterministic in ``config.seed`` and the room ranges)."""
+    """Build the furnished room for ``config`` (deterministic in ``config.seed``, the room ranges, camera height
+    and field of view).
+
+    Layouts are drawn until every object passes the visibility check of :func:`coverage` (at least
+    ``COVERAGE_MIN_FRACTION`` of the trajectory samples with >= 100 px at 320x240); after 40 draws the best one is
+    kept.
+    """
+    best: tuple[float, Room] | None = None
     ss = np.random.SeedSequence([int(config.seed), 0x0C0FFEE])
     rng_room, rng_layout, rng_mat = (np.random.default_rng(s) for s in ss.spawn(3))
     lx = float(rng_room.uniform(*config.room_x_range))
     ly = float(rng_room.uniform(*config.room_y_range))
     h = float(rng_room.uniform(*config.room_height_range))
+    for _ in range(40):
+        room = _generate_layout(lx, ly, h, config, rng_layout, rng_mat)
+        cov = coverage(room, config)
+        worst = min(float(cov[b.id]) for b in room.instances if b.is_object)
+        if best is None or worst > best[0]:
+            best = (worst, room)
+        if worst >= COVERAGE_MIN_FRACTION:
+            break
+    assert best is not None
+    return best[1]
+
+
+def _generate_layout(
+    lx: float,
+    ly: float,
+    h: float,
+    config: SyntheticConfig,
+    rng_layout: np.random.Generator,
+    rng_mat: np.random.Generator,
+) -> Room:
     class_id = {n: i for i, n in enumerate(CLASS_NAMES)}
     parts: list[RoomInstance] = []
     wall_mats = class_materials("wall", rng_mat)

@@ -30,6 +30,22 @@ class SyntheticGT:
     points: GTPoints
 
 
+_ROOMS: dict[tuple, Room] = {}
+
+
+def _room_for(config: SyntheticConfig) -> Room:
+    """generate_room(config), memoised on the fields the room depends on (rooms are immutable after creation)."""
+    key = (
+        config.seed, config.room_x_range, config.room_y_range, config.room_height_range, config.camera_height,
+        config.hfov_deg, config.width / config.height,
+    )  # fmt: skip
+    if key not in _ROOMS:
+        if len(_ROOMS) >= 8:
+            _ROOMS.pop(next(iter(_ROOMS)))
+        _ROOMS[key] = generate_room(config)
+    return _ROOMS[key]
+
+
 class SyntheticSource:
     """Frames of the synthetic room, rendered lazily while iterating (deterministic per config).
 
@@ -50,7 +66,7 @@ class SyntheticSource:
         self.options = options if options is not None else SourceOptions()
         self.name = f"synthetic-seed{self.config.seed}"
         self.skipped = 0
-        self.room: Room = generate_room(self.config)
+        self.room: Room = _room_for(self.config)
         self.renderer = RoomRenderer(self.room)
         self._poses = make_trajectory(
             self.config.num_frames, self.room.size, self.config.camera_height, self.config.seed

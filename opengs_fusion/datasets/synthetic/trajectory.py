@@ -14,12 +14,12 @@ import math
 
 import numpy as np
 
-WALL_INSET = 1.2  # metres between the walls and the trajectory's ellipse (assumption)
+INNER_SHRINK = 0.2  # the second (inward-looking) loop runs on the ellipse scaled by 1 - INNER_SHRINK
 
 
 def ellipse_axes(lx: float, ly: float) -> tuple[float, float]:
-    """Semi-axes (a along x, b along y) in metres of the trajectory's ellipse for a room of lx x ly metres."""
-    return max(lx / 2 - WALL_INSET, 0.6), max(ly / 2 - WALL_INSET, 0.5)
+    """Semi-axes (a along x, b along y) in metres of the outer loop: half-way between the centre and the walls."""
+    return lx / 4.0, ly / 4.0
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -62,13 +62,16 @@ def make_trajectory(
     a, b = ellipse_axes(lx, ly)
     phi0 = float(np.random.default_rng([int(seed), 0x7247]).uniform(0, 2 * math.pi))
     s = np.arange(num_frames, dtype=np.float64) / max(num_frames, 1)
-    phi = phi0 + 2 * math.pi * s / 0.6
-    pos = np.stack([a * np.cos(phi), b * np.sin(phi), camera_height + 0.12 * np.sin(2 * math.pi * 3 * s)], axis=1)
+    phi = phi0 + 2 * math.pi * s / 0.5  # two loops
+    w = _smoothstep((s - 0.42) / 0.25)  # 0: look outwards, 1: look at the centre
+    scale = 1.0 - INNER_SHRINK * w
+    pos = np.stack(
+        [scale * a * np.cos(phi), scale * b * np.sin(phi), camera_height + 0.12 * np.sin(2 * math.pi * 3 * s)], axis=1
+    )
     psi = np.unwrap(np.arctan2(pos[:, 1], pos[:, 0]))  # outward direction
-    w = _smoothstep((s - 0.55) / 0.15)  # 0: look outwards, 1: look at the centre
-    sweep = (1.0 - w) * 0.35 * np.sin(2 * math.pi * 6 * s) + w * 0.2 * np.sin(2 * math.pi * 4 * s + 1.0)
-    yaw = psi + 0.6 * (1.0 - w) - (math.pi + 0.6) * w + sweep  # outwards = 34 deg ahead of the radial direction
-    pitch = -0.38 + 0.12 * np.sin(2 * math.pi * 3 * s + 0.5)
+    sweep = (1.0 - w) * 0.3 * np.sin(2 * math.pi * 7 * s) + w * 0.45 * np.sin(2 * math.pi * 4 * s + 1.0)
+    yaw = psi + 0.6 - (math.pi + 0.6) * w + sweep  # outwards = 34 deg ahead of the radial direction
+    pitch = -(0.28 + 0.2 * w) + (0.18 - 0.06 * w) * np.sin(2 * math.pi * 5 * s + 0.5)
     roll = 0.03 * np.sin(2 * math.pi * 2 * s)
     T = np.tile(np.eye(4), (num_frames, 1, 1))
     T[:, :3, :3] = look_rotation(yaw, pitch, roll)

@@ -140,7 +140,9 @@ def _rotate(rest: str, clause: str, frame: str) -> tuple[EditOp, str]:
     if m_axis:
         axis = _AXES[m_axis.group(1)]
         work = work[: m_axis.start()] + " " * (m_axis.end() - m_axis.start()) + work[m_axis.end() :]
-    stops = [m.start() for m in (_ANGLE.search(work), _ROT_WORDS.search(work)) if m is not None]
+    m_id = re.match(r"^(?:object|obj|id|#)\s*#?\s*\d+", work)  # "object 3": its number is no angle
+    skip = m_id.end() if m_id else 0
+    stops = [m.start() for m in (_ANGLE.search(work, skip), _ROT_WORDS.search(work, skip)) if m is not None]
     if m_axis:
         stops.append(m_axis.start())
     if not stops:
@@ -284,7 +286,8 @@ def parse_instruction(text: str, frame: str = "world") -> list[EditOp]:
         elif pm and previous is None and not re.match(r"^(that|those|this|these)\s+\w", rest):
             raise EditError(f"{pm.group(1)!r} in {clause!r} refers to no earlier object")
         if re.fullmatch(_DELETE, verb):
-            op, target = EditOp("delete", _target(rest, clause)), _target(rest, clause)
+            target = _target(rest, clause)
+            op = EditOp("delete", target, frame=frame)
         elif re.fullmatch(_ROTATE, verb):
             op, target = _rotate(rest, clause, frame)
         elif re.fullmatch(_SCALE, verb):

@@ -1,0 +1,118 @@
+"""``opengs-fusion serve`` and ``opengs-fusion demo``: the live web viewer.
+
+``serve`` maps a dataset folder; ``demo`` maps the synthetic room (``SyntheticSource`` with its default config)
+with the label-oracle extractor and the offline judge (what ``make demo`` runs). Both print the URL
+(``server.get_port()``: viser takes the next port when the asked one is busy) and run until Ctrl-C (or, with
+``--exit-after-mapping``, until the last frame is mapped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+from opengs_fusion.datasets.base import SourceOptions
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 for the LAN)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
+    p.add_argument("--max-frames", type=int, default=None, help="map at most this many frames")
+    p.add_argument("--export-dir", type=Path, default=Path("exports"), help="folder of the export buttons")
+    p.add_argument("--paused", action="store_true", help="start with the mapper paused (press Resume/Step)")
+    p.add_argument("--exit-after-mapping", action="store_true", help="stop the server once all frames are mapped")
+    p.add_argument("--open-browser", action="store_true", help="open the viewer in the default web browser")
+    p.add_argument("--keyframe-every", type=int, default=None, help="mapper: a keyframe every N frames")
+    p.add_argument("--iters-new", type=int, default=None, help="mapper: iterations on each new keyframe")
+    p.add_argument("--iters-window", type=int, default=None, help="mapper: iterations on window keyframes")
+    p.add_argument("--device", default="cpu", help="torch device of the Gaussians (cpu, cuda)")
+
+
+def add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="dataset folder")
+    p.add_argument("--format", dest="fmt", required=True, help="dataset format (synthetic, replica, scannet, tum, "
+                   "7scenes)")
+    p.add_argument("--semantics", default="oracle", choices=("oracle", "onnx", "open_clip", "none"),
+                   help="region extractor (default oracle: needs instance masks, e.g. synthetic data)")
+    p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
+    p.add_argument("--sam-dir", type=Path, default=None, help="SAM ONNX model folder (onnx / open_clip)")
+    p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    _add_common(p)
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--width", type=int, default=None, help="synthetic image width (default: SyntheticConfig's)")
+    p.add_argument("--height", type=int, default=None, help="synthetic image height")
+    p.add_argument("--frames", type=int, default=None, help="synthetic trajectory length in frames")
+    p.add_argument("--seed", type=int, default=None, help="synthetic room seed")
+    _add_common(p)
+
+
+def _mapper_overrides(args: argparse.Namespace) -> dict:
+    out: dict = {"device": args.device}
+    for k in ("keyframe_every", "iters_new", "iters_window"):
+        v = getattr(args, k)
+        if v is not None:
+            if v < 0 or (k == "keyframe_every" and v < 1):
+                raise ValueError(f"--{k.replace('_', '-')} must be {'>= 1' if k == 'keyframe_every' else '>= 0'}")
+            out[k] = v
+    return out
+
+
+def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
+    from app.mapping_thread import MappingController
+    from app.sources import build_semantics, class_names_of, open_frames, source_factory
+    from app.viewer import ViewerApp, ViewerConfig
+    from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+
+    source = open_frames(spec)  # bad input fails here, before a server starts
+    fmt = spec.fmt if spec.data is not None else "synthetic"
+    extractor = build_semantics(semantics, class_names_of(source), clip_dir, sam_dir)
+    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args))
+    controller = MappingController(
+        source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,
+        first_source=source,
+    )
+    vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir)
+    app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg).start()
+    print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames; Ctrl-C to stop)", flush=True)
+    if args.open_browser:
+        import webbrowser
+
+        webbrowser.open(app.url)
+    try:
+        while True:
+            time.sleep(0.5)
+            st = controller.status()
+            if args.exit_after_mapping and st.state in ("done", "error"):
+                time.sleep(1.0 / vcfg.update_hz + 0.5)  # let the last frame stream
+                print(f"mapping {st.state}: {st.frames_done}/{st.total} frames, {st.gaussians} Gaussians, "
+                      f"{st.mean_fps:.2f} FPS", flush=True)
+                return 0 if st.state == "done" else 2
+    except KeyboardInterrupt:
+        print("stopping", file=sys.stderr)
+        return 0
+    finally:
+        app.stop()
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from app.sources import SourceSpec
+
+    if args.stride < 1:
+        raise ValueError("--stride must be >= 1")
+    spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(stride=args.stride,
+                                                                          max_frames=args.max_frames))
+    return _run(args, spec, args.semantics, args.clip_dir, args.sam_dir)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from app.sources import SourceSpec
+
+    syn = {k: v for k, v in (("width", args.width), ("height", args.height), ("num_frames", args.frames),
+                             ("seed", args.seed)) if v is not None}
+    spec = dataclasses.replace(SourceSpec(), synthetic=syn, options=SourceOptions(max_frames=args.max_frames))
+    return _run(args, spec, "oracle")

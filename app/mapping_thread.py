@@ -1,0 +1,324 @@
+"""The mapper's background thread: pause / resume / step / restart, progress and live statistics (no viser).
+
+The thread owns the :class:`~opengs_fusion.mapping.mapper.Mapper` and its frame iterator. Readers (the viewer,
+queries, exports) only touch the map through ``HybridMap.snapshot()`` / ``stats()`` and :meth:`status`, which
+copy small values under a lock: the mapper is never waiting for the viewer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import psutil
+
+from opengs_fusion.datasets.base import Frame, FrameSource
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.mapping.mapper import Mapper, StepInfo
+
+log = logging.getLogger(__name__)
+
+STATES = ("starting", "running", "paused", "done", "error", "stopped")
+
+
+@dataclasses.dataclass(frozen=True)
+class MappingStatus:
+    """A copy of the controller's progress.
+
+    Attributes:
+        state: one of ``STATES``.
+        generation: increases on every (re)start; a new generation has a new, empty map.
+        frames_done: frames stepped in this generation. total: frames the source will yield.
+        fps: mapping frames per second over the last ``fps_window`` frames (step time only, pauses excluded).
+        mean_fps: frames_done / total step time of this generation.
+        keyframes, gaussians, semantic_voxels: map counts (``HybridMap.stats()``).
+        rss_mb: resident memory of this process, MiB.
+        error: one line when state == "error", else "".
+        last_info: the last StepInfo, or None.
+    """
+
+    state: str
+    generation: int
+    frames_done: int
+    total: int
+    fps: float
+    mean_fps: float
+    keyframes: int
+    gaussians: int
+    semantic_voxels: int
+    rss_mb: float
+    error: str
+    last_info: StepInfo | None
+
+    @property
+    def progress(self) -> float:
+        """Percent of frames done, 0..100."""
+        return 100.0 * self.frames_done / self.total if self.total > 0 else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraPose:
+    """The latest camera: T_wc float64 [4, 4] (camera-to-world, OpenCV axes), K float64 [3, 3], image size."""
+
+    T_wc: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+
+
+class MappingController:
+    """Runs ``mapper.step`` over a frame source in a daemon thread.
+
+    Args:
+        make_source: builds a fresh frame source (called on start and on every restart).
+        make_mapper: builds a fresh mapper with an empty map (idem).
+        start_paused: wait for :meth:`resume` or :meth:`step` before the first frame.
+        max_frames: stop after this many frames (None = the whole source).
+        fps_window: frames in the sliding FPS window (assumption: 20).
+        refine_at_end: run ``mapper.refine()`` (the config's global refinement, 0 iterations = off) when the source
+            is exhausted.
+        first_source: an already opened source to use for the first generation (so bad input fails before a
+            server starts).
+    """
+
+    def __init__(
+        self,
+        make_source: Callable[[], FrameSource],
+        make_mapper: Callable[[], Mapper],
+        *,
+        start_paused: bool = False,
+        max_frames: int | None = None,
+        fps_window: int = 20,
+        refine_at_end: bool = True,
+        first_source: FrameSource | None = None,
+    ) -> None:
+        if max_frames is not None and max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+        self._make_source = make_source
+        self._make_mapper = make_mapper
+        self._first_source = first_source
+        self.max_frames = max_frames
+        self.refine_at_end = refine_at_end
+        self._cond = threading.Condition()
+        self._paused = start_paused
+        self._steps = 0
+        self._stop = False
+        self._restart = False
+        self._state = "starting"
+        self._error = ""
+        self._generation = 0
+        self._frames_done = 0
+        self._total = 0
+        self._busy_s = 0.0
+        self._times: deque[float] = deque(maxlen=max(1, fps_window))
+        self._last_info: StepInfo | None = None
+        self._trajectory: list[np.ndarray] = []
+        self._camera: CameraPose | None = None
+        self._mapper: Mapper | None = None
+        self._iter: Iterator[Frame] | None = None
+        self._proc = psutil.Process()
+        self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Controls (any thread)
+    def start(self) -> MappingController:
+        self._thread.start()
+        return self
+
+    def pause(self) -> None:
+        with self._cond:
+            self._paused = True
+            self._steps = 0
+            self._cond.notify_all()
+
+    def resume(self) -> None:
+        with self._cond:
+            self._paused = False
+            self._cond.notify_all()
+
+    def step(self, n: int = 1) -> None:
+        """While paused, process ``n`` more frames (then stay paused); pauses a running mapper first."""
+        with self._cond:
+            self._paused = True
+            self._steps += max(0, int(n))
+            self._cond.notify_all()
+
+    def restart(self) -> None:
+        """Drop the map and start again from the first frame (keeps the paused/running choice)."""
+        with self._cond:
+            self._restart = True
+            self._steps = 0
+            self._cond.notify_all()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop the thread after the current frame."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Reads (any thread)
+    @property
+    def paused(self) -> bool:
+        with self._cond:
+            return self._paused
+
+    @property
+    def hybrid_map(self) -> HybridMap | None:
+        """The current generation's map (None before the first generation starts)."""
+        with self._cond:
+            return None if self._mapper is None else self._mapper.map
+
+    @property
+    def mapper(self) -> Mapper | None:
+        with self._cond:
+            return self._mapper
+
+    def trajectory(self) -> np.ndarray:
+        """float64 [T, 3] camera centres (world) of the frames processed in this generation."""
+        with self._cond:
+            if not self._trajectory:
+                return np.zeros((0, 3))
+            return np.stack(self._trajectory)
+
+    def camera(self) -> CameraPose | None:
+        with self._cond:
+            return self._camera
+
+    def status(self) -> MappingStatus:
+        with self._cond:
+            m = self._mapper
+            state, gen, done, total = self._state, self._generation, self._frames_done, self._total
+            times = list(self._times)
+            busy, err, info = self._busy_s, self._error, self._last_info
+        st = m.map.stats() if m is not None else {}
+        fps = len(times) / sum(times) if times and sum(times) > 0 else 0.0
+        return MappingStatus(
+            state=state,
+            generation=gen,
+            frames_done=done,
+            total=total,
+            fps=fps,
+            mean_fps=done / busy if busy > 0 else 0.0,
+            keyframes=int(st.get("keyframes", 0)),
+            gaussians=int(st.get("gaussians", 0)),
+            semantic_voxels=int(st.get("semantic_voxels", 0)),
+            rss_mb=self._proc.memory_info().rss / 2**20,
+            error=err,
+            last_info=info,
+        )
+
+    def wait_for(self, predicate: Callable[[MappingStatus], bool], timeout: float = 60.0) -> MappingStatus:
+        """Poll :meth:`status` until ``predicate`` holds; raises TimeoutError with the last status otherwise."""
+        end = time.monotonic() + timeout
+        while True:
+            s = self.status()
+            if predicate(s):
+                return s
+            if time.monotonic() > end:
+                raise TimeoutError(f"mapping status did not reach the expected state within {timeout} s: {s.state}, "
+                                   f"{s.frames_done}/{s.total} frames, error={s.error!r}")
+            time.sleep(0.02)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _begin(self) -> None:
+        src = self._first_source if self._first_source is not None else self._make_source()
+        self._first_source = None
+        mapper = self._make_mapper()
+        total = len(src) if self.max_frames is None else min(len(src), self.max_frames)
+        with self._cond:
+            self._generation += 1
+            self._mapper = mapper
+            self._iter = iter(src)
+            self._total = total
+            self._frames_done = 0
+            self._busy_s = 0.0
+            self._times.clear()
+            self._trajectory = []
+            self._camera = None
+            self._last_info = None
+            self._error = ""
+            self._state = "paused" if self._paused else "running"
+
+    def _fail(self, e: BaseException) -> None:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        log.error("mapping stopped: %s", msg)
+        with self._cond:
+            self._state = "error"
+            self._error = msg
+
+    def _worker(self) -> None:
+        try:
+            self._begin()
+        except Exception as e:  # bad data or model: shown in the viewer, the server stays up
+            self._fail(e)
+        while True:
+            with self._cond:
+                while not self._stop and not self._restart and (
+                    self._state in ("done", "error") or (self._paused and self._steps == 0)
+                ):
+                    if self._state not in ("done", "error"):
+                        self._state = "paused"
+                    self._cond.wait(0.5)
+                if self._stop:
+                    self._state = "stopped"
+                    return
+                if self._restart:
+                    self._restart = False
+                    restart = True
+                else:
+                    restart = False
+                    if self._paused:
+                        self._steps -= 1
+                    self._state = "running" if not self._paused else "paused"
+                mapper, it = self._mapper, self._iter
+            if restart:
+                try:
+                    self._begin()
+                except Exception as e:
+                    self._fail(e)
+                continue
+            assert mapper is not None and it is not None
+            try:
+                if self._frames_done >= self._total:
+                    raise StopIteration
+                frame = next(it)
+                t0 = time.perf_counter()
+                info = mapper.step(frame)
+                dt = time.perf_counter() - t0
+            except StopIteration:
+                self._finish(mapper)
+                continue
+            except Exception as e:
+                self._fail(e)
+                continue
+            with self._cond:
+                if mapper is not self._mapper:  # restarted meanwhile
+                    continue
+                self._frames_done += 1
+                self._busy_s += dt
+                self._times.append(dt)
+                self._last_info = info
+                self._trajectory.append(np.asarray(frame.T_wc[:3, 3], np.float64).copy())
+                self._camera = CameraPose(frame.T_wc.copy(), frame.K.copy(), frame.width, frame.height)
+
+    def _finish(self, mapper: Mapper) -> None:
+        if self.refine_at_end and mapper.config.refine_iterations > 0:
+            try:
+                t0 = time.perf_counter()
+                mapper.refine()
+                with self._cond:
+                    self._busy_s += time.perf_counter() - t0
+            except Exception as e:
+                self._fail(e)
+                return
+        with self._cond:
+            if mapper is self._mapper:
+                self._state = "done"

@@ -1,0 +1,312 @@
+"""Query panel: text query form, mode / threshold / judge settings, a worker thread, live adaptive stages.
+
+The viser callback only hands the request to :class:`QueryWorker` (one query at a time, in its own thread), so the
+page stays responsive; adaptive queries report every stage through ``on_progress`` (stage, iteration, candidate
+renders as GUI images, chosen thresholds) and can be cancelled. Results: a Turbo heatmap of the similarity on the
+semantic voxels (``/heatmap``), the objects (handed to the objects panel) and a similarity histogram with the
+chosen thresholds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import viser
+
+from app.colormaps import apply_turbo
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.map.voxels import voxel_centers
+from opengs_fusion.query import (
+    OfflineJudge,
+    OpenAIJudge,
+    OpenAIJudgeConfig,
+    QueryCancelled,
+    QueryConfig,
+    QueryEngine,
+    QueryProgress,
+    QueryResult,
+)
+from opengs_fusion.semantics.base import TextEncoder
+
+log = logging.getLogger(__name__)
+
+JUDGES = ("offline", "openai")
+MODES = ("adaptive", "fixed", "topk")
+MAX_IMAGES = 5
+HIST_BINS = 40
+
+
+@dataclasses.dataclass(frozen=True)
+class QueryRequest:
+    """One query as submitted from the form.
+
+    Attributes:
+        text: the query. mode: "adaptive", "fixed" or "topk". threshold: fixed-mode threshold in [0, 1].
+        judge: "offline" or "openai". base_url, model: the OpenAI-compatible endpoint. api_key_env: NAME of the
+        environment variable holding the key (the key itself never passes through the GUI).
+    """
+
+    text: str
+    mode: str = "adaptive"
+    threshold: float = 0.6
+    judge: str = "offline"
+    base_url: str = "https://api.openai.com/v1"
+    model: str = "gpt-4o-mini"
+    api_key_env: str = "OPENAI_API_KEY"
+
+
+def make_judge(req: QueryRequest) -> object:
+    if req.judge == "offline":
+        return OfflineJudge()
+    if req.judge == "openai":
+        return OpenAIJudge(OpenAIJudgeConfig(base_url=req.base_url.strip(), model=req.model.strip(),
+                                             api_key_env=req.api_key_env.strip()))
+    raise ValueError(f"unknown judge {req.judge!r}; expected one of {', '.join(JUDGES)}")
+
+
+def similarity_histogram(sim: np.ndarray, thresholds: list[float], bins: int = HIST_BINS) -> tuple[np.ndarray, ...]:
+    """(bin centres, counts, threshold markers) float64 arrays [bins] for the plot; markers are NaN except at the
+    bins holding a chosen threshold, where they equal the tallest count."""
+    counts, edges = np.histogram(np.asarray(sim, np.float64), bins=bins, range=(0.0, 1.0))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    marks = np.full(bins, np.nan)
+    for t in thresholds:
+        marks[min(bins - 1, max(0, int(t * bins)))] = float(max(1, counts.max()))
+    return centres, counts.astype(np.float64), marks
+
+
+class QueryWorker:
+    """Runs queries one at a time in a background thread.
+
+    Args:
+        get_map: the current map (None while none exists).
+        text_encoder: query-side text encoder (None without semantics: queries are refused with a message).
+        config: query settings.
+        on_progress: receives each progress event (worker thread).
+        on_done: receives (request, result or None, error message or "") when a query ends (worker thread).
+    """
+
+    def __init__(
+        self,
+        get_map: Callable[[], HybridMap | None],
+        text_encoder: TextEncoder | None,
+        config: QueryConfig,
+        on_progress: Callable[[QueryProgress], None],
+        on_done: Callable[[QueryRequest, QueryResult | None, str], None],
+    ) -> None:
+        self.get_map = get_map
+        self.text_encoder = text_encoder
+        self.config = config
+        self.on_progress = on_progress
+        self.on_done = on_done
+        self.cancel_event = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.last_result: QueryResult | None = None
+        self.last_snapshot = None
+        self.last_error = ""
+        self.completed = 0
+
+    @property
+    def busy(self) -> bool:
+        with self._lock:
+            return self._thread is not None and self._thread.is_alive()
+
+    def submit(self, req: QueryRequest) -> bool:
+        """Start a query; False (and nothing started) while another one runs."""
+        with self._lock:
+            if self._thread is not None and self._thread.is_alive():
+                return False
+            self.cancel_event.clear()
+            self._thread = threading.Thread(target=self._run, args=(req,), name="query", daemon=True)
+            self._thread.start()
+            return True
+
+    def cancel(self) -> None:
+        self.cancel_event.set()
+
+    def wait(self, timeout: float = 120.0) -> bool:
+        """Wait for the running query (True when none is running any more)."""
+        t = self._thread
+        if t is not None:
+            t.join(timeout)
+        return not self.busy
+
+    def _run(self, req: QueryRequest) -> None:
+        result: QueryResult | None = None
+        err = ""
+        try:
+            if self.text_encoder is None:
+                raise ValueError("this map has no semantics (--semantics none): queries are unavailable")
+            hm = self.get_map()
+            if hm is None:
+                raise ValueError("no map yet")
+            snap = hm.snapshot()
+            engine = QueryEngine(self.text_encoder, make_judge(req), self.config)  # type: ignore[arg-type]
+            result = engine.query(snap, req.text, mode=req.mode, threshold=req.threshold,
+                                  on_progress=self.on_progress, cancel=self.cancel_event)
+            self.last_snapshot = snap
+            self.last_result = result
+        except QueryCancelled:
+            err = "cancelled"
+        except Exception as e:  # JudgeError, ValueError, ...: one line in the panel
+            err = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            log.warning("query %r failed: %s", req.text, err)
+        self.last_error = err
+        try:
+            self.on_done(req, result, err)
+        finally:
+            self.completed += 1
+
+
+class QueryPanel:
+    """The GUI of the query worker.
+
+    Args:
+        server: the viser server.
+        worker_factory: builds the worker given (on_progress, on_done).
+        on_result: receives each successful result (the objects panel shows its objects).
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        get_map: Callable[[], HybridMap | None],
+        text_encoder: TextEncoder | None,
+        config: QueryConfig,
+        on_result: Callable[[QueryResult], None],
+    ) -> None:
+        self.server = server
+        self.get_map = get_map
+        self.on_result = on_result
+        self.worker = QueryWorker(get_map, text_encoder, config, self._progress, self._done)
+        self._last_image_t = 0.0
+        self.progress_events = 0
+        gui = server.gui
+        with gui.add_folder("Query"):
+            with gui.add_form("Find objects") as self.form:
+                self.text = gui.add_text("Query", "", hint="e.g. chair, trash bin, couch")
+                self.mode = gui.add_dropdown("Mode", MODES, initial_value="adaptive")
+                self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, config.fixed_threshold,
+                                                hint="fixed mode only")
+                self.judge = gui.add_dropdown("Judge", JUDGES, initial_value="offline")
+                self.base_url = gui.add_text("Base URL", "https://api.openai.com/v1", visible=False)
+                self.model = gui.add_text("Model", "gpt-4o-mini", visible=False)
+                self.key_env = gui.add_text("API key env var", "OPENAI_API_KEY", visible=False,
+                                            hint="the NAME of the environment variable, never the key")
+                self.run_btn = gui.add_button("Run query")
+            self.cancel_btn = gui.add_button("Cancel query", disabled=True)
+            self.heat_cb = gui.add_checkbox("Show heatmap", True)
+            self.status_md = gui.add_markdown("")
+            self.stage_md = gui.add_markdown("")
+            with gui.add_folder("Candidates", expand_by_default=False):
+                blank = np.zeros((24, 32, 3), np.uint8)
+                self.images = [gui.add_image(blank, label=f"candidate {i}", visible=False) for i in range(MAX_IMAGES)]
+            c, n, m = similarity_histogram(np.zeros(0), [])
+            self.plot = gui.add_uplot(
+                (c, n, m),
+                ({"label": "similarity"}, {"label": "voxels", "stroke": "steelblue", "fill": "rgba(70,130,180,0.3)"},
+                 {"label": "threshold", "stroke": "red", "width": 0, "points": {"show": True, "size": 8}}),
+                title="Similarity", aspect=1.6, visible=False,
+            )
+        self.judge.on_update(self._on_judge)
+        self.run_btn.on_click(lambda _e: self.form.submit())
+        self.form.on_submit(lambda _e: self.submit_from_form())
+        self.cancel_btn.on_click(lambda _e: self.worker.cancel())
+        self.heat_cb.on_update(self._on_heat)
+        self._heat: viser.PointCloudHandle | None = None
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _on_judge(self, _e: object) -> None:
+        vis = self.judge.value == "openai"
+        for h in (self.base_url, self.model, self.key_env):
+            h.visible = vis
+
+    def _on_heat(self, _e: object) -> None:
+        if self._heat is not None:
+            self._heat.visible = bool(self.heat_cb.value)
+
+    def request_from_form(self) -> QueryRequest:
+        return QueryRequest(text=self.text.value, mode=self.mode.value, threshold=float(self.threshold.value),
+                            judge=self.judge.value, base_url=self.base_url.value, model=self.model.value,
+                            api_key_env=self.key_env.value)
+
+    def submit_from_form(self) -> bool:
+        return self.submit(self.request_from_form())
+
+    def submit(self, req: QueryRequest) -> bool:
+        """Start a query (returns quickly); False when one is already running or the text is empty."""
+        if not req.text.strip():
+            self.status_md.content = "type a query first"
+            return False
+        if not self.worker.submit(req):
+            self._notify("a query is already running", "wait for it or press Cancel")
+            return False
+        self.cancel_btn.disabled = True if req.mode != "adaptive" else False
+        self.run_btn.disabled = True
+        self.status_md.content = f"running **{req.text}** ({req.mode}, judge {req.judge}) ..."
+        self.stage_md.content = ""
+        for im in self.images:
+            im.visible = False
+        return True
+
+    def _notify(self, title: str, body: str) -> None:
+        for client in self.server.get_clients().values():
+            client.add_notification(title, body, auto_close_seconds=4.0)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _progress(self, p: QueryProgress) -> None:
+        self.progress_events += 1
+        lines = [f"stage {p.stage}" + (f", iteration {p.iteration + 1}" if p.iteration >= 0 else "")
+                 + (f", cluster {p.cluster_index + 1}/{p.num_clusters}" if p.cluster_index >= 0 else ""),
+                 p.message]
+        if p.thresholds:
+            lines.append("thresholds: " + ", ".join(f"{t:.2f}" for t in p.thresholds))
+        if p.chosen_threshold is not None:
+            lines.append(f"chosen: **{p.chosen_threshold:.2f}**")
+        self.stage_md.content = "  \n".join(lines)
+        now = time.monotonic()
+        if p.images and now - self._last_image_t > 0.25:  # throttle image traffic
+            self._last_image_t = now
+            for i, im in enumerate(self.images):
+                if i < len(p.images):
+                    lab = f"t={p.thresholds[i]:.2f}" if p.thresholds and i < len(p.thresholds) else f"candidate {i}"
+                    im.image = np.ascontiguousarray(p.images[i], np.uint8)
+                    im.label = lab
+                    im.visible = True
+                else:
+                    im.visible = False
+
+    def _done(self, req: QueryRequest, result: QueryResult | None, err: str) -> None:
+        self.run_btn.disabled = False
+        self.cancel_btn.disabled = True
+        if result is None:
+            self.status_md.content = f"**{req.text}**: {err}"
+            if err != "cancelled":
+                self._notify("query failed", err)
+            return
+        thr = sorted({round(o.threshold, 3) for o in result.objects})
+        self.status_md.content = (f"**{req.text}**: {len(result.objects)} object(s), thresholds "
+                                  f"{', '.join(f'{t:.2f}' for t in thr) or '-'}, "
+                                  f"{result.timings.get('total_ms', 0.0) / 1e3:.1f} s, judge calls "
+                                  f"{result.judge_calls} ({result.judge_fallbacks} fallbacks)")
+        snap = self.worker.last_snapshot
+        if snap is not None and len(result.similarity):
+            pts = voxel_centers(snap.semantics.voxel_ids, snap.voxel_size).astype(np.float32)
+            self._heat = self.server.scene.add_point_cloud(
+                "/heatmap", points=pts, colors=apply_turbo(result.similarity), point_size=snap.voxel_size * 0.6,
+                precision="float32", visible=bool(self.heat_cb.value),
+            )
+        c, n, m = similarity_histogram(result.similarity, thr)
+        self.plot.data = (c, n, m)
+        self.plot.visible = True
+        self.on_result(result)
+
+    def clear(self) -> None:
+        self.server.scene.remove_by_name("/heatmap")
+        self._heat = None

@@ -1,0 +1,335 @@
+"""The viewer application: one viser server, the mapper thread's controls, streaming, query, objects, exports.
+
+State is global (server-side scene nodes and GUI handles shared by every browser), so several browsers see the
+same thing and a reconnecting browser gets the whole scene back.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import viser
+from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
+
+from app.colormaps import STATIC_DIR
+from app.editing import EditHistory
+from app.mapping_thread import MappingController
+from app.objects_panel import ObjectsPanel, ViewObject
+from app.query_panel import QueryPanel
+from app.scene_stream import SceneStreamer
+from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.query import QueryConfig, QueryResult
+from opengs_fusion.query.objects import OrientedBox, QueryObject
+from opengs_fusion.semantics.base import TextEncoder
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class ViewerConfig:
+    """Viewer settings.
+
+    Attributes:
+        host: bind address (default 127.0.0.1: local only). port: wanted port (viser takes the next free one;
+            0 = any free port).
+        chunk_size: edge of the streaming chunks, metres (assumption: 2 m).
+        update_hz: scene/stats update rate (assumption: 2 Hz; the brief's 1-2 Hz).
+        mesh_period_s: TSDF mesh refresh period while the mesh toggle is on (assumption: 5 s).
+        export_dir: where export buttons write files.
+        title: page title.
+        up_direction: world up axis for the camera controls (assumption: "+z", the synthetic room's and
+            Replica/ScanNet-aligned maps' convention).
+        max_download_mb: files up to this size are also sent to the browser as a download (assumption: 64 MiB).
+        query: query settings.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    chunk_size: float = 2.0
+    update_hz: float = 2.0
+    mesh_period_s: float = 5.0
+    export_dir: Path = Path("exports")
+    title: str = "OpenGS-Fusion"
+    up_direction: str = "+z"
+    max_download_mb: float = 64.0
+    query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
+
+
+def _logo_url() -> str | None:
+    p = STATIC_DIR / "logo.svg"
+    if not p.is_file():
+        return None
+    return "data:image/svg+xml;base64," + base64.b64encode(p.read_bytes()).decode("ascii")
+
+
+def _help_text() -> str:
+    p = STATIC_DIR / "help.md"
+    return p.read_text(encoding="utf-8") if p.is_file() else "See the README."
+
+
+class ViewerApp:
+    """The live viewer.
+
+    Args:
+        controller: the mapper thread (started by :meth:`start` if it is not running yet).
+        text_encoder: the query-side encoder of the map's semantics (None: no semantics, queries disabled).
+        config: viewer settings.
+    """
+
+    def __init__(
+        self, controller: MappingController, text_encoder: TextEncoder | None, config: ViewerConfig | None = None
+    ) -> None:
+        self.config = config or ViewerConfig()
+        self.controller = controller
+        self.text_encoder = text_encoder
+        self.lock = threading.RLock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
+        self._generation = 0
+        self._map_version = -1
+        self._history: EditHistory | None = None
+        self._history_map: HybridMap | None = None
+        self._mesh_t = 0.0
+        self._mesh_version = -1
+        self.tick_count = 0
+        self.callback_latency_ms: list[float] = []
+        self.errors: list[str] = []
+
+        self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        self.server.scene.set_up_direction(self.config.up_direction)
+        self._theme()
+        self.streamer = SceneStreamer(self.server, self.config.chunk_size)
+        self._build_mapping_panel()
+        self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result)
+        self.objects = ObjectsPanel(self.server, self.lock, self.history, self.request_update,
+                                    self.streamer.forget_object)
+        self._build_export_panel()
+        with self.server.gui.add_folder("Help", expand_by_default=False):
+            self.server.gui.add_markdown(_help_text())
+
+    # ------------------------------------------------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    @property
+    def url(self) -> str:
+        host = self.config.host if self.config.host not in ("0.0.0.0", "::") else "localhost"
+        return f"http://{host}:{self.port}"
+
+    def start(self) -> ViewerApp:
+        if not self.controller._thread.is_alive() and self.controller.status().state == "starting":
+            self.controller.start()
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the update thread, the mapper thread and the server."""
+        self._stop.set()
+        self._wake.set()
+        self.query.worker.cancel()
+        if self._thread.is_alive():
+            self._thread.join(10.0)
+        self.controller.stop()
+        self.server.stop()
+
+    def current_map(self) -> HybridMap | None:
+        return self.controller.hybrid_map
+
+    def history(self) -> EditHistory | None:
+        hm = self.current_map()
+        if hm is None:
+            return None
+        with self.lock:
+            if self._history_map is not hm:
+                self._history_map, self._history = hm, EditHistory(hm)
+            return self._history
+
+    def request_update(self) -> None:
+        """Ask the update thread to stream now (after an edit), without waiting for the next period."""
+        self._map_version = -1
+        self._wake.set()
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _theme(self) -> None:
+        logo = _logo_url()
+        image = TitlebarImage(image_url_light=logo, image_url_dark=logo, image_alt=self.config.title, href=None) \
+            if logo else None
+        buttons = (TitlebarButton(text=self.config.title, icon="Description", href=None),)
+        self.server.gui.configure_theme(
+            titlebar_content=TitlebarConfig(buttons=buttons, image=image), control_width="medium",
+            brand_color=(230, 120, 30), show_share_button=False,
+        )
+
+    def _timed(self, fn, *a: object) -> None:  # type: ignore[no-untyped-def]
+        """Run a GUI action and record its latency (the benchmark's responsiveness figure)."""
+        t0 = time.perf_counter()
+        try:
+            fn(*a)
+        except Exception as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            self.errors.append(msg)
+            log.warning("action failed: %s", msg)
+        self.callback_latency_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _build_mapping_panel(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Mapping"):
+            self.progress = gui.add_progress_bar(0.0, animated=True)
+            self.stats_md = gui.add_markdown("starting ...")
+            self.pause_btn = gui.add_button("Pause")
+            self.resume_btn = gui.add_button("Resume")
+            self.step_btn = gui.add_button("Step")
+            self.restart_btn = gui.add_button("Restart")
+            self.mesh_cb = gui.add_checkbox("TSDF mesh", False)
+            self.splats_cb = gui.add_checkbox("Show splats", True)
+        self.pause_btn.on_click(lambda _e: self._timed(self.controller.pause))
+        self.resume_btn.on_click(lambda _e: self._timed(self.controller.resume))
+        self.step_btn.on_click(lambda _e: self._timed(self.controller.step, 1))
+        self.restart_btn.on_click(lambda _e: self._timed(self.controller.restart))
+        self.mesh_cb.on_update(lambda _e: self._timed(self._on_mesh_toggle))
+        self.splats_cb.on_update(lambda _e: self._timed(self._on_splats_toggle))
+
+    def _on_mesh_toggle(self) -> None:
+        self._mesh_t = 0.0
+        self._mesh_version = -1
+        self._wake.set()
+
+    def _on_splats_toggle(self) -> None:
+        self.streamer.set_map_visible(bool(self.splats_cb.value))
+
+    def _build_export_panel(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Export", expand_by_default=False):
+            self.exp_map = gui.add_button("Map splats (PLY)")
+            self.exp_obj = gui.add_button("Objects splats (PLY)")
+            self.exp_mesh = gui.add_button("TSDF mesh (PLY)")
+            self.exp_json = gui.add_button("Objects (JSON)")
+            self.export_md = gui.add_markdown(f"files go to `{self.config.export_dir}`")
+        for btn, what in ((self.exp_map, "map"), (self.exp_obj, "objects"), (self.exp_mesh, "mesh"),
+                          (self.exp_json, "json")):
+            btn.on_click(lambda e, w=what: self._export_clicked(e, w))
+
+    def _export_clicked(self, event: viser.GuiEvent, what: str) -> None:
+        try:
+            paths = self.export(what)
+        except Exception as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            self.export_md.content = f"**export failed:** {msg}"
+            return
+        self.export_md.content = "wrote " + ", ".join(f"`{p}`" for p in paths)
+        client = event.client
+        if client is None:
+            return
+        for p in paths:
+            if p.stat().st_size <= self.config.max_download_mb * 2**20:
+                client.send_file_download(p.name, p.read_bytes())
+
+    def export(self, what: str) -> list[Path]:
+        """Write ``what`` ("map", "objects", "mesh", "json") to the export folder; returns the files written."""
+        from opengs_fusion.io.mesh import export_mesh
+        from opengs_fusion.io.objects_json import write_objects_json
+        from opengs_fusion.io.ply import write_object_ply, write_splats_ply
+
+        hm = self.current_map()
+        if hm is None:
+            raise ValueError("no map yet")
+        out = Path(self.config.export_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        live = self.objects.live()
+        if what == "map":
+            p = out / "map_splats.ply"
+            write_splats_ply(p, hm.snapshot(semantics=False, keyframes=False).gaussians)
+            return [p]
+        if what == "mesh":
+            p = out / "tsdf_mesh.ply"
+            export_mesh(p, hm)
+            return [p]
+        if not live:
+            raise ValueError("no objects: run a query first")
+        if what == "objects":
+            g = hm.snapshot(semantics=False, keyframes=False).gaussians
+            paths = []
+            for vo in live:
+                p = out / f"object_{vo.id}_{_slug(vo.query)}.ply"
+                write_object_ply(p, g, vo.ids)
+                paths.append(p)
+            return paths
+        if what == "json":
+            p = out / "objects.json"
+            write_objects_json(p, [_query_object(vo) for vo in live], {"source": "opengs-fusion viewer"})
+            return [p]
+        raise ValueError(f"unknown export {what!r}")
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _on_result(self, result: QueryResult) -> None:
+        self.objects.set_result(result)
+
+    def tick(self) -> None:
+        """One update: new generation -> clear; new map version -> stream; stats; mesh at its lower rate."""
+        st = self.controller.status()
+        if st.generation != self._generation:
+            self._generation = st.generation
+            self._map_version = -1
+            self.objects.clear()
+            self.query.clear()
+            self.streamer.clear()
+        hm = self.current_map()
+        if hm is not None:
+            version = hm.stats()["version"]
+            if version != self._map_version:
+                with self.lock:
+                    snap = hm.snapshot(semantics=False, keyframes=False)
+                    views = self.objects.views()
+                self.streamer.push_map(snap.gaussians, views)
+                self._map_version = snap.version
+            self.streamer.push_camera(self.controller.trajectory(), self.controller.camera())
+            now = time.monotonic()
+            if self.mesh_cb.value and now - self._mesh_t >= self.config.mesh_period_s and version != self._mesh_version:
+                self._mesh_t, self._mesh_version = now, version
+                self.streamer.push_mesh(hm.extract_mesh(), True)
+            elif not self.mesh_cb.value and self._mesh_version != -1:
+                self._mesh_version = -1
+                self.streamer.push_mesh(None, False)
+        self.progress.value = float(st.progress)
+        err = f"  \n**error:** {st.error}" if st.error else ""
+        self.stats_md.content = (
+            f"**{st.state}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
+            f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
+            f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
+        )
+        self.tick_count += 1
+
+    def _loop(self) -> None:
+        period = 1.0 / max(0.1, self.config.update_hz)
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                self.tick()
+            except Exception as e:  # keep streaming; the error is visible in the log and in self.errors
+                msg = f"{type(e).__name__}: {e}"
+                self.errors.append(msg)
+                log.exception("viewer update failed")
+            self._wake.wait(max(0.0, period - (time.monotonic() - t0)))
+            self._wake.clear()
+
+
+def _slug(text: str) -> str:
+    s = "".join(c if c.isalnum() else "_" for c in text.strip().lower())
+    return s.strip("_")[:40] or "object"
+
+
+def _query_object(vo: ViewObject) -> QueryObject:
+    from opengs_fusion.query.objects import rpy_from_rotation
+
+    box = OrientedBox(center=vo.center.copy(), size=vo.size.copy(), rotation=vo.R.copy(),
+                      rotation_rpy=rpy_from_rotation(vo.R))
+    return QueryObject(id=vo.id, query=vo.query, gaussian_ids=vo.ids, voxel_ids=np.zeros(0, np.int64), box=box,
+                       score=vo.score, threshold=vo.threshold, threshold_source=vo.source)

@@ -14,13 +14,17 @@ def kinect_sigma(z: np.ndarray) -> np.ndarray:
     return 0.0012 + 0.0019 * (z - 0.4) ** 2
 
 
-def depth_edges(depth: np.ndarray) -> np.ndarray:
-    """bool [H, W]: pixels next to a depth discontinuity (4-neighbour jump > 3 cm + 2 % of depth, or a hole)."""
+def depth_edges(depth: np.ndarray, instance: np.ndarray | None = None) -> np.ndarray:
+    """bool [H, W]: valid pixels on a depth edge, i.e. a 4-neighbour belongs to another instance (where
+    ``instance``, int [H, W], is given) or differs by more than 5 cm + 5 % of the depth, or is a hole."""
     z = depth.astype(np.float32)
-    edge = np.zeros(z.shape, dtype=bool)
-    thr = 0.03 + 0.02 * z
+    thr = 0.05 + 0.05 * z
     jump_v = np.abs(z[1:, :] - z[:-1, :]) > np.minimum(thr[1:, :], thr[:-1, :])
     jump_h = np.abs(z[:, 1:] - z[:, :-1]) > np.minimum(thr[:, 1:], thr[:, :-1])
+    if instance is not None:
+        jump_v |= instance[1:, :] != instance[:-1, :]
+        jump_h |= instance[:, 1:] != instance[:, :-1]
+    edge = np.zeros(z.shape, dtype=bool)
     edge[1:, :] |= jump_v
     edge[:-1, :] |= jump_v
     edge[:, 1:] |= jump_h
@@ -28,14 +32,18 @@ def depth_edges(depth: np.ndarray) -> np.ndarray:
     return edge & (z > 0)
 
 
-def apply_depth_noise(depth: np.ndarray, rng: np.random.Generator, config: SyntheticConfig) -> np.ndarray:
+def apply_depth_noise(
+    depth: np.ndarray, rng: np.random.Generator, config: SyntheticConfig, instance: np.ndarray | None = None
+) -> np.ndarray:
     """Noisy copy of ``depth`` (float32 [H, W] metres, 0 invalid): edge dropout, Gaussian sigma(z), 1 mm steps.
+
+    Edges are found with :func:`depth_edges` (instance boundaries when ``instance`` is given).
 
     Values that leave (0, depth_max] after noise become 0.
     """
     z = depth.astype(np.float64)
     valid = z > 0
-    drop = depth_edges(depth) & (rng.random(z.shape) < config.edge_drop_prob)
+    drop = depth_edges(depth, instance) & (rng.random(z.shape) < config.edge_drop_prob)
     noisy = z + rng.standard_normal(z.shape) * kinect_sigma(z)
     noisy = np.round(noisy * 1000.0) / 1000.0
     ok = valid & ~drop & (noisy > 0) & (noisy <= config.depth_max)

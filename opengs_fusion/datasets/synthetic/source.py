@@ -121,7 +121,7 @@ class SyntheticSource:
         out = self.renderer.render(self.K, T_true, cfg.width, cfg.height, cfg.depth_max)
         depth = out.depth
         if cfg.depth_noise:
-            depth = apply_depth_noise(depth, np.random.default_rng([cfg.seed, index, 1]), cfg)
+            depth = apply_depth_noise(depth, np.random.default_rng([cfg.seed, index, 1]), cfg, out.instance)
         T_wc = perturb_pose(T_true, np.random.default_rng([cfg.seed, index, 2]), cfg) if cfg.pose_noise else T_true
         frame = Frame(
             rgb=out.rgb,

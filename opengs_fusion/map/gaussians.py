@@ -258,6 +258,14 @@ class GaussianMap:
         self.params["means"][rows] = (x @ At.T + pv + tt).to(torch.float32)
         q = self.params["quats"][rows]
         Rg = quat_to_rotmat(q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)).to(torch.float64)
+        AtA = At.T @ At
+        c2 = AtA.diagonal().mean()
+        if torch.allclose(AtA, c2 * torch.eye(3, dtype=torch.float64, device=dev), atol=1e-9) and torch.det(At) > 0:
+            # similarity transform: rotate the frames, scale uniformly; axis order is kept
+            c = torch.sqrt(c2)
+            self.params["quats"][rows] = rotmat_to_quat((At / c)[None] @ Rg)
+            self.params["log_scales"][rows] = self.params["log_scales"][rows] + torch.log(c).to(torch.float32)
+            return
         sc = torch.exp(self.params["log_scales"][rows].to(torch.float64))
         M = At[None] @ Rg * sc[:, None, :]  # [M, 3, 3] = A R diag(s)
         U, S, _ = torch.linalg.svd(M)

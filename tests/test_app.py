@@ -1,0 +1,332 @@
+"""The viewer app's controller logic with a real ViserServer on port 0 (no browser).
+
+Chunking resends only changed chunks; the mapper thread pauses, steps, resumes and restarts; queries run in a
+worker thread; edits from the objects panel move / scale / delete the Gaussians in the map exactly and undo.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.chunks import ChunkTracker, chunk_name, covariances, splat_data, split_chunks
+from app.colormaps import apply_turbo, turbo_table
+from app.editing import inverse_affine
+from app.mapping_thread import MappingController
+from app.query_panel import QueryRequest, similarity_histogram
+from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
+from app.viewer import ViewerApp, ViewerConfig
+from opengs_fusion.map.snapshot import GaussianArrays
+from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+
+SMALL = dict(width=160, height=120, num_frames=40)
+
+
+def fast_mapper_config() -> MapperConfig:
+    """A light mapper for tests: a keyframe every 4 frames, few iterations, denser sampling (about 9k Gaussians)."""
+    return MapperConfig(keyframe_every=4, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=2,
+                        iters_window=1, downsample=4)
+
+
+def random_gaussians(n: int, rng: np.random.Generator, lo: float = -3.0, hi: float = 3.0) -> GaussianArrays:
+    q = rng.normal(size=(n, 4)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return GaussianArrays(
+        ids=np.arange(n, dtype=np.int64), means=rng.uniform(lo, hi, (n, 3)).astype(np.float32), quats=q,
+        scales=rng.uniform(0.01, 0.05, (n, 3)).astype(np.float32),
+        opacities=rng.uniform(0.1, 0.9, n).astype(np.float32),
+        colors=rng.uniform(0, 1, (n, 3)).astype(np.float32), voxel_ids=np.zeros(n, np.int64),
+        keyframes=np.zeros(n, np.int32),
+    )
+
+
+def replace(g: GaussianArrays, **kw: np.ndarray) -> GaussianArrays:
+    d = {f: getattr(g, f) for f in ("ids", "means", "quats", "scales", "opacities", "colors", "voxel_ids",
+                                    "keyframes")}
+    d.update(kw)
+    return GaussianArrays(**d)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pure pieces
+def test_covariances_match_scipy_reference() -> None:
+    rng = np.random.default_rng(0)
+    g = random_gaussians(50, rng)
+    R = Rotation.from_quat(g.quats[:, [1, 2, 3, 0]]).as_matrix()  # scipy is (x, y, z, w)
+    ref = R @ (np.eye(3)[None] * (g.scales.astype(np.float64) ** 2)[:, None, :]) @ np.transpose(R, (0, 2, 1))
+    np.testing.assert_allclose(covariances(g.quats, g.scales), ref, atol=1e-8)
+    # local frame: centres and covariances rotate back
+    Rw = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    t = np.array([1.0, 2.0, 0.5])
+    loc = splat_data(g, Rw, t)
+    np.testing.assert_allclose(loc.centers @ Rw.T + t, g.means, atol=1e-5)
+    np.testing.assert_allclose(Rw @ loc.covariances @ Rw.T, ref, atol=1e-7)
+
+
+def test_split_chunks_partitions_by_grid_cell() -> None:
+    rng = np.random.default_rng(1)
+    g = random_gaussians(400, rng)
+    parts = split_chunks(g, 2.0)
+    assert sum(len(p) for p in parts.values()) == 400
+    for key, p in parts.items():
+        assert np.all(np.floor(p.means / 2.0).astype(int) == np.array(key))
+    assert chunk_name((-1, 0, 2)) == "/map/chunk_n1_0_2"
+
+
+def test_chunk_tracker_resends_only_changed_chunks() -> None:
+    rng = np.random.default_rng(2)
+    g = random_gaussians(300, rng)
+    tr = ChunkTracker(2.0)
+    first = tr.update(g)
+    n_chunks = len(first.changed)
+    assert n_chunks == len(split_chunks(g, 2.0)) and not first.removed
+    again = tr.update(g)
+    assert again.changed == {} and again.unchanged == n_chunks and not again.removed
+    # change one Gaussian's colour: exactly its chunk is resent
+    colors = g.colors.copy()
+    colors[17] = [1.0, 0.0, 0.0]
+    diff = tr.update(replace(g, colors=colors))
+    key = tuple(int(v) for v in np.floor(g.means[17] / 2.0))
+    assert list(diff.changed) == [chunk_name(key)] and diff.unchanged == n_chunks - 1
+    # hide every Gaussian of that chunk: the chunk is removed, the others untouched
+    in_chunk = np.all(np.floor(g.means / 2.0) == np.array(key), axis=1)
+    hidden = tr.update(replace(g, colors=colors), hidden_ids=g.ids[in_chunk])
+    assert hidden.removed == [chunk_name(key)] and hidden.changed == {}
+
+
+def test_turbo_and_histogram() -> None:
+    lut = turbo_table()
+    assert lut.shape == (256, 3)
+    # Turbo: blue dominates low values, green the middle, red high values
+    assert np.argmax(lut[40]) == 2 and np.argmax(lut[128]) == 1 and np.argmax(lut[230]) == 0
+    c = apply_turbo(np.array([0.0, 1.0, np.nan]))
+    assert c.dtype == np.uint8 and c.shape == (3, 3) and np.array_equal(c[2], c[0])
+    centres, counts, marks = similarity_histogram(np.array([0.1, 0.1, 0.9]), [0.9])
+    assert counts.sum() == 3 and np.nanmax(marks) == counts.max() and np.isfinite(marks).sum() == 1
+    A = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix() * 1.5
+    t, p = np.array([0.3, -0.2, 1.0]), np.array([1.0, 1.0, 0.0])
+    Ai, ti, pi = inverse_affine(A, t, p)
+    x = np.array([0.4, 0.5, 0.6])
+    x2 = A @ (x - p) + p + t
+    np.testing.assert_allclose(Ai @ (x2 - pi) + pi + ti, x, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The mapper thread
+def test_mapping_controller_pause_step_resume_restart() -> None:
+    spec = SourceSpec(synthetic=dict(width=64, height=48, num_frames=12))
+    cfg = MapperConfig(keyframe_every=6, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=1,
+                       iters_window=0)
+    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, None), start_paused=True).start()
+    try:
+        ctl.wait_for(lambda s: s.state == "paused" and s.generation == 1, 30)
+        time.sleep(0.3)
+        assert ctl.status().frames_done == 0
+        ctl.step(2)
+        ctl.wait_for(lambda s: s.frames_done == 2, 30)
+        time.sleep(0.3)
+        s = ctl.status()
+        assert s.frames_done == 2 and s.state == "paused" and s.total == 12
+        assert len(ctl.trajectory()) == 2 and ctl.camera() is not None
+        map1 = ctl.hybrid_map
+        assert map1 is not None and map1.stats()["frames"] == 2
+        ctl.resume()
+        s = ctl.wait_for(lambda s: s.state == "done", 60)
+        assert s.frames_done == 12 and s.progress == 100.0 and s.keyframes == 2 and s.gaussians > 0
+        assert s.mean_fps > 0 and s.rss_mb > 0
+        snap = map1.snapshot(semantics=False, keyframes=False)
+        assert snap.frames_integrated == 12 and len(snap.gaussians) == s.gaussians
+        ctl.pause()
+        ctl.restart()
+        ctl.wait_for(lambda s: s.generation == 2, 30)
+        assert ctl.hybrid_map is not map1 and ctl.status().frames_done == 0
+        ctl.resume()
+        s = ctl.wait_for(lambda s: s.state == "done" and s.generation == 2, 60)
+        assert s.frames_done == 12
+    finally:
+        ctl.stop()
+    assert ctl.status().state == "stopped"
+
+
+def test_mapping_controller_reports_bad_source() -> None:
+    def bad_source() -> object:
+        raise ValueError("data/broken: no frames")
+
+    ctl = MappingController(bad_source, lambda: Mapper(MapperConfig(), None)).start()  # type: ignore[arg-type]
+    try:
+        s = ctl.wait_for(lambda s: s.state == "error", 10)
+        assert "no frames" in s.error
+    finally:
+        ctl.stop()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The app with a real server (no browser)
+@pytest.fixture(scope="module")
+def mapped_app():
+    spec = SourceSpec(synthetic=SMALL)
+    src = open_frames(spec)
+    ext = build_semantics("oracle", class_names_of(src))
+    cfg = fast_mapper_config()
+    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), first_source=src)
+    app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0, update_hz=5.0)).start()
+    try:
+        ctl.wait_for(lambda s: s.state == "done", 300)
+        deadline = time.monotonic() + 20
+        while app._map_version != ctl.hybrid_map.stats()["version"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        yield app
+    finally:
+        app.stop()
+
+
+def _wait_query(app: ViewerApp, req: QueryRequest) -> None:
+    n = app.query.worker.completed
+    assert app.query.submit(req)
+    assert app.query.worker.wait(120)
+    assert app.query.worker.completed == n + 1
+
+
+def test_app_streams_chunks_and_skips_unchanged(mapped_app: ViewerApp) -> None:
+    app = mapped_app
+    hm = app.current_map()
+    snap = hm.snapshot(semantics=False, keyframes=False)
+    names = app.streamer.chunk_names()
+    assert names and all(n.startswith("/map/chunk_") for n in names)
+    assert set(names) == set(app.streamer.tracker.sent)
+    # what the chunks hold is the whole map
+    assert sum(len(p) for p in split_chunks(snap.gaussians, app.config.chunk_size).values()) == len(snap.gaussians)
+    assert len(split_chunks(snap.gaussians, app.config.chunk_size)) == len(names)
+    sent = app.streamer.stats.chunks_sent
+    for _ in range(3):
+        app.request_update()
+        app.tick()
+    assert app.streamer.stats.chunks_sent == sent  # map unchanged: nothing resent
+    assert app.streamer.stats.chunks_skipped >= 3 * len(names)
+    assert "Gaussians" in app.stats_md.content and app.progress.value == pytest.approx(100.0)
+    assert app.errors == []
+
+
+def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
+    app = mapped_app
+    _wait_query(app, QueryRequest("chair", mode="fixed", threshold=0.6))
+    assert app.query.worker.last_error == ""
+    res = app.query.worker.last_result
+    assert res is not None and res.objects
+    live = app.objects.live()
+    assert [vo.id for vo in live] == [o.id for o in res.objects]
+    assert app.query._heat is not None and len(app.query._heat.points) == len(app.query.worker.last_snapshot.semantics)
+    # the objects' Gaussians left the chunks and are shown under /objects/<id>/splats
+    app.request_update()
+    app.tick()
+    hidden = np.concatenate([vo.ids for vo in live])
+    snap = app.current_map().snapshot(semantics=False, keyframes=False)
+    assert len(app.streamer._object_handles) == len(live)
+    shown = sum(len(h.centers) for h in app.streamer._chunk_handles.values())
+    assert shown == len(snap.gaussians) - np.isin(snap.gaussians.ids, hidden).sum()
+    # a busy worker refuses a second query; cancel stops the adaptive one
+    assert app.query.submit(QueryRequest("sofa", mode="adaptive"))
+    assert not app.query.submit(QueryRequest("table", mode="fixed"))
+    app.query.worker.cancel()
+    assert app.query.worker.wait(120)
+    assert app.query.worker.last_error in ("cancelled", "")
+    # an empty map / no semantics error is one line in the panel, never a crash
+    _wait_query(app, QueryRequest("chair", mode="nonsense"))
+    assert "unknown query mode" in app.query.worker.last_error
+
+
+def test_edit_commit_moves_gaussians_exactly_and_undoes(mapped_app: ViewerApp) -> None:
+    app = mapped_app
+    _wait_query(app, QueryRequest("chair", mode="fixed", threshold=0.6))
+    vo = app.objects.live()[0]
+    hm = app.current_map()
+    before = hm.snapshot(semantics=False, keyframes=False).gaussians
+    sel = np.isin(before.ids, vo.ids)
+    sent_chunks = app.streamer.stats.chunks_sent
+    # the gizmo's end pose: 0.5 m along x and 90 degrees about z
+    R_new = Rotation.from_euler("z", 90, degrees=True).as_matrix() @ vo.R
+    c_old = vo.center.copy()
+    c_new = c_old + np.array([0.5, 0.0, 0.0])
+    wxyz = Rotation.from_matrix(R_new).as_quat()[[3, 0, 1, 2]]
+    assert app.objects.commit_pose(vo.id, c_new, wxyz) is not None
+    after = hm.snapshot(semantics=False, keyframes=False).gaussians
+    rows = {int(i): k for k, i in enumerate(after.ids)}
+    idx = np.array([rows[int(i)] for i in before.ids[sel]])
+    Rz = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    expect = (before.means[sel] - c_old) @ Rz.T + c_new
+    np.testing.assert_allclose(after.means[idx], expect, atol=1e-4)
+    # Gaussian rotations turn with the object: covariances R Sigma R^T
+    np.testing.assert_allclose(covariances(after.quats[idx], after.scales[idx]),
+                               Rz @ covariances(before.quats[sel], before.scales[sel]) @ Rz.T, atol=1e-6)
+    others = np.array([rows[int(i)] for i in before.ids[~sel]])
+    np.testing.assert_array_equal(after.means[others], before.means[~sel])
+    np.testing.assert_allclose(np.asarray(app.objects._frames[vo.id].position), c_new)
+    app.request_update()
+    app.tick()
+    assert app.streamer.stats.chunks_sent == sent_chunks  # the moved object is its own node: no chunk resent
+    # scale x2 along the box's first axis
+    app.objects.scale(vo.id, np.array([2.0, 1.0, 1.0]))
+    scaled = hm.snapshot(semantics=False, keyframes=False).gaussians
+    local_before = (after.means[idx] - vo.center) @ vo.R
+    local_after = (scaled.means[idx] - vo.center) @ vo.R
+    np.testing.assert_allclose(local_after, local_before * np.array([2.0, 1.0, 1.0]), atol=1e-4)
+    # undo twice -> original means; redo -> moved again
+    app.objects.undo()
+    app.objects.undo()
+    back = hm.snapshot(semantics=False, keyframes=False).gaussians
+    np.testing.assert_allclose(back.means[idx], before.means[sel], atol=1e-4)
+    np.testing.assert_allclose(vo.center, c_old)
+    app.objects.redo()
+    np.testing.assert_allclose(hm.snapshot(semantics=False, keyframes=False).gaussians.means[idx], expect, atol=1e-4)
+
+
+def test_delete_removes_from_map_and_scene_and_undo_restores(mapped_app: ViewerApp) -> None:
+    app = mapped_app
+    _wait_query(app, QueryRequest("sofa", mode="fixed", threshold=0.6))
+    vo = app.objects.live()[0]
+    hm = app.current_map()
+    n0 = hm.stats()
+    app.objects.select(vo.id)
+    assert app.objects._gizmo is not None
+    app.objects.delete(vo.id)
+    snap = hm.snapshot(semantics=False, keyframes=False)
+    assert not np.isin(snap.gaussians.ids, vo.ids).any()
+    assert hm.stats()["gaussians"] == n0["gaussians"] - len(vo.ids)
+    assert vo.id not in app.objects._frames and app.objects._gizmo is None
+    app.request_update()
+    app.tick()
+    assert f"{vo.name}/splats" not in app.streamer._object_handles
+    app.objects.undo()
+    s1 = hm.stats()
+    assert s1["gaussians"] == n0["gaussians"] and s1["semantic_voxels"] == n0["semantic_voxels"]
+    assert np.isin(vo.ids, hm.snapshot(semantics=False, keyframes=False).gaussians.ids).all()
+    assert vo.id in app.objects._frames
+
+
+def test_exports_write_readable_files(mapped_app: ViewerApp, tmp_path) -> None:
+    from opengs_fusion.io.ply import read_splats_ply
+
+    app = mapped_app
+    app.config.export_dir = tmp_path
+    _wait_query(app, QueryRequest("chair", mode="fixed", threshold=0.6))
+    (p,) = app.export("map")
+    assert len(read_splats_ply(p)) == app.current_map().stats()["gaussians"]
+    objs = app.export("objects")
+    assert len(objs) == len(app.objects.live()) and all(f.stat().st_size > 0 for f in objs)
+    (j,) = app.export("json")
+    doc = json.loads(j.read_text())
+    assert [o["id"] for o in doc["objects"]] == [vo.id for vo in app.objects.live()]
+    (m,) = app.export("mesh")
+    assert m.stat().st_size > 1000
+
+
+def test_cli_serve_bad_format_is_one_line_error(capsys) -> None:
+    from opengs_fusion.cli import main
+
+    assert main(["serve", "--data", ".", "--format", "nope", "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "unknown dataset format" in err

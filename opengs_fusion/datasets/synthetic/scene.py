@@ -168,7 +168,8 @@ class Room:
         mats, frames = [], []
         for part in self.parts:
             mats.extend(part.materials)
-            frames.extend([part.T_wl] * len(part.materials))
+            # objects: texture in the object frame (yaw only); structure: world frame (walls are axis-aligned)
+            frames.extend([part.T_wl if part.box.is_object else np.eye(4)] * len(part.materials))
         return MaterialTable.build(mats, frames)
 
     def inside_room(self, pts: np.ndarray, tol: float = 0.0) -> np.ndarray:

@@ -46,8 +46,9 @@ class MaterialTable:
 
     Attributes:
         pattern: int32 [M]; color_a, color_b: float32 [M, 3]; scale: float32 [M]; seed: uint32 [M].
-        R_lw: float32 [M, 3, 3] world -> local rotation of the owning instance; t_w: float32 [M, 3] local origin
-            in world coordinates (metres), so q = R_lw @ (p - t_w).
+        cos_yaw, sin_yaw: float32 [M] yaw of the owning instance's texture frame about world z; t_w: float32
+            [M, 3] its origin in world metres, so the local point is q = Rz(yaw)^T (p - t_w).
+        off_u, off_v: float32 [M] per-material noise offsets (lattice units) derived from ``seed``.
     """
 
     pattern: np.ndarray
@@ -55,22 +56,32 @@ class MaterialTable:
     color_b: np.ndarray
     scale: np.ndarray
     seed: np.ndarray
-    R_lw: np.ndarray
+    cos_yaw: np.ndarray
+    sin_yaw: np.ndarray
     t_w: np.ndarray
+    off_u: np.ndarray
+    off_v: np.ndarray
 
     @staticmethod
     def build(materials: list[Material], frames: list[np.ndarray]) -> MaterialTable:
-        """Stack materials with their owners' 4x4 local->world transforms ``frames`` (one per material)."""
-        R = np.stack([T[:3, :3].T for T in frames]).astype(np.float32)
+        """Stack materials with their texture frames ``frames`` (4x4 local->world, rotations about z only)."""
+        for T in frames:
+            if abs(T[2, 2] - 1.0) > 1e-9:
+                raise ValueError("texture frames must be rotations about world z (yaw only)")
+        yaw = np.array([np.arctan2(T[1, 0], T[0, 0]) for T in frames])
         t = np.stack([T[:3, 3] for T in frames]).astype(np.float32)
+        seed = np.array([m.seed for m in materials], dtype=np.uint32)
         return MaterialTable(
             pattern=np.array([m.pattern for m in materials], dtype=np.int32),
             color_a=np.array([m.color_a for m in materials], dtype=np.float32),
             color_b=np.array([m.color_b for m in materials], dtype=np.float32),
             scale=np.array([m.scale for m in materials], dtype=np.float32),
-            seed=np.array([m.seed for m in materials], dtype=np.uint32),
-            R_lw=R,
+            seed=seed,
+            cos_yaw=np.cos(yaw).astype(np.float32),
+            sin_yaw=np.sin(yaw).astype(np.float32),
             t_w=t,
+            off_u=(seed % np.uint32(4093)).astype(np.float32) * np.float32(0.731),
+            off_v=(seed % np.uint32(3989)).astype(np.float32) * np.float32(0.419),
         )
 
 
@@ -125,13 +136,11 @@ def noise_tile() -> np.ndarray:
     return _TILE_CACHE[0]
 
 
-def fbm(u: np.ndarray, v: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Fractal value noise in [0, 1] at lattice coordinates u, v (float32 [N]); ``seed`` (uint32 [N]) shifts the
-    sample position, so different seeds give unrelated patterns. One lattice unit ~ one feature of the first octave.
+def fbm(u: np.ndarray, v: np.ndarray, off_u: np.ndarray | float = 0.0, off_v: np.ndarray | float = 0.0) -> np.ndarray:
+    """Fractal value noise in [0, 1] at lattice coordinates u, v (float32 [N]), sampled at (u + off_u, v + off_v):
+    different offsets (per material) give unrelated patterns. One lattice unit ~ one feature of the first octave.
     """
     tile = noise_tile()
-    off_u = (seed % np.uint32(4093)).astype(np.float32) * np.float32(0.731)
-    off_v = (seed % np.uint32(3989)).astype(np.float32) * np.float32(0.419)
     x = (u + off_u) * np.float32(TEXELS_PER_UNIT)
     y = (v + off_v) * np.float32(TEXELS_PER_UNIT)
     x0, y0 = np.floor(x), np.floor(y)
@@ -160,37 +169,44 @@ def albedo(points_w: np.ndarray, normals_w: np.ndarray, mat: np.ndarray, table: 
     Returns:
         float32 [N, 3] linear RGB in [0, 1].
     """
-    R = table.R_lw[mat]
-    q = np.einsum("nij,nj->ni", R, points_w - table.t_w[mat])
-    nl = np.abs(np.einsum("nij,nj->ni", R, normals_w))
+    c, sn = table.cos_yaw[mat], table.sin_yaw[mat]
+    d = points_w - table.t_w[mat]
+    qx = c * d[:, 0] + sn * d[:, 1]
+    qy = c * d[:, 1] - sn * d[:, 0]
+    qz = d[:, 2]
+    nx = np.abs(c * normals_w[:, 0] + sn * normals_w[:, 1])
+    ny = np.abs(c * normals_w[:, 1] - sn * normals_w[:, 0])
+    nz = np.abs(normals_w[:, 2])
     # box mapping: drop the dominant axis of the local normal (x -> (y, z), y -> (x, z), z -> (x, y))
-    ax_x = (nl[:, 0] >= nl[:, 1]) & (nl[:, 0] >= nl[:, 2])
-    ax_z = ~ax_x & (nl[:, 2] >= nl[:, 1])
+    ax_x = (nx >= ny) & (nx >= nz)
+    ax_z = ~ax_x & (nz >= ny)
     s = table.scale[mat]
-    seed = table.seed[mat] + ax_x.astype(np.uint32) * np.uint32(101) + ax_z.astype(np.uint32) * np.uint32(202)
-    u = np.where(ax_x, q[:, 1], q[:, 0]) * s
-    v = np.where(ax_z, q[:, 1], q[:, 2]) * s
-    fine = fbm(u * np.float32(6.0), v * np.float32(6.0), seed + np.uint32(7))
-    f = np.empty(len(q), dtype=np.float32)
+    seed = table.seed[mat]
+    ou = table.off_u[mat] + ax_x * np.float32(11.3) + ax_z * np.float32(23.9)
+    ov = table.off_v[mat] + ax_x * np.float32(5.7) + ax_z * np.float32(17.1)
+    u = np.where(ax_x, qy, qx) * s
+    v = np.where(ax_z, qy, qz) * s
+    fine = fbm(u * np.float32(6.0), v * np.float32(6.0), ou + np.float32(3.3), ov)
+    f = np.empty(len(u), dtype=np.float32)
     pat = table.pattern[mat]
     for kind in np.unique(pat):
         sel = pat == kind
-        uu, vv, ss, ff = u[sel], v[sel], seed[sel], fine[sel]
+        uu, vv, ss, ff, su, sv = u[sel], v[sel], seed[sel], fine[sel], ou[sel], ov[sel]
         if kind == CHECKER:
             chk = ((np.floor(uu) + np.floor(vv)) % 2.0).astype(np.float32)
             f[sel] = 0.8 * chk + 0.2 * ff
         elif kind == STRIPES:
-            st = 0.5 + 0.5 * np.sin(np.float32(2 * np.pi) * uu + np.float32(1.5) * fbm(uu * 0.5, vv * 0.25, ss))
+            st = 0.5 + 0.5 * np.sin(np.float32(2 * np.pi) * uu + np.float32(1.5) * fbm(uu * 0.5, vv * 0.25, su, sv))
             f[sel] = 0.75 * np.clip(1.6 * st - 0.3, 0.0, 1.0) + 0.25 * ff
         elif kind == WOOD:
             plank = np.floor(vv)
             tint = _hash2(plank.astype(np.int64), np.zeros(plank.shape, dtype=np.int64), ss)
-            g = (vv - plank) * 6.0 + 2.5 * fbm(uu * 0.6 + tint * 31.0, vv * 3.0, ss)
+            g = (vv - plank) * 6.0 + 2.5 * fbm(uu * 0.6 + tint * 31.0, vv * 3.0, su, sv)
             grain = np.abs(2.0 * (g - np.floor(g)) - 1.0)
             seam = ((vv - plank) < 0.03).astype(np.float32)
             f[sel] = np.clip(0.45 * grain + 0.4 * tint + 0.15 * ff + 0.6 * seam, 0.0, 1.0)
         elif kind == NOISE:
-            f[sel] = fbm(uu, vv, ss)
+            f[sel] = fbm(uu, vv, su, sv)
         elif kind == TILES:
             fu, fv = uu - np.floor(uu), vv - np.floor(vv)
             grout = ((fu < 0.06) | (fv < 0.06)).astype(np.float32)

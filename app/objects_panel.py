@@ -4,7 +4,8 @@ Scene layout per object ``k`` (world frame, metres): ``/objects/k`` is a frame a
 rotation), with children ``box`` (wireframe, box size), ``label`` and ``splats`` (the object's Gaussians in the
 object's frame; the map chunks hide them). One gizmo ``/gizmo`` sits on the selected object: while it is dragged
 only the object's frame pose is updated (a small pose message; its children follow), and on release ("end") the
-move is committed to the map as one affine edit x' = R_new R_old^T (x - c_old) + c_new.
+move is committed to the map as one undoable edit x' = R_new R_old^T (x - c_old) + c_new (see ``app.editing``).
+The edit module's ObjectRegistry is the source of truth: after every edit, undo or redo the scene is synced to it.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
-from app.editing import EditHistory, EditRecord
+from app.editing import SceneEditor, pose_ops
 from app.scene_stream import ObjectSplats, matrix_from_wxyz, wxyz_from_matrix
+from opengs_fusion.edit import EditOp, HistoryEntry
 from opengs_fusion.query.engine import QueryResult
+from opengs_fusion.query.objects import QueryObject
 
 log = logging.getLogger(__name__)
 
@@ -28,15 +31,13 @@ NONE = "(none)"
 
 @dataclasses.dataclass
 class ViewObject:
-    """One object in the viewer.
+    """One object as shown (a copy of its registry entry).
 
     Attributes:
-        id: object id (its index in the query result). query: the query text.
-        ids: int64 [n] stable Gaussian ids.
-        center: float64 [3] committed box centre (world, metres). R: float64 [3, 3] committed box-to-world rotation.
+        id: registry id. query: the query text. ids: int64 [n] stable Gaussian ids.
+        center: float64 [3] box centre (world, metres). R: float64 [3, 3] box-to-world rotation.
         size: float64 [3] box extents along R's columns, metres.
         score: mean similarity. threshold: the threshold that selected it. source: how it was chosen.
-        deleted: removed from the map (undo brings it back).
     """
 
     id: int
@@ -48,39 +49,29 @@ class ViewObject:
     score: float
     threshold: float
     source: str
-    deleted: bool = False
+
+    @staticmethod
+    def of(o: QueryObject) -> ViewObject:
+        return ViewObject(
+            id=int(o.id), query=o.query, ids=np.asarray(o.gaussian_ids, np.int64).copy(),
+            center=np.asarray(o.box.center, np.float64).copy(), R=np.asarray(o.box.rotation, np.float64).copy(),
+            size=np.asarray(o.box.size, np.float64).copy(), score=float(o.score), threshold=float(o.threshold),
+            source=o.threshold_source,
+        )
 
     @property
     def name(self) -> str:
         return f"/objects/{self.id}"
 
-    def pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.center.copy(), self.R.copy(), self.size.copy()
-
-    def to_json(self) -> dict:
-        from opengs_fusion.query.objects import rpy_from_rotation
-
-        return {
-            "id": int(self.id),
-            "query": self.query,
-            "center": [float(x) for x in self.center],
-            "size": [float(x) for x in self.size],
-            "rotation_rpy": [float(x) for x in rpy_from_rotation(self.R)],
-            "num_gaussians": int(len(self.ids)),
-            "threshold": float(self.threshold),
-            "threshold_source": self.source,
-            "score": float(self.score),
-        }
-
 
 class ObjectsPanel:
-    """GUI and scene state of the objects; all edits go through :class:`EditHistory`.
+    """GUI and scene state of the objects; all edits go through the edit module (:class:`SceneEditor`).
 
     Args:
         server: the viser server.
         lock: the app's edit lock (held around every commit and around the streamer's snapshot, so object splats
             are always expressed in the committed object frame).
-        history: returns the edit history of the current map (None while no map exists).
+        editor: returns the scene editor of the current map (None while no map exists).
         on_change: called after any change that should be streamed soon (the map or the objects changed).
         on_forget: called with an object's node name when its subtree is removed from the scene.
     """
@@ -89,13 +80,13 @@ class ObjectsPanel:
         self,
         server: viser.ViserServer,
         lock: threading.RLock,
-        history: Callable[[], EditHistory | None],
+        editor: Callable[[], SceneEditor | None],
         on_change: Callable[[], None],
         on_forget: Callable[[str], None],
     ) -> None:
         self.server = server
         self.lock = lock
-        self._history = history
+        self._editor = editor
         self._on_change = on_change
         self._on_forget = on_forget
         self.objects: dict[int, ViewObject] = {}
@@ -115,6 +106,7 @@ class ObjectsPanel:
             self.redo_btn = gui.add_button("Redo")
             with gui.add_form("Instruction") as self.instr_form:
                 self.instr_text = gui.add_text("Instruction", "", hint="e.g. move the chair 1 m to the left")
+                self.instr_frame = gui.add_dropdown("Directions", ("world", "my view"), initial_value="world")
                 self.instr_btn = gui.add_button("Apply instruction")
             self.status_md = gui.add_markdown("")
         self.select_dd.on_update(self._on_select)
@@ -123,7 +115,7 @@ class ObjectsPanel:
         self.undo_btn.on_click(lambda _e: self._guard(self.undo))
         self.redo_btn.on_click(lambda _e: self._guard(self.redo))
         self.instr_btn.on_click(lambda _e: self.instr_form.submit())
-        self.instr_form.on_submit(lambda _e: self._guard(lambda: self.apply_instruction(self.instr_text.value)))
+        self.instr_form.on_submit(lambda e: self._guard(lambda: self._instruction_from_form(e)))
 
     # ------------------------------------------------------------------------------------------------------------
     def _guard(self, fn: Callable[[], object]) -> None:
@@ -134,24 +126,21 @@ class ObjectsPanel:
             log.warning("edit failed: %s", msg)
             self.status_md.content = f"**error:** {msg}"
 
+    def _ed(self) -> SceneEditor:
+        ed = self._editor()
+        if ed is None:
+            raise ValueError("no map to edit yet")
+        return ed
+
     def set_result(self, result: QueryResult) -> None:
-        """Replace the objects by those of a query result (the previous objects go back into the map chunks)."""
+        """Show the objects of a query result (earlier objects go back into the map chunks)."""
         with self.lock:
-            self.clear()
-            for o in result.objects:
-                vo = ViewObject(
-                    id=int(o.id), query=o.query, ids=np.asarray(o.gaussian_ids, np.int64).copy(),
-                    center=np.asarray(o.box.center, np.float64).copy(), R=np.asarray(o.box.rotation, np.float64).copy(),
-                    size=np.asarray(o.box.size, np.float64).copy(), score=float(o.score), threshold=float(o.threshold),
-                    source=o.threshold_source,
-                )
-                self.objects[vo.id] = vo
-                self._add_nodes(vo)
-            self._refresh_gui()
+            self._ed().replace_objects(list(result.objects))
+            self.sync()
         self._on_change()
 
     def clear(self) -> None:
-        """Remove every object node (the map keeps its Gaussians)."""
+        """Remove every object node (a new map: the registry of the old one is dropped with it)."""
         with self.lock:
             self._detach_gizmo()
             for vo in list(self.objects.values()):
@@ -160,25 +149,50 @@ class ObjectsPanel:
             self.selected = None
             self._refresh_gui()
 
+    def sync(self) -> None:
+        """Make the scene show exactly the registry's objects at their current boxes."""
+        with self.lock:
+            ed = self._editor()
+            current = {int(o.id): ViewObject.of(o) for o in (ed.objects() if ed is not None else [])}
+            for oid in [k for k in self.objects if k not in current]:
+                self._remove_nodes(self.objects.pop(oid))
+                if self.selected == oid:
+                    self.selected = None
+                    self._detach_gizmo()
+            for oid, vo in current.items():
+                old = self.objects.get(oid)
+                self.objects[oid] = vo
+                if old is None:
+                    self._add_nodes(vo)
+                    continue
+                if not np.array_equal(old.ids, vo.ids):
+                    self._on_forget(vo.name)  # resend its splats
+                self._set_pose_nodes(vo, label=not np.allclose(old.size, vo.size))
+            if self.selected is not None and self._gizmo is not None:
+                vo = self.objects[self.selected]
+                self._gizmo.position, self._gizmo.wxyz = vo.center, wxyz_from_matrix(vo.R)
+            self._refresh_gui()
+
     def views(self) -> list[ObjectSplats]:
-        """The live objects' splat groups in their committed frames (call under ``lock``)."""
-        return [ObjectSplats(vo.name, vo.ids, vo.R.copy(), vo.center.copy())
-                for vo in self.objects.values() if not vo.deleted]
+        """The objects' splat groups in their committed frames (call under ``lock``)."""
+        return [ObjectSplats(vo.name, vo.ids, vo.R.copy(), vo.center.copy()) for vo in self.objects.values()]
 
     def live(self) -> list[ViewObject]:
         with self.lock:
-            return [vo for vo in self.objects.values() if not vo.deleted]
+            return list(self.objects.values())
 
     # ------------------------------------------------------------------------------------------------------------
+    def _label_text(self, vo: ViewObject) -> str:
+        return f"{vo.id}: {vo.query} ({vo.score:.2f})"
+
     def _add_nodes(self, vo: ViewObject) -> None:
         sc = self.server.scene
         self._frames[vo.id] = sc.add_frame(vo.name, show_axes=False, wxyz=wxyz_from_matrix(vo.R), position=vo.center)
         box = sc.add_box(f"{vo.name}/box", dimensions=tuple(float(x) for x in vo.size), wireframe=True,
                          color=(255, 215, 0))
-        box.on_click(lambda _e, oid=vo.id: self.select(oid))
+        box.on_click(lambda _e, oid=vo.id: self._guard(lambda: self.select(oid)))
         self._boxes[vo.id] = box
-        sc.add_label(f"{vo.name}/label", f"{vo.id}: {vo.query} ({vo.score:.2f})",
-                     position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
+        sc.add_label(f"{vo.name}/label", self._label_text(vo), position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
 
     def _remove_nodes(self, vo: ViewObject) -> None:
         self.server.scene.remove_by_name(vo.name)
@@ -186,18 +200,21 @@ class ObjectsPanel:
         self._boxes.pop(vo.id, None)
         self._on_forget(vo.name)
 
-    def _set_pose_nodes(self, vo: ViewObject) -> None:
+    def _set_pose_nodes(self, vo: ViewObject, label: bool = False) -> None:
         f = self._frames.get(vo.id)
-        if f is not None:
-            with self.server.atomic():
+        with self.server.atomic():
+            if f is not None:
                 f.wxyz = wxyz_from_matrix(vo.R)
                 f.position = vo.center
-        b = self._boxes.get(vo.id)
-        if b is not None:
-            b.dimensions = tuple(float(x) for x in vo.size)
+            b = self._boxes.get(vo.id)
+            if b is not None:
+                b.dimensions = tuple(float(x) for x in vo.size)
+            if label:
+                self.server.scene.add_label(f"{vo.name}/label", self._label_text(vo),
+                                            position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
 
     def _refresh_gui(self) -> None:
-        live = [vo for vo in self.objects.values() if not vo.deleted]
+        live = list(self.objects.values())
         if not live:
             self.list_md.content = "No objects yet: run a query."
         else:
@@ -221,8 +238,8 @@ class ObjectsPanel:
         """Put the gizmo on object ``oid`` (None: no gizmo)."""
         with self.lock:
             vo = self.objects.get(oid) if oid is not None else None
-            if vo is None or vo.deleted:
-                oid, vo = None, None
+            if vo is None:
+                oid = None
             self.selected = oid
             self._detach_gizmo()
             if vo is not None:
@@ -232,8 +249,9 @@ class ObjectsPanel:
                 )
                 g.on_update(self._on_gizmo)
                 self._gizmo = g
-            if str(oid if oid is not None else NONE) != self.select_dd.value:
-                self.select_dd.value = NONE if oid is None else str(oid)
+            want = NONE if oid is None else str(oid)
+            if want != self.select_dd.value:
+                self.select_dd.value = want
 
     def _detach_gizmo(self) -> None:
         if self._gizmo is not None:
@@ -256,129 +274,70 @@ class ObjectsPanel:
                 f.wxyz = wxyz
 
     # ------------------------------------------------------------------------------------------------------------
-    def _hist(self) -> EditHistory:
-        h = self._history()
-        if h is None:
-            raise ValueError("no map to edit yet")
-        return h
-
     def _obj(self, oid: int | None) -> ViewObject:
         vo = self.objects.get(oid) if oid is not None else None
-        if vo is None or vo.deleted:
+        if vo is None:
             raise ValueError("select an object first" if oid is None else f"object {oid} does not exist")
         return vo
 
-    def commit_pose(self, oid: int, position: np.ndarray, wxyz: np.ndarray) -> EditRecord | None:
+    def _apply(self, fn: Callable[[SceneEditor], HistoryEntry], what: str) -> HistoryEntry:
+        with self.lock:
+            entry = fn(self._ed())
+            self.commits += 1
+            self.sync()
+            self.status_md.content = what.format(entry=entry)
+        self._on_change()
+        return entry
+
+    def commit_pose(self, oid: int, position: np.ndarray, wxyz: np.ndarray) -> HistoryEntry | None:
         """Move object ``oid`` to a new pose (world centre, box rotation as wxyz) and apply it to the map."""
         with self.lock:
             vo = self._obj(oid)
-            R_new = matrix_from_wxyz(wxyz)
-            c_new = np.asarray(position, np.float64)
-            if np.allclose(c_new, vo.center, atol=1e-6) and np.allclose(R_new, vo.R, atol=1e-7):
+            ops = pose_ops(oid, vo.center, vo.R, np.asarray(position, np.float64), matrix_from_wxyz(wxyz))
+            if not ops:
                 return None
-            before = vo.pose()
-            A = R_new @ vo.R.T
-            rec = self._hist().transform(vo.id, vo.ids, A, c_new - vo.center, vo.center, before=before,
-                                         after=(c_new, R_new, vo.size.copy()))
-            vo.center, vo.R = c_new, R_new
-            self._set_pose_nodes(vo)
-            if self._gizmo is not None and self.selected == oid:
-                self._gizmo.position, self._gizmo.wxyz = c_new, wxyz_from_matrix(R_new)
-            self.commits += 1
-            self.status_md.content = f"moved object {oid} by {np.round(c_new - before[0], 3).tolist()} m"
-        self._on_change()
-        return rec
+            return self._apply(lambda ed: ed.apply(ops, f"gizmo: object {oid}"), "{entry.instruction}")
 
-    def scale(self, oid: int, factors: np.ndarray) -> EditRecord:
+    def scale(self, oid: int, factors: np.ndarray) -> HistoryEntry:
         """Scale object ``oid`` about its box centre by ``factors`` (float [3], along the box axes)."""
         s = np.asarray(factors, np.float64).reshape(3)
         if np.any(s <= 0) or not np.all(np.isfinite(s)):
             raise ValueError(f"scale factors must be finite and > 0, got {s.tolist()}")
-        with self.lock:
-            vo = self._obj(oid)
-            A = vo.R @ np.diag(s) @ vo.R.T
-            before = vo.pose()
-            rec = self._hist().transform(vo.id, vo.ids, A, np.zeros(3), vo.center, before=before,
-                                         after=(vo.center.copy(), vo.R.copy(), vo.size * s))
-            vo.size = vo.size * s
-            self._set_pose_nodes(vo)
-            self.server.scene.add_label(f"{vo.name}/label", f"{vo.id}: {vo.query} ({vo.score:.2f})",
-                                        position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
-            self.status_md.content = f"scaled object {oid} by {s.tolist()}"
-        self._on_change()
-        return rec
+        self._obj(oid)
+        op = EditOp("scale", f"object {oid}", factors=tuple(s))
+        return self._apply(lambda ed: ed.apply([op]), f"scaled object {oid} by {s.tolist()}")
 
     def _scale_selected(self) -> None:
         self.scale(self._obj(self.selected).id, np.asarray(self.scale_in.value))
         self.scale_in.value = (1.0, 1.0, 1.0)
 
-    def delete(self, oid: int) -> EditRecord:
+    def delete(self, oid: int) -> HistoryEntry:
         """Remove object ``oid``'s Gaussians from the map and its subtree from the scene."""
-        with self.lock:
-            vo = self._obj(oid)
-            rec = self._hist().delete(vo.id, vo.ids, before=vo.pose())
-            vo.deleted = True
-            if self.selected == oid:
-                self.selected = None
-                self._detach_gizmo()
-            self._remove_nodes(vo)
-            self._refresh_gui()
-            self.status_md.content = f"deleted object {oid} ({len(vo.ids)} Gaussians)"
-        self._on_change()
-        return rec
+        n = len(self._obj(oid).ids)
+        op = EditOp("delete", f"object {oid}")
+        return self._apply(lambda ed: ed.apply([op]), f"deleted object {oid} ({n} Gaussians)")
 
     def _delete_selected(self) -> None:
         self.delete(self._obj(self.selected).id)
 
-    def _restore(self, rec: EditRecord, state: object) -> None:
-        vo = self.objects.get(rec.object_id)
-        if vo is None:
-            return
-        if rec.kind == "delete":
-            vo.deleted = not vo.deleted
-            if vo.deleted:
-                self._remove_nodes(vo)
-            else:
-                self._add_nodes(vo)
-            self._refresh_gui()
-            return
-        c, R, size = state  # type: ignore[misc]
-        vo.center, vo.R, vo.size = np.asarray(c).copy(), np.asarray(R).copy(), np.asarray(size).copy()
-        if not vo.deleted:
-            self._set_pose_nodes(vo)
-            if self._gizmo is not None and self.selected == vo.id:
-                self._gizmo.position, self._gizmo.wxyz = vo.center, wxyz_from_matrix(vo.R)
+    def undo(self) -> HistoryEntry:
+        return self._apply(lambda ed: ed.undo(), "undid: {entry.instruction}")
 
-    def undo(self) -> EditRecord | None:
-        with self.lock:
-            rec = self._hist().undo()
-            if rec is not None:
-                self._restore(rec, rec.before)
-            self.status_md.content = "nothing to undo" if rec is None else f"undid {rec.kind} of object {rec.object_id}"
-        self._on_change()
-        return rec
+    def redo(self) -> HistoryEntry:
+        return self._apply(lambda ed: ed.redo(), "redid: {entry.instruction}")
 
-    def redo(self) -> EditRecord | None:
-        with self.lock:
-            rec = self._hist().redo()
-            if rec is not None:
-                self._restore(rec, rec.after)
-            self.status_md.content = "nothing to redo" if rec is None else f"redid {rec.kind} of object {rec.object_id}"
-        self._on_change()
-        return rec
-
-    # ------------------------------------------------------------------------------------------------------------
-    def apply_instruction(self, text: str) -> list[EditRecord]:
-        """A language instruction ("move the chair 1 m to the left") through the edit module's grammar."""
-        text = (text or "").strip()
-        if not text:
+    def apply_instruction(self, text: str, camera_T_wc: np.ndarray | None = None) -> HistoryEntry:
+        """A language instruction ("move the chair 1 m to the left") through the edit module's grammar;
+        directions are world axes, or the viewer's own when ``camera_T_wc`` (camera-to-world) is given."""
+        if not (text or "").strip():
             raise ValueError("empty instruction")
-        try:
-            from opengs_fusion.edit import parse_instruction  # type: ignore[attr-defined]
-        except ImportError as e:
-            raise ValueError("the instruction grammar (opengs_fusion.edit) is not available in this build") from e
-        ops = parse_instruction(text)
-        return self._apply_ops(ops)
+        return self._apply(lambda ed: ed.instruction(text, camera_T_wc), "applied: {entry.instruction}")
 
-    def _apply_ops(self, ops: object) -> list[EditRecord]:  # filled in when the edit module lands
-        raise ValueError(f"cannot apply edit operations {ops!r}")
+    def _instruction_from_form(self, event: object) -> None:
+        T = None
+        client = getattr(event, "client", None)
+        if self.instr_frame.value == "my view" and client is not None:
+            T = np.eye(4)
+            T[:3, :3] = matrix_from_wxyz(np.asarray(client.camera.wxyz))
+            T[:3, 3] = np.asarray(client.camera.position)
+        self.apply_instruction(self.instr_text.value, T)

@@ -13,19 +13,17 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import viser
 from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
 
 from app.colormaps import STATIC_DIR
-from app.editing import EditHistory
+from app.editing import SceneEditor
 from app.mapping_thread import MappingController
-from app.objects_panel import ObjectsPanel, ViewObject
+from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
 from app.scene_stream import SceneStreamer
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query import QueryConfig, QueryResult
-from opengs_fusion.query.objects import OrientedBox, QueryObject
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -94,8 +92,8 @@ class ViewerApp:
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
         self._generation = 0
         self._map_version = -1
-        self._history: EditHistory | None = None
-        self._history_map: HybridMap | None = None
+        self._editor: SceneEditor | None = None
+        self._editor_map: HybridMap | None = None
         self._mesh_t = 0.0
         self._mesh_version = -1
         self.tick_count = 0
@@ -108,7 +106,7 @@ class ViewerApp:
         self.streamer = SceneStreamer(self.server, self.config.chunk_size)
         self._build_mapping_panel()
         self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result)
-        self.objects = ObjectsPanel(self.server, self.lock, self.history, self.request_update,
+        self.objects = ObjectsPanel(self.server, self.lock, self.editor, self.request_update,
                                     self.streamer.forget_object)
         self._build_export_panel()
         with self.server.gui.add_folder("Help", expand_by_default=False):
@@ -143,14 +141,15 @@ class ViewerApp:
     def current_map(self) -> HybridMap | None:
         return self.controller.hybrid_map
 
-    def history(self) -> EditHistory | None:
+    def editor(self) -> SceneEditor | None:
+        """The objects and edit history of the current map (a new map gets a new editor)."""
         hm = self.current_map()
         if hm is None:
             return None
         with self.lock:
-            if self._history_map is not hm:
-                self._history_map, self._history = hm, EditHistory(hm)
-            return self._history
+            if self._editor_map is not hm:
+                self._editor_map, self._editor = hm, SceneEditor(hm)
+            return self._editor
 
     def request_update(self) -> None:
         """Ask the update thread to stream now (after an edit), without waiting for the next period."""
@@ -264,7 +263,8 @@ class ViewerApp:
             return paths
         if what == "json":
             p = out / "objects.json"
-            write_objects_json(p, [_query_object(vo) for vo in live], {"source": "opengs-fusion viewer"})
+            ed = self.editor()
+            write_objects_json(p, ed.objects() if ed is not None else [], {"source": "opengs-fusion viewer"})
             return [p]
         raise ValueError(f"unknown export {what!r}")
 
@@ -325,11 +325,3 @@ def _slug(text: str) -> str:
     s = "".join(c if c.isalnum() else "_" for c in text.strip().lower())
     return s.strip("_")[:40] or "object"
 
-
-def _query_object(vo: ViewObject) -> QueryObject:
-    from opengs_fusion.query.objects import rpy_from_rotation
-
-    box = OrientedBox(center=vo.center.copy(), size=vo.size.copy(), rotation=vo.R.copy(),
-                      rotation_rpy=rpy_from_rotation(vo.R))
-    return QueryObject(id=vo.id, query=vo.query, gaussian_ids=vo.ids, voxel_ids=np.zeros(0, np.int64), box=box,
-                       score=vo.score, threshold=vo.threshold, threshold_source=vo.source)

@@ -6,6 +6,7 @@ worker thread; edits from the objects panel move / scale / delete the Gaussians 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -15,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from app.chunks import ChunkTracker, chunk_name, covariances, splat_data, split_chunks
 from app.colormaps import apply_turbo, turbo_table
-from app.editing import inverse_affine
+from app.editing import pose_ops
 from app.mapping_thread import MappingController
 from app.query_panel import QueryRequest, similarity_histogram
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
@@ -107,12 +108,27 @@ def test_turbo_and_histogram() -> None:
     assert c.dtype == np.uint8 and c.shape == (3, 3) and np.array_equal(c[2], c[0])
     centres, counts, marks = similarity_histogram(np.array([0.1, 0.1, 0.9]), [0.9])
     assert counts.sum() == 3 and np.nanmax(marks) == counts.max() and np.isfinite(marks).sum() == 1
-    A = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix() * 1.5
-    t, p = np.array([0.3, -0.2, 1.0]), np.array([1.0, 1.0, 0.0])
-    Ai, ti, pi = inverse_affine(A, t, p)
-    x = np.array([0.4, 0.5, 0.6])
-    x2 = A @ (x - p) + p + t
-    np.testing.assert_allclose(Ai @ (x2 - pi) + pi + ti, x, atol=1e-12)
+
+
+def test_pose_ops_compose_to_the_gizmo_transform() -> None:
+    from opengs_fusion.edit.operations import world_transform
+    from opengs_fusion.query.objects import fit_oriented_box
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(50, 3)) * [0.4, 0.2, 0.3] + [1.0, 2.0, 0.5]
+    box = fit_oriented_box(pts)
+    R_new = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix() @ box.rotation
+    c_new = box.center + np.array([0.3, -0.2, 1.0])
+    ops = pose_ops(4, box.center, box.rotation, c_new, R_new)
+    assert [op.kind for op in ops] == ["rotate", "translate"] and all(op.target == "object 4" for op in ops)
+    x = pts.copy()
+    for op in ops:  # the edit module pivots each op about the (moving) box centre
+        A, t, piv = world_transform(op, box)
+        x = (x - piv) @ A.T + piv + t
+        box = dataclasses.replace(box, center=box.center + t)
+    expect = (pts - fit_oriented_box(pts).center) @ (R_new @ fit_oriented_box(pts).rotation.T).T + c_new
+    np.testing.assert_allclose(x, expect, atol=1e-9)
+    assert pose_ops(4, box.center, R_new, box.center, R_new) == []
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -265,23 +281,33 @@ def test_edit_commit_moves_gaussians_exactly_and_undoes(mapped_app: ViewerApp) -
     others = np.array([rows[int(i)] for i in before.ids[~sel]])
     np.testing.assert_array_equal(after.means[others], before.means[~sel])
     np.testing.assert_allclose(np.asarray(app.objects._frames[vo.id].position), c_new)
+    moved = app.objects.objects[vo.id]
+    np.testing.assert_allclose(moved.center, c_new, atol=1e-9)
+    np.testing.assert_allclose(moved.R, R_new, atol=1e-9)
     app.request_update()
     app.tick()
     assert app.streamer.stats.chunks_sent == sent_chunks  # the moved object is its own node: no chunk resent
     # scale x2 along the box's first axis
     app.objects.scale(vo.id, np.array([2.0, 1.0, 1.0]))
     scaled = hm.snapshot(semantics=False, keyframes=False).gaussians
-    local_before = (after.means[idx] - vo.center) @ vo.R
-    local_after = (scaled.means[idx] - vo.center) @ vo.R
+    local_before = (after.means[idx] - moved.center) @ moved.R
+    local_after = (scaled.means[idx] - moved.center) @ moved.R
     np.testing.assert_allclose(local_after, local_before * np.array([2.0, 1.0, 1.0]), atol=1e-4)
+    np.testing.assert_allclose(app.objects.objects[vo.id].size, moved.size * [2.0, 1.0, 1.0])
     # undo twice -> original means; redo -> moved again
     app.objects.undo()
     app.objects.undo()
     back = hm.snapshot(semantics=False, keyframes=False).gaussians
-    np.testing.assert_allclose(back.means[idx], before.means[sel], atol=1e-4)
-    np.testing.assert_allclose(vo.center, c_old)
+    np.testing.assert_array_equal(back.means[idx], before.means[sel])  # undo restores the rows exactly
+    np.testing.assert_allclose(app.objects.objects[vo.id].center, c_old)
     app.objects.redo()
     np.testing.assert_allclose(hm.snapshot(semantics=False, keyframes=False).gaussians.means[idx], expect, atol=1e-4)
+    app.objects.undo()
+    # a language instruction through the edit module's grammar (world directions: left = -x)
+    app.objects.apply_instruction(f"move object {vo.id} 1 m to the left")
+    inst = hm.snapshot(semantics=False, keyframes=False).gaussians
+    np.testing.assert_allclose(inst.means[idx], before.means[sel] + np.array([-1.0, 0.0, 0.0]), atol=1e-4)
+    app.objects.undo()
 
 
 def test_delete_removes_from_map_and_scene_and_undo_restores(mapped_app: ViewerApp) -> None:

@@ -44,6 +44,8 @@ class ViewerConfig:
         up_direction: world up axis for the camera controls (assumption: "+z", the synthetic room's and
             Replica/ScanNet-aligned maps' convention).
         max_download_mb: files up to this size are also sent to the browser as a download (assumption: 64 MiB).
+        camera_position, camera_look_at: initial browser camera, world metres (assumption: above and in front of a
+            room centred at the origin, as the synthetic room is).
         query: query settings.
     """
 
@@ -56,6 +58,8 @@ class ViewerConfig:
     title: str = "OpenGS-Fusion"
     up_direction: str = "+z"
     max_download_mb: float = 64.0
+    camera_position: tuple[float, float, float] = (0.5, -5.5, 5.0)
+    camera_look_at: tuple[float, float, float] = (0.0, 0.0, 0.5)
     query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
 
 
@@ -102,6 +106,8 @@ class ViewerApp:
 
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
         self.server.scene.set_up_direction(self.config.up_direction)
+        self.server.initial_camera.position = self.config.camera_position
+        self.server.initial_camera.look_at = self.config.camera_look_at
         self._theme()
         self.streamer = SceneStreamer(self.server, self.config.chunk_size)
         self._build_mapping_panel()

@@ -1,0 +1,245 @@
+"""Rasteriser backends against the float64 dense reference (tests/render_reference.py) and against each other."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+import torch
+from render_reference import assert_close_reference, relative_error, render_reference
+
+from opengs_fusion.render import (
+    Camera,
+    RasterSettings,
+    available_backends,
+    camera_from,
+    cpp_backend,
+    gsplat_backend,
+    rasterize,
+    render,
+)
+
+CPU_BACKENDS = [b for b in available_backends() if b in ("cpp", "torch")]
+PARAM_NAMES = ("means", "quats", "scales", "opacities", "colors")
+
+
+def make_camera(width: int, height: int, f_scale: float = 0.9, T_cw: torch.Tensor | None = None) -> Camera:
+    K = torch.tensor([[f_scale * width, 0.0, width / 2], [0.0, f_scale * width, height / 2], [0.0, 0.0, 1.0]])
+    return Camera(K=K, T_cw=torch.eye(4) if T_cw is None else T_cw, width=width, height=height)
+
+
+def random_scene(n: int, seed: int, depth: float = 2.0, spread: float = 0.6, scale: tuple[float, float] = (0.01, 0.09),
+                 opacity: tuple[float, float] = (0.05, 0.95)) -> list[torch.Tensor]:  # fmt: skip
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([spread, 0.8 * spread, 0.3]) + torch.tensor([0, 0, depth])
+    quats = torch.randn(n, 4, generator=g)
+    scales = scale[0] + (scale[1] - scale[0]) * torch.rand(n, 3, generator=g)
+    opac = opacity[0] + (opacity[1] - opacity[0]) * torch.rand(n, generator=g)
+    colors = torch.rand(n, 3, generator=g)
+    return [means, quats, scales, opac, colors]
+
+
+def loss_weights(width: int, height: int, seed: int = 7) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(height, width, 3, generator=g, dtype=torch.float64),
+            torch.randn(height, width, generator=g, dtype=torch.float64),
+            torch.randn(height, width, generator=g, dtype=torch.float64))  # fmt: skip
+
+
+def weighted_loss(color, depth, alpha, w) -> torch.Tensor:
+    wc, wd, wa = (x.to(color.dtype) for x in w)
+    return (color * wc).sum() + (depth * wd).sum() + (alpha * wa).sum()
+
+
+def check_against_reference(backend: str, params: list[torch.Tensor], cam: Camera,
+                            settings: RasterSettings | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+    """Forward max abs error <= 1e-5 and per-parameter gradient relative error <= 1e-4. Returns the reference."""
+    w = loss_weights(cam.width, cam.height)
+    ref_in = [p.clone().double().requires_grad_() for p in params]
+    ref = render_reference(*ref_in, cam, settings)
+    ref_grads = torch.autograd.grad(weighted_loss(ref["color"], ref["depth"], ref["alpha"], w), ref_in,
+                                    allow_unused=True)  # fmt: skip
+    got_in = [p.clone().requires_grad_() for p in params]
+    out = render(*got_in, cam, settings, backend=backend)
+    assert out.color.shape == (cam.height, cam.width, 3) and out.color.dtype == torch.float32
+    assert out.depth.shape == (cam.height, cam.width) and out.alpha.shape == (cam.height, cam.width)
+    for name in ("color", "depth", "alpha"):
+        assert_close_reference(getattr(out, name), ref[name], 1e-5, f"{backend} {name}")
+    if not out.color.requires_grad:  # nothing visible: all gradients are zero by construction
+        return ref
+    got_grads = torch.autograd.grad(weighted_loss(out.color, out.depth, out.alpha, w), got_in, allow_unused=True)
+    for name, g, r in zip(PARAM_NAMES, got_grads, ref_grads):
+        err = relative_error(g, r)
+        assert err <= 1e-4, f"{backend} d{name}: relative error {err:.3e}"
+    return ref
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+@pytest.mark.parametrize("size", [(17, 13), (32, 24), (1, 1)])
+def test_random_scene_matches_reference(backend: str, size: tuple[int, int]) -> None:
+    W, H = size
+    params = random_scene(70, seed=W * 100 + H)
+    ref = check_against_reference(backend, params, make_camera(W, H), RasterSettings(background=(0.2, 0.5, 0.1)))
+    assert float(ref["alpha"].detach().max()) > 0.1  # something is actually drawn
+
+
+def saturated_scene(cam: Camera) -> list[torch.Tensor]:
+    """Two layers of near-opaque Gaussians centred on pixel centres (clamp active) over random opaque ones."""
+    g = torch.Generator().manual_seed(3)
+    fx = float(cam.K[0, 0])
+    layers = []
+    for z, step0 in ((2.0, 0), (2.4, 1)):
+        jj, ii = torch.meshgrid(torch.arange(step0, cam.width, 3), torch.arange(step0, cam.height, 3), indexing="xy")
+        u, v = jj.reshape(-1) + 0.5, ii.reshape(-1) + 0.5
+        layers.append(
+            torch.stack([(u - cam.width / 2) * z / fx, (v - cam.height / 2) * z / fx, torch.full_like(u, z)], -1)
+        )
+    grid = torch.cat(layers)
+    rnd = random_scene(60, seed=4, spread=0.3, scale=(0.05, 0.12), opacity=(0.9, 0.999))
+    n = grid.shape[0]
+    means = torch.cat([grid, rnd[0]])
+    quats = torch.cat([torch.randn(n, 4, generator=g), rnd[1]])
+    scales = torch.cat([0.08 + 0.04 * torch.rand(n, 3, generator=g), rnd[2]])
+    opac = torch.cat([0.993 + 0.0069 * torch.rand(n, generator=g), rnd[3]])
+    colors = torch.cat([torch.rand(n, 3, generator=g), rnd[4]])
+    return [means, quats, scales, opac, colors]
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_saturated_pixels_and_alpha_clamp(backend: str) -> None:
+    # Transmittance hits t_min (pixels stop) and the 0.99 alpha clamp is active in blended contributions.
+    cam = make_camera(20, 16)
+    ref = check_against_reference(backend, saturated_scene(cam), cam)
+    assert int(ref["n_stopped"]) > 20, "test scene must saturate pixels (t_min termination)"
+    assert int(ref["n_clamped"]) > 10, "test scene must exercise the alpha clamp"
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_centres_outside_image_still_cover_pixels(backend: str) -> None:
+    W, H = 24, 18
+    cam = make_camera(W, H)
+    g = torch.Generator().manual_seed(5)
+    n = 40
+    # Centres projected 2-6 px outside every border; 2D sigma ~ 3-6 px, so they reach into the image.
+    side = torch.randint(0, 4, (n,), generator=g)
+    t = torch.rand(n, generator=g)
+    off = 2 + 4 * torch.rand(n, generator=g)
+    u = torch.where(side == 0, -off, torch.where(side == 1, W + off, t * W))
+    v = torch.where(side == 2, -off, torch.where(side == 3, H + off, t * H))
+    z = 1.5 + torch.rand(n, generator=g)
+    fx = float(cam.K[0, 0])
+    means = torch.stack([(u - W / 2) * z / fx, (v - H / 2) * z / fx, z], -1)
+    params = [means, torch.randn(n, 4, generator=g), 0.1 + 0.1 * torch.rand(n, 3, generator=g),
+              0.3 + 0.6 * torch.rand(n, generator=g), torch.rand(n, 3, generator=g)]  # fmt: skip
+    ref = check_against_reference(backend, params, cam)
+    assert float(ref["alpha"].detach().max()) > 0.05
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_non_default_settings(backend: str) -> None:
+    st = RasterSettings(eps2d=0.1, extent_sigma=2.0, min_alpha=0.02, t_min=1e-3, alpha_clamp=0.9, near=1.5,
+                        background=(1.0, 0.0, 0.5), tile_size=8)  # fmt: skip
+    check_against_reference(backend, random_scene(60, seed=11, spread=0.4), make_camera(19, 15), st)
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_rotated_camera(backend: str) -> None:
+    # Camera 0.8 m off the origin, rotated about y and x, looking at the scene centre.
+    a, b = 0.35, -0.2
+    Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = Ry @ Rx
+    T_wc[:3, 3] = np.array([0.0, 0.0, 2.0]) - T_wc[:3, :3] @ np.array([0.0, 0.0, 2.0])
+    K = np.array([[18.0, 0, 11.0], [0, 18.0, 8.0], [0, 0, 1]])
+    cam = camera_from(K, T_wc, 22, 16)
+    assert torch.allclose(cam.T_cw.double() @ torch.from_numpy(T_wc), torch.eye(4, dtype=torch.float64), atol=1e-6)
+    check_against_reference(backend, random_scene(60, seed=13), cam)
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_empty_and_all_culled(backend: str) -> None:
+    st = RasterSettings(background=(0.3, 0.2, 0.1))
+    cam = make_camera(9, 7)
+    empty = [torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0), torch.zeros(0, 3)]
+    out = render(*empty, cam, st, backend=backend)
+    assert torch.allclose(out.color, torch.tensor(st.background).expand(7, 9, 3))
+    assert float(out.depth.abs().max()) == 0.0 and float(out.alpha.abs().max()) == 0.0
+    behind = random_scene(30, seed=2, depth=-2.0)
+    ps = [p.clone().requires_grad_() for p in behind]
+    out = render(*ps, cam, st, backend=backend)
+    assert torch.allclose(out.color, torch.tensor(st.background).expand(7, 9, 3))
+    assert float(out.alpha.detach().abs().max()) == 0.0
+    if out.color.requires_grad:
+        (out.color.sum() + out.depth.sum() + out.alpha.sum()).backward()
+        for name, p in zip(PARAM_NAMES, ps):
+            assert p.grad is None or float(p.grad.abs().max()) == 0.0, name
+
+
+@pytest.mark.skipif("cpp" not in CPU_BACKENDS, reason="C++ extension does not build here")
+def test_cpp_matches_torch_mid_size() -> None:
+    params = random_scene(5000, seed=21, depth=3.0, spread=1.2, scale=(0.01, 0.05), opacity=(0.1, 0.99))
+    cam = make_camera(64, 48)
+    w = loss_weights(64, 48)
+    outs, grads = {}, {}
+    for b in ("cpp", "torch"):
+        ps = [p.clone().requires_grad_() for p in params]
+        out = render(*ps, cam, backend=b)
+        grads[b] = torch.autograd.grad(weighted_loss(out.color, out.depth, out.alpha, w), ps)
+        outs[b] = out
+    for name in ("color", "depth", "alpha"):
+        assert_close_reference(getattr(outs["cpp"], name), getattr(outs["torch"], name), 1e-5, name)
+    assert float(outs["cpp"].alpha.mean()) > 0.3
+    for name, gc, gt in zip(PARAM_NAMES, grads["cpp"], grads["torch"]):
+        assert relative_error(gc, gt) <= 1e-4, name
+
+
+def test_backend_selection_and_fallback(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    assert "torch" in available_backends()
+    dev = torch.device("cpu")
+    assert rasterize.resolve_backend("auto", dev) == ("cpp" if "cpp" in CPU_BACKENDS else "torch")
+    assert rasterize.resolve_backend("torch", dev) == "torch"
+    with pytest.raises(ValueError, match="backend"):
+        rasterize.resolve_backend("opengl", dev)
+    # A failing compiler: auto falls back to torch with one warning; an explicit "cpp" raises.
+    monkeypatch.setattr(cpp_backend, "_module", None)
+    monkeypatch.setattr(cpp_backend, "_error", "C++ rasteriser build failed: no compiler")
+    monkeypatch.setattr(rasterize, "_warned_fallback", False)
+    params = random_scene(10, seed=1)
+    with caplog.at_level(logging.WARNING, logger="opengs_fusion.render.rasterize"):
+        out = render(*params, make_camera(8, 6))
+        render(*params, make_camera(8, 6))
+    assert sum("falling back" in r.message for r in caplog.records) == 1
+    ref = render_reference(*params, make_camera(8, 6))
+    assert_close_reference(out.color, ref["color"], 1e-5, "fallback color")
+    with pytest.raises(RuntimeError, match="build failed"):
+        render(*params, make_camera(8, 6), backend="cpp")
+
+
+@pytest.mark.skipif(gsplat_backend.is_available(), reason="gsplat usable here: covered by the device check")
+def test_gsplat_unavailable_is_clean() -> None:
+    assert "gsplat" not in available_backends()
+    with pytest.raises(RuntimeError, match="gsplat"):
+        render(*random_scene(5, seed=0), make_camera(8, 6), backend="gsplat")
+
+
+def test_bad_inputs_name_the_argument() -> None:
+    good = random_scene(4, seed=0)
+    cam = make_camera(8, 6)
+    for i, name in enumerate(PARAM_NAMES):
+        bad = list(good)
+        bad[i] = torch.zeros(4, 7) if i != 3 else torch.zeros(4, 2)
+        with pytest.raises(ValueError, match=name):
+            render(*bad, cam)
+    bad = list(good)
+    bad[4] = torch.zeros(5, 3)
+    with pytest.raises(ValueError, match="colors"):
+        render(*bad, cam)
+    with pytest.raises(ValueError, match="camera.K"):
+        render(*good, Camera(K=torch.eye(4), T_cw=torch.eye(4), width=8, height=6))
+    with pytest.raises(ValueError, match="camera.width"):
+        render(*good, make_camera(0, 6))
+    with pytest.raises(ValueError, match="T_wc"):
+        camera_from(np.eye(3), np.eye(3), 8, 6)

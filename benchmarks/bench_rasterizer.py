@@ -3,7 +3,8 @@
 Scene: N Gaussians on the walls, floor and a few boxes of a 6 x 3 x 5 m room-like volume in front of the camera
 (scales 1-5 cm, opacities 0.3-1.0), pinhole camera with a 60 degree horizontal field of view.
 Timings: median of ``--repeats`` runs after one warm-up, torch.set_num_threads(2). Peak memory: peak RSS delta
-(psutil, sampled by a background thread every 2 ms) over one forward+backward.
+(psutil, sampled by a background thread every 2 ms) over the first forward+backward of each backend
+(later calls reuse freed memory). Torch runs once (after one warm-up) at 300k Gaussians.
 The last printed line is one JSON object.
 
 Usage: .venv/bin/python benchmarks/bench_rasterizer.py [--repeats 3] [--quick]
@@ -93,6 +94,9 @@ def time_backend(params: list[torch.Tensor], cam: Camera, backend: str, repeats:
         loss.backward()
 
     res: dict[str, float] = {}
+    with PeakRSS() as m:  # first call: fresh allocations
+        fwd_bwd()
+    res["peak_rss_mb"] = m.mb
     for name, fn in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
         fn()  # warm-up
         ts = []
@@ -101,9 +105,6 @@ def time_backend(params: list[torch.Tensor], cam: Camera, backend: str, repeats:
             fn()
             ts.append((time.perf_counter() - t0) * 1e3)
         res[f"{name}_ms"] = sorted(ts)[len(ts) // 2]
-    with PeakRSS() as m:
-        fwd_bwd()
-    res["peak_rss_mb"] = m.mb
     return res
 
 
@@ -129,7 +130,7 @@ def main() -> None:
         if n >= 300_000 and w >= 640:
             summary[f"torch_skipped_{tag}"] = "skipped: exceeds the ~60 s budget of this benchmark"
             continue
-        rt = time_backend(params, cam, "torch", max(1, min(args.repeats, 2)))
+        rt = time_backend(params, cam, "torch", 1 if n >= 300_000 else max(1, min(args.repeats, 2)))
         summary[f"torch_fwd_ms_{tag}"] = round(rt["fwd_ms"], 2)
         summary[f"torch_fwd_bwd_ms_{tag}"] = round(rt["fwd_bwd_ms"], 2)
         summary[f"torch_peak_rss_mb_{tag}"] = round(rt["peak_rss_mb"], 1)

@@ -302,23 +302,41 @@ std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const t
   const int64_t nv = static_cast<int64_t>(order.size());
   auto order_t = torch::from_blob(order.data(), {nv}, i32).clone();
   const std::vector<Packed> pk = pack(pp, rp, cp, order.data(), nv, nthreads);
-  std::vector<int32_t> counts(ntiles + 1, 0);
-  for (int64_t i = 0; i < nv; ++i) {
-    const Packed& q = pk[i];
-    for (int ty = q.y0 / ts; ty <= q.y1 / ts; ++ty)
-      for (int tx = q.x0 / ts; tx <= q.x1 / ts; ++tx) ++counts[ty * ntx + tx + 1];
+  // Binning: each thread counts, then fills, the entries of one contiguous chunk of the depth order, so every
+  // tile's list stays depth-sorted and the result does not depend on the thread count.
+  const int nchunks = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nthreads, nv / 4096 + 1)));
+  std::vector<int32_t> ccount(static_cast<size_t>(nchunks) * ntiles, 0);
+#pragma omp parallel for schedule(static, 1) num_threads(nthreads)
+  for (int c = 0; c < nchunks; ++c) {
+    int32_t* cnt = ccount.data() + static_cast<size_t>(c) * ntiles;
+    for (int64_t i = nv * c / nchunks; i < nv * (c + 1) / nchunks; ++i) {
+      const Packed& q = pk[i];
+      for (int ty = q.y0 / ts; ty <= q.y1 / ts; ++ty)
+        for (int tx = q.x0 / ts; tx <= q.x1 / ts; ++tx) ++cnt[ty * ntx + tx];
+    }
   }
-  for (int t = 0; t < ntiles; ++t) counts[t + 1] += counts[t];
+  std::vector<int32_t> counts(ntiles + 1, 0);
+  for (int t = 0; t < ntiles; ++t) {
+    int32_t acc = counts[t];
+    for (int c = 0; c < nchunks; ++c) {
+      int32_t& v = ccount[static_cast<size_t>(c) * ntiles + t];
+      const int32_t n = v;
+      v = acc;  // becomes this chunk's cursor into tile t
+      acc += n;
+    }
+    counts[t + 1] = acc;
+  }
   auto tile_offsets = torch::from_blob(counts.data(), {ntiles + 1}, i32).clone();
   const int32_t* off = tile_offsets.data_ptr<int32_t>();
   auto entries = torch::empty({static_cast<int64_t>(off[ntiles])}, i32);
   int32_t* ep = entries.data_ptr<int32_t>();
-  {
-    std::vector<int32_t> cursor(counts.begin(), counts.end() - 1);
-    for (int64_t i = 0; i < nv; ++i) {
+#pragma omp parallel for schedule(static, 1) num_threads(nthreads)
+  for (int c = 0; c < nchunks; ++c) {
+    int32_t* cur = ccount.data() + static_cast<size_t>(c) * ntiles;
+    for (int64_t i = nv * c / nchunks; i < nv * (c + 1) / nchunks; ++i) {
       const Packed& q = pk[i];
       for (int ty = q.y0 / ts; ty <= q.y1 / ts; ++ty)
-        for (int tx = q.x0 / ts; tx <= q.x1 / ts; ++tx) ep[cursor[ty * ntx + tx]++] = static_cast<int32_t>(i);
+        for (int tx = q.x0 / ts; tx <= q.x1 / ts; ++tx) ep[cur[ty * ntx + tx]++] = static_cast<int32_t>(i);
     }
   }
   lap("bin");

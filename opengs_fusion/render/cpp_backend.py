@@ -3,6 +3,7 @@
 The extension is compiled at first use with ``torch.utils.cpp_extension.load`` (-O3, OpenMP, -march=native) into
 ``~/.cache/opengs_fusion/torch_extensions/<key>``; the key hashes the sources, the compiler flags, the CPU flags of
 ``/proc/cpuinfo``, the torch and Python versions, so a cached binary is never loaded on a CPU it was not built for.
+Set ``OGSF_RASTER_TIMING=1`` to print per-stage forward timings (project / sort / bin / raster) to stderr.
 """
 
 from __future__ import annotations

@@ -63,9 +63,8 @@ def render_gsplat(
     dev = means.device
     viewmats = camera.T_cw.detach().to(dev, torch.float32).reshape(1, 4, 4)
     Ks = camera.K.detach().to(dev, torch.float32).reshape(1, 3, 3)
-    bg = torch.tensor([list(settings.background)], dtype=torch.float32, device=dev)
-    # RGB+D: the background is applied to the colour channels only; pass a zero depth background.
-    backgrounds = torch.cat([bg, torch.zeros(1, 1, device=dev)], -1)
+    # [C=1, 3]: in RGB+D mode gsplat appends the zero background of the depth channel itself.
+    backgrounds = torch.tensor([list(settings.background)], dtype=torch.float32, device=dev)
     renders, alphas, _meta = gsplat.rasterization(
         means.float(),
         quats.float(),

@@ -1,4 +1,10 @@
-"""Public rasteriser entry point: input validation and backend dispatch (semantics in ``api.py``)."""
+"""Public rasteriser entry point: input validation and backend dispatch (semantics in ``api.py``).
+
+Reading of the extent rule shared by the cpp and torch backends and the float64 test reference: a Gaussian covers
+pixel p iff the Mahalanobis distance of p's centre from the 2D mean is <= k, i.e. d^T Sigma'^-1 d <= k^2 with
+k = min(extent_sigma, sqrt(2 ln(opacity / min_alpha))); tiles are only an acceleration (a Gaussian is binned into
+every tile overlapping the exact bounding box of that ellipse). No clamping of x/z, y/z before forming J.
+"""
 
 from __future__ import annotations
 

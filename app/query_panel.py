@@ -109,6 +109,7 @@ class QueryWorker:
         self._lock = threading.Lock()
         self.last_result: QueryResult | None = None
         self.last_snapshot = None
+        self.last_map: HybridMap | None = None
         self.last_error = ""
         self.completed = 0
 
@@ -151,6 +152,7 @@ class QueryWorker:
             result = engine.query(snap, req.text, mode=req.mode, threshold=req.threshold,
                                   on_progress=self.on_progress, cancel=self.cancel_event)
             self.last_snapshot = snap
+            self.last_map = hm
             self.last_result = result
         except QueryCancelled:
             err = "cancelled"

@@ -76,6 +76,7 @@ class SceneStreamer:
         self._traj_len = -1
         self._lock = threading.Lock()
         self.map_visible = True
+        self.mesh_triangles = 0
 
     def set_map_visible(self, visible: bool) -> None:
         """Show or hide every map chunk (object splats stay)."""
@@ -167,6 +168,7 @@ class SceneStreamer:
 
     def push_mesh(self, mesh: object | None, visible: bool) -> int:
         """Show an Open3D TriangleMesh as ``/mesh`` (or remove it); returns its triangle count."""
+        self.mesh_triangles = 0
         if mesh is None or not visible:
             self.server.scene.remove_by_name("/mesh")
             return 0
@@ -176,7 +178,8 @@ class SceneStreamer:
             self.server.scene.remove_by_name("/mesh")
             return 0
         self.server.scene.add_mesh_simple("/mesh", vertices=v, faces=f, color=(180, 180, 190), side="double")
-        return int(len(f))
+        self.mesh_triangles = int(len(f))
+        return self.mesh_triangles
 
     def clear(self) -> None:
         """Remove everything this streamer sent (a restart starts a new, empty map)."""

@@ -276,6 +276,10 @@ class ViewerApp:
 
     # ------------------------------------------------------------------------------------------------------------
     def _on_result(self, result: QueryResult) -> None:
+        if self.query.worker.last_map is not self.current_map():  # the map was restarted during the query
+            self.query.status_md.content = "the map was restarted during the query: run it again"
+            self.query.clear()
+            return
         self.objects.set_result(result)
 
     def tick(self) -> None:
@@ -301,7 +305,7 @@ class ViewerApp:
             if self.mesh_cb.value and now - self._mesh_t >= self.config.mesh_period_s and version != self._mesh_version:
                 self._mesh_t, self._mesh_version = now, version
                 self.streamer.push_mesh(hm.extract_mesh(), True)
-            elif not self.mesh_cb.value and self._mesh_version != -1:
+            elif not self.mesh_cb.value and self.streamer.mesh_triangles:
                 self._mesh_version = -1
                 self.streamer.push_mesh(None, False)
         self.progress.value = float(st.progress)

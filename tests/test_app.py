@@ -350,6 +350,17 @@ def test_exports_write_readable_files(mapped_app: ViewerApp, tmp_path) -> None:
     assert m.stat().st_size > 1000
 
 
+def test_mesh_toggle_shows_and_hides_the_tsdf_mesh(mapped_app: ViewerApp) -> None:
+    app = mapped_app
+    app.mesh_cb.value = True
+    app.tick()
+    n = app.current_map().extract_mesh()
+    assert app.streamer.mesh_triangles == len(n.triangles) > 0
+    app.mesh_cb.value = False
+    app.tick()
+    assert app.streamer.mesh_triangles == 0
+
+
 def test_cli_serve_bad_format_is_one_line_error(capsys) -> None:
     from opengs_fusion.cli import main
 

@@ -6,6 +6,8 @@ The room: a floor, two "bins", a "chair". Floor voxels near the bins carry a mix
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -104,8 +106,14 @@ def make_room(
     h: int = 120,
     mix_radius: float = 0.25,
     no_embedding_frac: float = 0.0,
+    embed: Callable[[str], np.ndarray] | None = None,
 ) -> tuple[MapSnapshot, dict[str, np.ndarray]]:
-    """The test room. Returns (snapshot, gt) with gt["instance"] int [N] per Gaussian: 0 floor, 1/2 bins, 3 chair."""
+    """The test room. Returns (snapshot, gt) with gt["instance"] int [N] per Gaussian: 0 floor, 1/2 bins, 3 chair.
+
+    ``embed`` maps "floor" / "bin" / "chair" to unit vectors (default: the fake encoder's :func:`class_vec`).
+    """
+    vec = embed or class_vec
+    D = vec("floor").shape[0]
     rng = np.random.default_rng(seed)
     floor = grid_box(np.array([0.0, 0.0, 0.0]), (4.0, 4.0, 0.001), 0.04)
     bins = [grid_box(c, (0.3, 0.3, 0.6), 0.03) for c in BIN_CENTERS]
@@ -138,11 +146,11 @@ def make_room(
     emb = np.zeros((len(uv), D), np.float32)
     names = ["floor", "bin", "bin", "chair"]
     for i, k in enumerate(vox_inst):
-        emb[i] = class_vec(names[k])
+        emb[i] = vec(names[k])
     dist_bin = np.min([np.linalg.norm(vox_center[:, :2] - c[:2], axis=1) - 0.15 for c in BIN_CENTERS], axis=0)
     near = (vox_inst == 0) & (dist_bin < mix_radius)
     wmix = np.clip(1.0 - dist_bin[near] / mix_radius, 0, 1) * 0.5
-    emb[near] = (1 - wmix)[:, None] * class_vec("floor") + wmix[:, None] * class_vec("bin")
+    emb[near] = (1 - wmix)[:, None] * vec("floor") + wmix[:, None] * vec("bin")
     emb += rng.normal(0, 0.02, emb.shape).astype(np.float32)
     emb *= rng.uniform(0.5, 2.0, (len(uv), 1)).astype(np.float32)  # fused embeddings are not unit length
     keep = rng.random(len(uv)) >= no_embedding_frac
@@ -151,7 +159,7 @@ def make_room(
     )
     # keyframes on a circle, looking at the room centre; depth + region labels from a z-buffer
     K = intrinsics(w, h, 0.55 * w)
-    region_emb = np.stack([class_vec(nm) for nm in names]).astype(np.float16)  # region k+1 = instance k
+    region_emb = np.stack([vec(nm) for nm in names]).astype(np.float16)  # region k+1 = instance k
     kfs = []
     for j in range(n_views):
         a = 2 * np.pi * j / n_views + 0.3

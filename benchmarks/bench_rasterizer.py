@@ -2,9 +2,11 @@
 
 Scene: N Gaussians on the walls, floor and a few boxes of a 6 x 3 x 5 m room-like volume in front of the camera
 (scales 1-5 cm, opacities 0.3-1.0), pinhole camera with a 60 degree horizontal field of view.
-Timings: median of ``--repeats`` runs after one warm-up, torch.set_num_threads(2). Peak memory: peak RSS delta
-(psutil, sampled by a background thread every 2 ms) over the first forward+backward of each backend
-(later calls reuse freed memory). Torch runs once (after one warm-up) at 300k Gaussians.
+Timings: median of ``--repeats`` runs after one warm-up, torch.set_num_threads(2); ``*_cpu_ms`` is the process CPU
+time of the same calls (summed over threads), a figure less sensitive to other load on shared cores.
+Peak memory: peak RSS delta (psutil, sampled by a background thread every 2 ms) over the first forward+backward of
+each backend (later calls reuse freed memory, so sizes after the first can read ~0).
+Torch runs once (after one warm-up) at 300k Gaussians.
 The last printed line is one JSON object.
 
 Usage: .venv/bin/python benchmarks/bench_rasterizer.py [--repeats 3] [--quick]
@@ -99,12 +101,14 @@ def time_backend(params: list[torch.Tensor], cam: Camera, backend: str, repeats:
     res["peak_rss_mb"] = m.mb
     for name, fn in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
         fn()  # warm-up
-        ts = []
+        ts, cs = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
             ts.append((time.perf_counter() - t0) * 1e3)
+            cs.append((time.process_time() - c0) * 1e3)
         res[f"{name}_ms"] = sorted(ts)[len(ts) // 2]
+        res[f"{name}_cpu_ms"] = sorted(cs)[len(cs) // 2]
     return res
 
 
@@ -126,6 +130,7 @@ def main() -> None:
         summary[f"cpp_fwd_ms_{tag}"] = round(rc["fwd_ms"], 2)
         summary[f"cpp_fwd_bwd_ms_{tag}"] = round(rc["fwd_bwd_ms"], 2)
         summary[f"cpp_peak_rss_mb_{tag}"] = round(rc["peak_rss_mb"], 1)
+        summary[f"cpp_fwd_bwd_cpu_ms_{tag}"] = round(rc["fwd_bwd_cpu_ms"], 2)
         print(f"cpp   {tag}: {rc}", flush=True)
         if n >= 300_000 and w >= 640:
             summary[f"torch_skipped_{tag}"] = "skipped: exceeds the ~60 s budget of this benchmark"
@@ -134,6 +139,7 @@ def main() -> None:
         summary[f"torch_fwd_ms_{tag}"] = round(rt["fwd_ms"], 2)
         summary[f"torch_fwd_bwd_ms_{tag}"] = round(rt["fwd_bwd_ms"], 2)
         summary[f"torch_peak_rss_mb_{tag}"] = round(rt["peak_rss_mb"], 1)
+        summary[f"torch_fwd_bwd_cpu_ms_{tag}"] = round(rt["fwd_bwd_cpu_ms"], 2)
         summary[f"speedup_fwd_{tag}"] = round(rt["fwd_ms"] / rc["fwd_ms"], 1)
         summary[f"speedup_{tag}"] = round(rt["fwd_bwd_ms"] / rc["fwd_bwd_ms"], 1)
         print(f"torch {tag}: {rt}", flush=True)

@@ -1,4 +1,16 @@
-"""Open-vocabulary 3D object queries with MLLM-assisted adaptive thresholding (paper Sec. III-D)."""
+"""Open-vocabulary 3D object queries with MLLM-assisted adaptive thresholding (paper Sec. III-D).
+
+Usage::
+
+    engine = QueryEngine(text_encoder, judge=OpenAIJudge(OpenAIJudgeConfig(base_url=..., model=...)))
+    result = engine.query(hybrid_map.snapshot(), "trash bin", mode="adaptive", on_progress=print)
+    for obj in result.objects:
+        print(obj.to_json())   # id, query, center, size, rotation_rpy, num_gaussians, threshold, score
+
+Modules: ``similarity`` (cosine + min-max, Gaussian-through-voxel lookup), ``clustering`` (DBSCAN),
+``views`` (keyframe scoring), ``rendering`` (the one place that calls the rasteriser), ``judges`` (OpenAI-compatible
+MLLM, offline, oracle), ``adaptive`` (the four stages), ``objects`` (9-DoF boxes), ``engine`` (QueryEngine).
+"""
 
 from opengs_fusion.query.adaptive import AdaptiveConfig, QueryCancelled, QueryProgress, run_adaptive
 from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult

@@ -3,10 +3,12 @@
 Stage 1: Gaussians with normalised similarity >= delta1 -> DBSCAN on their centres -> clusters B_l (every
 instance). Stage 2: per cluster, keyframes scored E = Cov / (d + eps); keep u. Stage 3: threshold window TW,
 ``samples`` uniform thresholds; each candidate = the cluster-neighbourhood Gaussians at or above the threshold,
-rendered alone (plain background) from each chosen keyframe, cropped around the candidates. Stage 4: a judge
-picks one candidate per view; the picks are aggregated (median) into delta; TW = [delta - xi, delta + xi] clipped
-to [0, 1]; back to Stage 3 for ``iterations`` rounds. Each cluster ends with its own threshold; its object is the
-neighbourhood Gaussians above it, cleaned by DBSCAN keeping the component(s) that contain seed Gaussians.
+rendered alone (plain background) from each chosen keyframe, cropped to one window per view (the largest
+candidate's 2D bounding box plus a margin, so that the n images of a view are directly comparable).
+Stage 4: a judge picks one candidate per view; the picks are aggregated (median) into delta;
+TW = [delta - xi, delta + xi] clipped to [0, 1]; back to Stage 3 for ``iterations`` rounds.
+Each cluster ends with its own threshold; its object is the above-threshold Gaussians of the DBSCAN component(s)
+that contain seed Gaussians (searched in the neighbourhood, grown while the component reaches its border).
 Clusters that merge at lower thresholds do not produce duplicate objects: a cluster whose seed is already mostly
 claimed by an earlier (larger) cluster's object is skipped, and objects are kept disjoint.
 """

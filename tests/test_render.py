@@ -191,7 +191,7 @@ def test_cpp_matches_torch_mid_size() -> None:
         outs[b] = out
     for name in ("color", "depth", "alpha"):
         assert_close_reference(getattr(outs["cpp"], name), getattr(outs["torch"], name), 1e-5, name)
-    assert float(outs["cpp"].alpha.mean()) > 0.3
+    assert float(outs["cpp"].alpha.detach().mean()) > 0.3
     for name, gc, gt in zip(PARAM_NAMES, grads["cpp"], grads["torch"]):
         assert relative_error(gc, gt) <= 1e-4, name
 

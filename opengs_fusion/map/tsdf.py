@@ -127,10 +127,16 @@ class TSDFVolume:
         if blocks.shape[0] == 0:
             return
         buf, _ = self.grid.hashmap().find(blocks)
-        buf = buf.to(o3c.int64)
         w = self.grid.attribute("weight")
-        w2 = w.reshape((w.shape[0], -1))  # a view: [block_count, res^3]
-        w2[buf] = w2[buf].clip(0.0, self.config.w_max)
+        if self.device.get_type() == o3c.Device.DeviceType.CPU:
+            # on CPU the attribute tensor shares memory with numpy: clamp the touched blocks in place
+            wn = w.numpy().reshape(w.shape[0], -1)
+            b = buf.numpy().astype(np.int64)
+            wn[b] = np.minimum(wn[b], self.config.w_max)
+        else:
+            b = buf.to(o3c.int64)
+            w2 = w.reshape((w.shape[0], -1))  # a view: [block_count, res^3]
+            w2[b] = w2[b].clip(0.0, self.config.w_max)
 
     # ------------------------------------------------------------------------------------------------------------
     def lookup(self, points: np.ndarray) -> VoxelLookup:
@@ -157,12 +163,16 @@ class TSDFVolume:
         found_np = found.cpu().numpy().astype(bool)
         lin = buf_np * res**3 + loc[:, 0] + res * loc[:, 1] + res * res * loc[:, 2]
         lin_f = lin[found_np]
-        t_all = self.grid.attribute("tsdf").reshape((-1,))
-        w_all = self.grid.attribute("weight").reshape((-1,))
         if lin_f.size:
-            idx = o3c.Tensor(lin_f).to(self.device)
-            tsdf[found_np] = t_all[idx].cpu().numpy() * self.config.truncation
-            weight[found_np] = w_all[idx].cpu().numpy()
+            if self.device.get_type() == o3c.Device.DeviceType.CPU:
+                t_all = self.grid.attribute("tsdf").numpy().reshape(-1)  # shared memory, no copy
+                w_all = self.grid.attribute("weight").numpy().reshape(-1)
+                tsdf[found_np] = t_all[lin_f] * self.config.truncation
+                weight[found_np] = w_all[lin_f]
+            else:
+                idx = o3c.Tensor(lin_f).to(self.device)
+                tsdf[found_np] = self.grid.attribute("tsdf").reshape((-1,))[idx].cpu().numpy() * self.config.truncation
+                weight[found_np] = self.grid.attribute("weight").reshape((-1,))[idx].cpu().numpy()
         observed = weight > 0
         tsdf[~observed] = self.config.truncation
         return VoxelLookup(tsdf=tsdf, weight=weight, observed=observed)

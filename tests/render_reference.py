@@ -55,9 +55,13 @@ def render_reference(
     Sigma = M @ M.transpose(1, 2)
     J = torch.zeros(means.shape[0], 2, 3, dtype=d64)
     J[:, 0, 0] = fx / zs
-    J[:, 0, 2] = -fx * x / zs**2
+    # Jacobian at the clamped position: x/z, y/z limited to the frustum widened by 30 % of the half-FOV
+    tanx, tany = 0.5 * W / fx, 0.5 * H / fy
+    txz = torch.clamp(x / zs, min=-(cx / fx + 0.3 * tanx), max=(W - cx) / fx + 0.3 * tanx)
+    tyz = torch.clamp(y / zs, min=-(cy / fy + 0.3 * tany), max=(H - cy) / fy + 0.3 * tany)
+    J[:, 0, 2] = -fx * txz / zs
     J[:, 1, 1] = fy / zs
-    J[:, 1, 2] = -fy * y / zs**2
+    J[:, 1, 2] = -fy * tyz / zs
     JW = J @ T[:3, :3]
     cov = JW @ Sigma @ JW.transpose(1, 2) + s.eps2d * torch.eye(2, dtype=d64)
     conic = torch.linalg.inv(cov)

@@ -243,3 +243,25 @@ def test_bad_inputs_name_the_argument() -> None:
         render(*good, make_camera(0, 6))
     with pytest.raises(ValueError, match="T_wc"):
         camera_from(np.eye(3), np.eye(3), 8, 6)
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_jacobian_clamp_near_the_camera_plane(backend: str) -> None:
+    """Gaussians just in front of the camera but far to the side (x/z beyond the widened frustum) are rendered with
+    the clamped Jacobian, so they do not smear over the whole image; forward and gradients still match."""
+    cam = make_camera(24, 18)
+    g = torch.Generator().manual_seed(3)
+    n = 12
+    # x/z and y/z in [2, 6] (the widened frustum limit is ~0.9): all clamped, on both sides
+    z = 0.05 + 0.1 * torch.rand(n, generator=g)
+    side = torch.where(torch.rand(n, generator=g) > 0.5, 1.0, -1.0)
+    xz = side * (2 + 4 * torch.rand(n, generator=g))
+    means_off = torch.stack([xz * z, (torch.rand(n, generator=g) - 0.5) * 8 * z, z], -1)
+    far = random_scene(30, seed=4)
+    params = [torch.cat([means_off, far[0]]), torch.cat([torch.randn(n, 4, generator=g), far[1]]),
+              torch.cat([torch.full((n, 3), 0.03), far[2]]), torch.cat([torch.full((n,), 0.9), far[3]]),
+              torch.cat([torch.rand(n, 3, generator=g), far[4]])]  # fmt: skip
+    check_against_reference(backend, params, cam)
+    # without the clamp these would cover the image: with it the image is dominated by the far scene
+    only_off = render(*[p[:n] for p in params], cam, backend=backend)
+    assert float(only_off.alpha.mean()) < 0.5

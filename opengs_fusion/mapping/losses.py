@@ -9,24 +9,45 @@ import torch.nn.functional as F
 
 
 @functools.lru_cache(maxsize=4)
-def _gauss_window(size: int, sigma: float, device: str) -> torch.Tensor:
+def _gauss_1d(size: int, sigma: float, device: str) -> torch.Tensor:
     x = torch.arange(size, dtype=torch.float32, device=device) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]  # [1, 1, s, s]
+    return g / g.sum()
+
+
+@functools.lru_cache(maxsize=16)
+def _band(n: int, size: int, sigma: float, device: str) -> torch.Tensor:
+    """[n, n] banded matrix applying the 1D Gaussian window with zero padding (symmetric)."""
+    g = _gauss_1d(size, sigma, device)
+    i = torch.arange(n, device=device)
+    d = i[None, :] - i[:, None]
+    m = torch.zeros(n, n, device=device)
+    ok = d.abs() <= size // 2
+    m[ok] = g[(d + size // 2)[ok]]
+    return m
+
+
+def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """Separable Gaussian filter of x [C, H, W], zero padding, as two banded matrix products.
+
+    On CPU this is several times faster than conv2d with a single channel, forward and backward.
+    """
+    dev = str(x.device)
+    return _band(x.shape[1], size, sigma, dev) @ (x @ _band(x.shape[2], size, sigma, dev))
 
 
 def ssim(img1: torch.Tensor, img2: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """Mean SSIM of two images float [H, W, 3] in [0, 1] (Gaussian window 11, sigma 1.5; Wang et al. 2004)."""
-    a = img1.permute(2, 0, 1)[:, None]  # [3, 1, H, W]
-    b = img2.permute(2, 0, 1)[:, None]
-    w = _gauss_window(window, sigma, str(a.device))
-    pad = window // 2
-    mu1 = F.conv2d(a, w, padding=pad)
-    mu2 = F.conv2d(b, w, padding=pad)
-    s11 = F.conv2d(a * a, w, padding=pad) - mu1 * mu1
-    s22 = F.conv2d(b * b, w, padding=pad) - mu2 * mu2
-    s12 = F.conv2d(a * b, w, padding=pad) - mu1 * mu2
+    """Mean SSIM of two images float [H, W, 3] in [0, 1] (Gaussian window 11, sigma 1.5; Wang et al. 2004).
+
+    The window is applied as two 1D passes over the five stacked statistics (exactly the 2D Gaussian window).
+    """
+    a = img1.permute(2, 0, 1)  # [3, H, W]
+    b = img2.permute(2, 0, 1)
+    stats = _blur(torch.cat([a, b, a * a, b * b, a * b], 0), window, sigma)
+    mu1, mu2, e11, e22, e12 = stats.split(3, 0)
+    s11 = e11 - mu1 * mu1
+    s22 = e22 - mu2 * mu2
+    s12 = e12 - mu1 * mu2
     c1, c2 = 0.01**2, 0.03**2
     m = ((2 * mu1 * mu2 + c1) * (2 * s12 + c2)) / ((mu1 * mu1 + mu2 * mu2 + c1) * (s11 + s22 + c2))
     return m.mean()

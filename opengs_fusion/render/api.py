@@ -6,7 +6,9 @@ else torch.
 
 Semantics shared by all backends (and checked by the tests against a float64 dense reference):
 - Pixel (u, v) has its centre at (u + 0.5, v + 0.5).
-- 2D covariance = J W Sigma W^T J^T + eps2d * I (low-pass dilation, ``eps2d`` = 0.3 px^2).
+- 2D covariance = J W Sigma W^T J^T + eps2d * I (low-pass dilation, ``eps2d`` = 0.3 px^2), with the Jacobian J
+  evaluated at x/z, y/z clamped to the frustum widened by 30 % of the half-FOV on each side (3DGS / gsplat), so that
+  Gaussians far off-screen close to the camera plane do not get huge footprints; gradients through the clamp are 0.
 - Gaussians with camera z <= ``near`` are culled.
 - Extent: a Gaussian covers the pixels within ``min(extent_sigma, sqrt(2 ln(opacity / min_alpha)))`` standard
   deviations of its 2D mean (opacity-aware 3-sigma extent); a Gaussian whose opacity < min_alpha covers nothing.

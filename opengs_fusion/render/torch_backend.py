@@ -45,6 +45,15 @@ class Projected:
     visible: torch.Tensor
 
 
+def clamp_xy(xz: torch.Tensor, yz: torch.Tensor, fx, fy, cx, cy, W: int, H: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """x/z and y/z clamped to the frustum widened by 30 % of the half-FOV (3DGS / gsplat), for the Jacobian only."""
+    tanx, tany = 0.5 * W / fx, 0.5 * H / fy
+    return (
+        torch.clamp(xz, min=-(cx / fx + 0.3 * tanx), max=(W - cx) / fx + 0.3 * tanx),
+        torch.clamp(yz, min=-(cy / fy + 0.3 * tany), max=(H - cy) / fy + 0.3 * tany),
+    )
+
+
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """[N, 4] quaternions (w, x, y, z), normalised here (differentiably) -> [N, 3, 3] rotations."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-30)
@@ -84,7 +93,8 @@ def project(
     M = Rm * scales.to(d64)[:, None, :]
     Sigma = M @ M.transpose(1, 2)
     zero = torch.zeros_like(zs)
-    J = torch.stack([fx / zs, zero, -fx * x / zs**2, zero, fy / zs, -fy * y / zs**2], -1).reshape(-1, 2, 3)
+    txz, tyz = clamp_xy(x / zs, y / zs, fx, fy, cx, cy, W, H)
+    J = torch.stack([fx / zs, zero, -fx * txz / zs, zero, fy / zs, -fy * tyz / zs], -1).reshape(-1, 2, 3)
     JW = J @ T[:3, :3]
     cov = JW @ Sigma @ JW.transpose(1, 2)
     a = cov[:, 0, 0] + settings.eps2d

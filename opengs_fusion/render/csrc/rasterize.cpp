@@ -88,6 +88,21 @@ struct ProjDetail {
   double conic[3];
 };
 
+// Clamp x/z, y/z to the frustum widened by 30 % of the half-FOV (as gsplat). Returns bit 1 / bit 2 when x / y clip.
+inline int clamp_xy(const Settings& s, double xz, double yz, double& cxz, double& cyz) {
+  const double tanx = 0.5 * s.W / s.fx, tany = 0.5 * s.H / s.fy;
+  const double xpos = (s.W - s.cx) / s.fx + 0.3 * tanx, xneg = s.cx / s.fx + 0.3 * tanx;
+  const double ypos = (s.H - s.cy) / s.fy + 0.3 * tany, yneg = s.cy / s.fy + 0.3 * tany;
+  int clip = 0;
+  cxz = xz;
+  cyz = yz;
+  if (xz > xpos) { cxz = xpos; clip |= 1; }
+  if (xz < -xneg) { cxz = -xneg; clip |= 1; }
+  if (yz > ypos) { cyz = ypos; clip |= 2; }
+  if (yz < -yneg) { cyz = -yneg; clip |= 2; }
+  return clip;
+}
+
 // Returns false when the Gaussian is culled (behind near, opacity < min_alpha, degenerate).
 inline bool project_one(const Settings& s, const float* m, const float* q, const float* sc, float o, ProjDetail& d,
                         double& u, double& v, double& kk) {
@@ -109,7 +124,11 @@ inline bool project_one(const Settings& s, const float* m, const float* q, const
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
       d.Sig[3 * i + j] = d.M[3 * i] * d.M[3 * j] + d.M[3 * i + 1] * d.M[3 * j + 1] + d.M[3 * i + 2] * d.M[3 * j + 2];
-  const double J[6] = {s.fx / z, 0.0, -s.fx * x / (z * z), 0.0, s.fy / z, -s.fy * y / (z * z)};
+  // Jacobian at the view-frustum-clamped position (3DGS / gsplat): x/z and y/z limited to 1.3x the half-FOV, so
+  // Gaussians far off-screen near the camera plane do not get huge footprints.
+  double txz, tyz;
+  clamp_xy(s, x / z, y / z, txz, tyz);
+  const double J[6] = {s.fx / z, 0.0, -s.fx * txz / z, 0.0, s.fy / z, -s.fy * tyz / z};
   for (int i = 0; i < 2; ++i)
     for (int j = 0; j < 3; ++j)
       d.Tm[3 * i + j] = J[3 * i] * T[j] + J[3 * i + 1] * T[4 + j] + J[3 * i + 2] * T[8 + j];
@@ -652,9 +671,21 @@ std::vector<torch::Tensor> rasterize_backward(
       for (int j = 0; j < 3; ++j)
         gJ[3 * i + j] = gT[3 * i] * Tw[4 * j] + gT[3 * i + 1] * Tw[4 * j + 1] + gT[3 * i + 2] * Tw[4 * j + 2];
     const double z2 = z * z, z3 = z2 * z;
-    gpc[0] += gJ[2] * (-fx / z2);
-    gpc[1] += gJ[5] * (-fy / z2);
-    gpc[2] += gJ[0] * (-fx / z2) + gJ[2] * (2 * fx * x / z3) + gJ[4] * (-fy / z2) + gJ[5] * (2 * fy * y / z3);
+    double txz, tyz;
+    const int clip = clamp_xy(s, x / z, y / z, txz, tyz);
+    gpc[2] += gJ[0] * (-fx / z2) + gJ[4] * (-fy / z2);
+    if (clip & 1) {
+      gpc[2] += gJ[2] * (fx * txz / z2);  // J02 = -fx L / z with L constant
+    } else {
+      gpc[0] += gJ[2] * (-fx / z2);
+      gpc[2] += gJ[2] * (2 * fx * x / z3);
+    }
+    if (clip & 2) {
+      gpc[2] += gJ[5] * (fy * tyz / z2);
+    } else {
+      gpc[1] += gJ[5] * (-fy / z2);
+      gpc[2] += gJ[5] * (2 * fy * y / z3);
+    }
     for (int j = 0; j < 3; ++j)
       dm[3 * g + j] = static_cast<float>(Tw[j] * gpc[0] + Tw[4 + j] * gpc[1] + Tw[8 + j] * gpc[2]);
     // Sigma = M M^T: dL/dM = 2 gSig M (gSig symmetric)

@@ -1,0 +1,166 @@
+"""``opengs-fusion query MAP "text" [--mode adaptive|fixed|topk] [--judge offline|openai] [--save]``.
+
+MAP is a checkpoint written by ``opengs-fusion map`` (``OUT/map.ckpt``) or the folder that holds ``map.ckpt``.
+Prints one JSON object on stdout::
+
+    {"query": "chair", "mode": "adaptive", "objects": [{"id", "query", "center": [x, y, z], "size": [l, w, h],
+     "rotation_rpy": [r, p, y], "num_gaussians", "threshold", "score", "threshold_source"}], "judge_calls": ...}
+
+Boxes are in the world frame (metres, radians). ``--save`` adds the objects to the checkpoint's object registry
+(re-running a query replaces that query's earlier objects) and rewrites the checkpoint atomically, so
+``opengs-fusion edit MAP "move the chair 1 m left"`` finds them.
+
+Text encoder: the same family as the map's region embeddings. It is read from the checkpoint's
+``extra["semantics"]`` (``{"kind": "oracle", "prompt": ...}``, ``{"kind": "onnx", "clip_dir": ...}`` or
+``{"kind": "open_clip", "clip_dir": ..., "model": ...}``); when nothing is recorded the label oracle's encoder
+(all-MiniLM-L6-v2 with the default prompt) is assumed. ``--clip-dir`` overrides the recorded folder. The encoder's
+dimension must equal the map's embedding dimension.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from opengs_fusion.io.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from opengs_fusion.query.engine import MODES
+from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
+from opengs_fusion.semantics.base import TextEncoder
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "map.ckpt"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map", help="map checkpoint (OUT/map.ckpt) or the folder holding map.ckpt")
+    parser.add_argument("text", help='the object to find, e.g. "chair", "trash bin"')
+    parser.add_argument("--mode", choices=MODES, default="adaptive",
+                        help="adaptive (MLLM-assisted thresholds, default), fixed (--threshold) or topk (--k)")
+    parser.add_argument("--judge", choices=("offline", "openai"), default="offline",
+                        help="who picks thresholds in adaptive mode: offline (no network) or an OpenAI-compatible "
+                             "MLLM (--base-url, --model, --api-key-env)")
+    parser.add_argument("--threshold", type=float, default=None, help="threshold of --mode fixed (default 0.6)")
+    parser.add_argument("--k", type=int, default=None, help="Gaussians kept by --mode topk (default 2000)")
+    parser.add_argument("--base-url", default=OpenAIJudgeConfig.base_url, help="OpenAI-compatible API root")
+    parser.add_argument("--model", default=OpenAIJudgeConfig.model, help="MLLM model name")
+    parser.add_argument("--api-key-env", default=OpenAIJudgeConfig.api_key_env,
+                        help="NAME of the environment variable holding the API key (unset -> no key sent)")
+    parser.add_argument("--mllm-timeout", type=float, default=OpenAIJudgeConfig.timeout,
+                        help="seconds per MLLM request")
+    parser.add_argument("--mllm-retries", type=int, default=OpenAIJudgeConfig.max_retries,
+                        help="retries of a failing MLLM request")
+    parser.add_argument("--clip-dir", default=None, help="CLIP model location (overrides the one recorded in MAP)")
+    parser.add_argument("--save", action="store_true", help="add the objects to MAP's object registry (atomic)")
+
+
+def resolve_map_path(text: str) -> Path:
+    """MAP argument -> checkpoint file; ValueError naming the path when it does not exist."""
+    p = Path(text)
+    if p.is_dir():
+        p = p / CHECKPOINT_NAME
+        if not p.is_file():
+            raise ValueError(f"{text}: folder has no {CHECKPOINT_NAME} (write one with `opengs-fusion map`)")
+        return p
+    if not p.exists():
+        raise ValueError(f"{text}: no such map checkpoint or folder")
+    return p
+
+
+def semantics_record(ckpt: Checkpoint) -> dict:
+    """The extractor record of a checkpoint (``extra["semantics"]``), default ``{"kind": "oracle"}``."""
+    extra = ckpt.extra if isinstance(ckpt.extra, dict) else {}
+    rec = extra.get("semantics")
+    if isinstance(rec, str):
+        rec = {"kind": rec}
+    if not isinstance(rec, dict) or not rec.get("kind"):
+        return {"kind": "oracle"}
+    return dict(rec)
+
+
+def build_query_encoder(record: dict, clip_dir: str | None = None) -> TextEncoder:
+    """The query-side text encoder matching the map's region embeddings (see the module docstring)."""
+    from opengs_fusion.semantics.factory import build_text_encoder
+    from opengs_fusion.semantics.oracle import OracleConfig
+
+    kind = str(record.get("kind"))
+    if kind == "none":
+        raise ValueError("the map was built without semantics (--semantics none): nothing to query")
+    if kind == "oracle":
+        prompt = record.get("prompt")
+        cfg = OracleConfig(prompt=prompt) if isinstance(prompt, str) else OracleConfig()
+        return build_text_encoder("oracle", oracle_config=cfg)
+    if kind in ("onnx", "open_clip"):
+        folder = clip_dir or record.get("clip_dir")
+        if not folder:
+            raise ValueError(f"the map was built with {kind} embeddings but no CLIP location is recorded: "
+                             "pass --clip-dir")
+        model = record.get("model")
+        kw = {"open_clip_model": str(model)} if kind == "open_clip" and model else {}
+        return build_text_encoder(kind, clip_dir=folder, **kw)  # type: ignore[arg-type]
+    raise ValueError(f"unknown semantics kind {kind!r} recorded in the map")
+
+
+def build_judge(args: argparse.Namespace):
+    """OfflineJudge or OpenAIJudge from the CLI flags."""
+    from opengs_fusion.query.judges import OfflineJudge, OpenAIJudge
+
+    if args.judge == "offline":
+        return OfflineJudge()
+    if args.mllm_retries < 0 or args.mllm_timeout <= 0:
+        raise ValueError("--mllm-retries must be >= 0 and --mllm-timeout > 0")
+    cfg = OpenAIJudgeConfig(base_url=args.base_url.rstrip("/"), model=args.model, api_key_env=args.api_key_env,
+                            timeout=float(args.mllm_timeout), max_retries=int(args.mllm_retries))
+    return OpenAIJudge(cfg)
+
+
+def run(args: argparse.Namespace) -> int:
+    from opengs_fusion.commands.export import registry_of
+    from opengs_fusion.query.engine import QueryEngine
+    from opengs_fusion.query.judges import JudgeError
+
+    text = (args.text or "").strip()
+    if not text:
+        raise ValueError("empty query text")
+    path = resolve_map_path(args.map)
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError:
+        raise
+    except (OSError, EOFError) as e:
+        raise ValueError(f"{path}: cannot read the map checkpoint ({type(e).__name__})") from None
+    snap = ckpt.hmap.snapshot()
+    if len(snap.semantics) == 0:
+        raise ValueError(f"{path}: the map has no semantic voxels (mapped with --semantics none?): nothing to query")
+    if len(snap.gaussians) == 0:
+        raise ValueError(f"{path}: the map has no Gaussians")
+    encoder = build_query_encoder(semantics_record(ckpt), args.clip_dir)
+    d_map = int(snap.semantics.embeddings.shape[1])
+    if int(encoder.dim) != d_map:
+        raise ValueError(f"{path}: the map's embeddings have D={d_map} but the query encoder "
+                         f"({semantics_record(ckpt)['kind']}) has D={encoder.dim}; map and query need the same model")
+    engine = QueryEngine(encoder, judge=build_judge(args) if args.mode == "adaptive" else None)
+    try:
+        result = engine.query(snap, text, mode=args.mode, threshold=args.threshold, k=args.k)
+    except JudgeError as e:
+        raise ValueError(f"judge failed: {str(e).strip().splitlines()[0] if str(e).strip() else 'unreachable'}"
+                         ) from None
+    out = result.to_json()
+    for o, j in zip(result.objects, out["objects"]):
+        j["threshold_source"] = o.threshold_source
+    if args.save:
+        registry = registry_of(ckpt)
+        ids = registry.add_result(result.objects)
+        for j, oid in zip(out["objects"], ids):
+            j["id"] = int(oid)
+        save_checkpoint(path, ckpt.hmap, mapper_config=ckpt.mapper_config, mapper_state=ckpt.mapper_state,
+                        objects=registry, history=ckpt.history, extra=ckpt.extra)
+        print(f"saved {len(ids)} object(s) to {path}", file=sys.stderr)
+    print(json.dumps(out))
+    return 0
+
+
+__all__ = ["add_arguments", "run", "resolve_map_path", "semantics_record", "build_query_encoder", "build_judge"]

@@ -123,7 +123,10 @@ def run(args: argparse.Namespace) -> int:
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     from opengs_fusion.io.checkpoint import save_checkpoint
 
-    save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state())
+    semantics_info = {"kind": args.semantics, "clip_dir": args.clip_dir, "sam_dir": args.sam_dir,
+                      "dim": mapper.map.semantics.dim}
+    save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state(),
+                    extra={"semantics": semantics_info, "format": args.format, "data": str(args.data)})
     st = mapper.map.stats()
     summary = {
         "frames": n,

@@ -1,0 +1,73 @@
+"""`opengs-fusion map` end to end: outputs, bad input, and resume == uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from opengs_fusion.cli import main
+from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource, write_synthetic
+from opengs_fusion.io.checkpoint import load_checkpoint
+
+
+@pytest.fixture(scope="module")
+def room_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("room") / "room"
+    write_synthetic(SyntheticSource(SyntheticConfig(num_frames=30, width=96, height=72)), out)
+    return out
+
+
+def _map(room: Path, out: Path, *extra: str) -> int:
+    return main(["map", "--data", str(room), "--format", "synthetic", "--out", str(out), "--no-progress",
+                 "--iters", "4", "--keyframe-every", "5", *extra])  # fmt: skip
+
+
+def test_map_writes_mesh_checkpoint_and_summary(room_dir: Path, tmp_path: Path) -> None:
+    assert _map(room_dir, tmp_path / "run", "--semantics", "oracle") == 0
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["frames"] == 30 and summary["keyframes"] >= 6
+    assert summary["gaussians"] > 100 and summary["semantic_voxels"] > 100 and summary["mesh_triangles"] > 1000
+    assert (tmp_path / "run" / "mesh.ply").stat().st_size > 10000
+    ck = load_checkpoint(tmp_path / "run" / "map.ckpt")
+    assert len(ck.hmap.gaussians) == summary["gaussians"]
+    assert ck.extra["semantics"]["kind"] == "oracle" and ck.extra["semantics"]["dim"] == 384
+
+
+def test_resume_gives_the_same_map_as_an_uninterrupted_run(room_dir: Path, tmp_path: Path) -> None:
+    assert _map(room_dir, tmp_path / "full") == 0
+    assert _map(room_dir, tmp_path / "half", "--max-frames", "17") == 0
+    assert _map(room_dir, tmp_path / "resumed", "--resume", str(tmp_path / "half" / "map.ckpt")) == 0
+    a = load_checkpoint(tmp_path / "full" / "map.ckpt").hmap
+    b = load_checkpoint(tmp_path / "resumed" / "map.ckpt").hmap
+    assert a.tsdf.frames_integrated == b.tsdf.frames_integrated == 30
+    assert len(a.keyframes) == len(b.keyframes)
+    ga, gb = a.gaussians.to_arrays(), b.gaussians.to_arrays()
+    np.testing.assert_array_equal(ga.ids, gb.ids)
+    for name in ("means", "quats", "scales", "opacities", "colors"):
+        np.testing.assert_allclose(getattr(ga, name), getattr(gb, name), atol=1e-5, err_msg=name)
+    sa, sb = a.tsdf.state_arrays(), b.tsdf.state_arrays()
+    order_a = np.lexsort(sa["block_keys"].T)
+    order_b = np.lexsort(sb["block_keys"].T)
+    np.testing.assert_array_equal(sa["block_keys"][order_a], sb["block_keys"][order_b])
+    np.testing.assert_allclose(sa["tsdf"][order_a], sb["tsdf"][order_b], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--data", "/nonexistent/room", "--format", "synthetic"], "/nonexistent/room"),
+        (["--data", "{room}", "--format", "replica"], "results"),
+        (["--data", "{room}", "--format", "synthetic", "--resize", "12"], "320x240"),
+        (["--data", "{room}", "--format", "synthetic", "--resume", "{room}/meta.json"], "meta.json"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_reason(room_dir: Path, tmp_path: Path, capsys, argv, message) -> None:
+    argv = [a.format(room=room_dir) for a in argv]
+    code = main(["map", *argv, "--out", str(tmp_path / "o"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err[-1].startswith("error: ") and message in err[-1]
+    assert "Traceback" not in "\n".join(err)

@@ -63,7 +63,9 @@ def backproject(
 
 
 def gicp_covariances(
-    points: np.ndarray, z: np.ndarray, k: int = 10, min_scale: float = 1e-3, max_scale: float = 0.25
+    points: np.ndarray, z: np.ndarray, k: int = 10, min_scale: float = 1e-3, max_scale: float = 0.25,
+    shrink: bool = True,
+    factor: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """G-ICP-style Gaussian shapes from the k nearest neighbours (GS-ICP SLAM's initialisation).
 
@@ -73,6 +75,8 @@ def gicp_covariances(
     Args:
         points: float [P, 3] world metres. z: float [P] camera depth (metres).
         k: neighbours (10). min_scale, max_scale: clamp of the resulting std-devs (metres; assumption).
+        shrink: apply the depth-dependent shrink (GS-ICP); without it the std-devs are the neighbour spread.
+        factor: multiplies the std-devs after the shrink.
     Returns:
         (rotations float32 [P, 3, 3] local-to-world, scales float32 [P, 3] metres).
     """
@@ -90,8 +94,10 @@ def gicp_covariances(
     U, s, _ = np.linalg.svd(C)
     det = np.linalg.det(U)
     U[:, :, 2] *= np.where(det < 0, -1.0, 1.0)[:, None]
-    scale = np.sqrt(np.maximum(s, 0.0)) / np.maximum(2.0 * np.asarray(z, np.float64) ** 1.5, 1.0)[:, None]
-    scale = np.clip(scale, min_scale, max_scale)
+    scale = np.sqrt(np.maximum(s, 0.0))
+    if shrink:
+        scale = scale / np.maximum(2.0 * np.asarray(z, np.float64) ** 1.5, 1.0)[:, None]
+    scale = np.clip(scale * factor, min_scale, max_scale)
     return U.astype(np.float32), scale.astype(np.float32)
 
 

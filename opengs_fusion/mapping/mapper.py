@@ -42,6 +42,8 @@ class MapperConfig:
         keyframe_rotation_deg: ... or turned this much (degrees; assumption: 20).
         downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 8).
         knn: neighbours for the G-ICP covariance (10).
+        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does.
+        min_scale: smallest initial std-dev, metres (assumption: 1 mm; the surface-normal axis is clamped to it).
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
@@ -72,6 +74,9 @@ class MapperConfig:
     keyframe_rotation_deg: float = 20.0
     downsample: int = 8
     knn: int = 10
+    scale_shrink: bool = True
+    scale_factor: float = 1.0
+    min_scale: float = 1e-3
     init_opacity: float = 0.5
     tsdf_gating: bool = True
     gamma: float | None = None
@@ -232,7 +237,8 @@ class Mapper:
             info.semantic_points = int(ok.sum())
         cand = pts.select(gate)
         # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
-        R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn)
+        R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
+                                        factor=c.scale_factor)
         R_c, s_c = R_all[gate], s_all[gate]
         with m.lock:
             existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)

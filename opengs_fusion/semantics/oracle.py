@@ -46,15 +46,31 @@ _TAG_VIEW = 3
 class OracleConfig:
     """Ambiguity knobs of the label oracle (all assumptions: the paper's pipeline uses real SAM + CLIP).
 
-    Defaults are chosen so that the similarity of a fused voxel to its own class text is roughly 0.55-0.9 with a
+    Defaults are chosen so that the similarity of a fused voxel to its own class text varies with a
     class-dependent spread, and neighbouring / semantically close classes score high too, which leaves a clear gap
     between the best single global threshold and per-class best thresholds (what adaptive thresholding exploits).
     Set every strength to 0 (``OracleConfig.exact()``) for clean ground-truth embeddings.
 
-    Measured on a 2D proxy (a 600x300 room layout of 20 instances / 18 classes, 60 random 220x150 views, per-pixel
-    confidence-weighted fusion, per-query min-max, class-name queries; seeds 0/1/2): best global threshold mIoU
-    69.7 / 60.8 / 79.9, per-class best thresholds 81.1 / 70.4 / 87.1 (gap 11.4 / 9.5 / 7.2 points), own-class
-    cosine 0.64-0.93 (mean 0.81). Raise ``confusion``, ``context_mix`` or ``class_spread`` for a larger gap.
+    Defaults measured on the real 3D map (benchmarks/bench_semantics.py protocol: 300-frame 320x240 synthetic
+    rooms, the Mapper's own semantic fusion of every gated keyframe point, GT labels transferred to semantic voxels
+    by majority within one voxel, one class-name query per class with >= 20 labelled voxels, per-query min-max,
+    thresholds 0..1 step 0.01). mIoU of the best single global threshold vs each class's own best threshold,
+    seeds 0 / 1 / 2 / 3:
+
+    - previous defaults (atypicality 0.6, confusion 0.6, context_mix 0.3, view_noise 0.25): global best
+      60.0 / 60.6 / 72.4 / 75.8, per-class best 69.5 / 69.8 / 75.9 / 82.5, gap 9.5 / 9.2 / 3.4 / 6.7 (mean 7.2).
+    - these defaults (atypicality 0.4, confusion 0.9, context_mix 0.3, view_noise 0.15): global best
+      54.8 / 49.0 / 61.5 / 67.3, per-class best 68.4 / 63.6 / 68.8 / 75.4, gap 13.7 / 14.6 / 7.4 / 8.1 (mean 10.9).
+    - context_mix 0.5 on top of these: gap 20.8 / 16.2 / 6.5 / 8.5 (mean 13.0), but then small regions next to
+      large ones (a bin on the floor) are no longer closer to their own class text than to the others by 0.1
+      (tests/test_semantics.py), so it is not the default.
+
+    Class confusion and context mixing are what make the per-class best thresholds differ; larger atypicality or
+    instance spread lowers every class's IoU without widening the gap. The gap depends on the room: seeds 2 and 3
+    draw weak confusers for most classes; with every setting that keeps the test above, seed 2 stays below 10
+    points (best 7.4) and seed 3 reaches 10.8 only with confusion 0.8 (where seed 0 drops to 7.5).
+    The 2D proxy used for the previous defaults (gap 7-11 points) overestimated the 3D gap.
+    Raise ``confusion`` or ``context_mix`` for a larger gap.
 
     Attributes:
         seed: master seed; instance offsets use ``(seed, instance_id)``, class spread ``(seed, class_id)`` and the
@@ -62,16 +78,17 @@ class OracleConfig:
         prompt: template applied to the class name (and, by the text encoder, to queries). Default
             ``"a photo of a {}"``.
         atypicality: base norm ``a`` of the per-instance offset relative to the unit class embedding (cosine to the
-            own class text = 1 / sqrt(1 + a^2)). Default 0.6.
+            own class text = 1 / sqrt(1 + a^2)). Default 0.4 (measured, see above).
         class_spread: per-class multiplier on ``atypicality`` drawn uniformly in ``[1 - s, 1 + s]``. Default 0.6.
         instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]``. Default 0.5.
         confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn uniformly in
-            ``[0, confusion]`` per class). Default 0.6.
-        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.3.
+            ``[0, confusion]`` per class). Default 0.9 (measured, see above).
+        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.3
+            (measured, see above).
         context_jitter: per-view, per-region relative jitter of ``context_mix`` (uniform in ``[1 - j, 1 + j]``).
             Default 0.5.
         adjacency_px: masks closer than this many pixels (horizontally/vertically) count as touching. Default 2.
-        view_noise: norm of the per-view isotropic noise vector added before normalisation. Default 0.25.
+        view_noise: norm of the per-view isotropic noise vector added before normalisation. Default 0.15 (measured).
         bleed_px: maximum dilation (pixels) of a region into its neighbours per view; the radius is drawn in
             ``[0, bleed_px]`` per region and view. Default 3.
         small_region_frac: regions smaller than this fraction of the image get a lower confidence. Default 0.005.
@@ -83,14 +100,14 @@ class OracleConfig:
 
     seed: int = 0
     prompt: str = DEFAULT_PROMPT
-    atypicality: float = 0.6
+    atypicality: float = 0.4
     class_spread: float = 0.6
     instance_spread: float = 0.5
-    confusion: float = 0.6
+    confusion: float = 0.9
     context_mix: float = 0.3
     context_jitter: float = 0.5
     adjacency_px: int = 2
-    view_noise: float = 0.25
+    view_noise: float = 0.15
     bleed_px: int = 3
     small_region_frac: float = 0.005
     small_penalty: float = 0.5

@@ -35,11 +35,47 @@ def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     return _band(x.shape[1], size, sigma, dev) @ (x @ _band(x.shape[2], size, sigma, dev))
 
 
-def ssim(img1: torch.Tensor, img2: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+class _FusedSSIM(torch.autograd.Function):
+    """SSIM with the C++ kernel (render/csrc/ssim.h); differentiable w.r.t. the first image only."""
+
+    @staticmethod
+    def forward(ctx, img1: torch.Tensor, img2: torch.Tensor, window: int, sigma: float) -> torch.Tensor:
+        from opengs_fusion.render.cpp_backend import load_extension
+
+        ext = load_extension()
+        want = img1.requires_grad
+        out = ext.ssim(img1.detach(), img2.detach(), window, sigma, want, 1.0)
+        if want:
+            ctx.save_for_backward(out[1])
+        return out[0].to(img1.dtype).reshape(())
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
+        (g,) = ctx.saved_tensors
+        return g * grad_out, None, None, None
+
+
+def _fused_available(img1: torch.Tensor, img2: torch.Tensor) -> bool:
+    if img1.device.type != "cpu" or img2.requires_grad or img1.dtype != torch.float32:
+        return False
+    try:
+        from opengs_fusion.render.cpp_backend import load_extension
+
+        return hasattr(load_extension(), "ssim")
+    except RuntimeError:
+        return False
+
+
+def ssim(img1: torch.Tensor, img2: torch.Tensor, window: int = 11, sigma: float = 1.5,
+         fused: bool | None = None) -> torch.Tensor:
     """Mean SSIM of two images float [H, W, 3] in [0, 1] (Gaussian window 11, sigma 1.5; Wang et al. 2004).
 
-    The window is applied as two 1D passes over the five stacked statistics (exactly the 2D Gaussian window).
+    On CPU the fused C++ kernel (analytic gradient w.r.t. ``img1``) is used when it builds; otherwise the window is
+    applied as two 1D passes (banded matrix products) over the five stacked statistics, exactly the 2D window.
+    ``fused`` forces one path (None = automatic).
     """
+    if fused or (fused is None and _fused_available(img1, img2)):
+        return _FusedSSIM.apply(img1, img2, window, sigma)
     a = img1.permute(2, 0, 1)  # [3, H, W]
     b = img2.permute(2, 0, 1)
     stats = _blur(torch.cat([a, b, a * a, b * b, a * b], 0), window, sigma)

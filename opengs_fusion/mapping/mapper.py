@@ -40,23 +40,27 @@ class MapperConfig:
         keyframe_translation: also a keyframe when the camera moved this far (metres) since the last one
             (assumption: 0.3).
         keyframe_rotation_deg: ... or turned this much (degrees; assumption: 20).
-        downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 8).
+        downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 4, which 320x240 input needs for
+            detail: 8 gave 29.0 dB vs 30.2 dB at 4 on the synthetic room).
         knn: neighbours for the G-ICP covariance (10).
-        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does.
+        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; GS-ICP
+            samples far denser, and with our sampling stride the shrunk Gaussians leave 80 % of the pixels
+            uncovered: measured on the synthetic room, 60 frames, PSNR 17.6 dB with vs 29.0 dB without).
         min_scale: smallest initial std-dev, metres (assumption: 1 mm; the surface-normal axis is clamped to it).
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
         w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
             fused first, so a higher value would discard the first keyframe).
-        overlap_radius: reject a new Gaussian when an existing centre is this close (assumption: voxel / 2;
-            None = that).
-        max_per_voxel: at most M Gaussians per voxel (assumption: 8).
+        overlap_radius: reject a new Gaussian when an existing centre is this close (metres; assumption:
+            0.02 = 0.4 voxel; None = voxel / 2).
+        max_per_voxel: at most M Gaussians per voxel (assumption: 16).
         prune_theta: prune Gaussians in voxels whose TSDF < theta (assumption: -truncation / 2; None = that).
         prune_min_opacity: prune below this opacity (0.005).
         prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
-        iters_new: optimisation iterations on the new keyframe (assumption: 8).
-        iters_window: further iterations on random keyframes of the window (assumption: 12).
+        iters_new: optimisation iterations on the new keyframe (assumption: 10).
+        iters_window: further iterations on random keyframes of the window (assumption: 20; 15 + 25 gave
+            32.4 dB vs 30.2 dB for 8 + 12 on 60 synthetic frames, at about half the speed).
         window_size: the window is the last W keyframes (assumption: 12).
         adam: learning rates (GS-ICP's).
         loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
@@ -72,22 +76,22 @@ class MapperConfig:
     keyframe_every: int = 10
     keyframe_translation: float = 0.3
     keyframe_rotation_deg: float = 20.0
-    downsample: int = 8
+    downsample: int = 4
     knn: int = 10
-    scale_shrink: bool = True
+    scale_shrink: bool = False
     scale_factor: float = 1.0
     min_scale: float = 1e-3
     init_opacity: float = 0.5
     tsdf_gating: bool = True
     gamma: float | None = None
     w_min: float = 1.0
-    overlap_radius: float | None = None
-    max_per_voxel: int = 8
+    overlap_radius: float | None = 0.02
+    max_per_voxel: int = 16
     prune_theta: float | None = None
     prune_min_opacity: float = 0.005
     prune_max_scale: float = 0.3
-    iters_new: int = 8
-    iters_window: int = 12
+    iters_new: int = 10
+    iters_window: int = 20
     window_size: int = 12
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
     loss_l1: float = 0.8

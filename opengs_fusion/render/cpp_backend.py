@@ -23,7 +23,7 @@ from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
 
 _LOG = logging.getLogger(__name__)
 _CSRC = Path(__file__).resolve().parent / "csrc"
-_SOURCES = ("rasterize.cpp", "raster_math.h")
+_SOURCES = ("rasterize.cpp", "raster_math.h", "ssim.h")
 _CFLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 _LDFLAGS = ["-fopenmp"]
 

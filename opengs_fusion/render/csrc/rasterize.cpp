@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "raster_math.h"
+#include "ssim.h"
 
 namespace {
 
@@ -720,4 +721,5 @@ std::vector<torch::Tensor> rasterize_backward(
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &rasterize_forward, "Gaussian rasteriser forward (CPU)");
   m.def("backward", &rasterize_backward, "Gaussian rasteriser backward (CPU)");
+  m.def("ssim", &ogsf_ssim::ssim_fwd_bwd, "fused SSIM forward (+ analytic gradient) (CPU)");
 }

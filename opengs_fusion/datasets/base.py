@@ -234,8 +234,254 @@ def resize_frame(frame: Frame, size: tuple[int, int] | None) -> Frame:
     )
 
 
-def warn_skip(source: str, what: str) -> None:
-    """Log and warn once per skipped item (counted by the caller)."""
+def warn_skip(source: str, what: str, stacklevel: int = 3) -> None:
+    """Log and warn once per skipped item (counted by the caller).
+
+    Args:
+        source: loader name (``FrameSource.name``), the message's prefix.
+        what: the skipped item and why.
+        stacklevel: passed to :func:`warnings.warn` (default 3: the code that called the caller).
+    """
     msg = f"{source}: skipping {what}"
     log.warning(msg)
-    warnings.warn(msg, stacklevel=3)
+    warnings.warn(msg, stacklevel=stacklevel)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Per-frame helpers shared by the real-dataset loaders (replica.py, scannet.py, tum.py, sevenscenes.py), so every
+# loader validates frames the same way. registry.py re-exports the ones it used to define.
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameRecord:
+    """One selected frame of a real-dataset loader: found and pose-checked at construction, read when iterating.
+
+    Attributes:
+        index: frame index in the source sequence (``Frame.index``).
+        timestamp: seconds (``Frame.timestamp``).
+        color: colour image path.
+        depth: depth image path.
+        T_wc: float64 [4, 4] checked camera-to-world pose (OpenCV axes, metres).
+    """
+
+    index: int
+    timestamp: float
+    color: Path
+    depth: Path
+    T_wc: np.ndarray
+
+
+def require_dir(path: Path, what: str) -> Path:
+    """Return ``path`` if it is a folder, else raise :class:`DatasetError` naming it and ``what`` it should hold."""
+    if not path.is_dir():
+        raise DatasetError(f"{path}: {what} folder not found")
+    return path
+
+
+def require_file(path: Path, what: str) -> Path:
+    """Return ``path`` if it is a file, else raise :class:`DatasetError` naming it and ``what`` it should hold."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: {what} file not found")
+    return path
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """float64 [3, 3] pinhole K from focal lengths and principal point (pixels)."""
+    vals = (fx, fy, cx, cy)
+    if not all(np.isfinite(v) for v in vals) or fx <= 0 or fy <= 0:
+        raise DatasetError(f"intrinsics (fx, fy, cx, cy) must be finite with fx, fy > 0, got {vals}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def read_intrinsics(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """float64 [3, 3] K: the top-left 3x3 of a matrix text file of ``shape`` (3x3 or 4x4), in pixels.
+
+    Raises:
+        DatasetError: missing/malformed file, or K not finite with positive focal lengths (the message names the
+            file).
+    """
+    K = read_matrix(path, shape)[:3, :3].copy()
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DatasetError(f"{path}: intrinsics must be finite with positive focal lengths")
+    return K
+
+
+def read_depth_m(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:
+    """Read a 16-bit depth PNG and convert to metres.
+
+    Args:
+        path: depth image (single-channel 16-bit PNG).
+        scale: raw units per metre (e.g. 1000 for millimetres).
+        invalid: raw values that mean "no measurement" (set to 0).
+    Returns:
+        float32 [H, W] depth in metres, 0 = invalid.
+    Raises:
+        DatasetError: missing/unreadable file, not single-channel 16-bit, or a median depth outside 0.1-20 m
+            (the message names the file and the scale).
+    """
+    raw = read_image(path)
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise DatasetError(f"{path}: expected a single-channel 16-bit depth image, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / np.float32(scale)
+    for v in invalid:
+        depth[raw == v] = 0.0
+    check_depth_scale(depth, path, scale)
+    return depth
+
+
+def read_rgbd(color: Path, depth: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> tuple[np.ndarray, np.ndarray]:
+    """Read a colour image and its registered depth image of the same size.
+
+    Args:
+        color: colour image path.
+        depth: 16-bit depth PNG path.
+        scale, invalid: as for :func:`read_depth_m`.
+    Returns:
+        ``(rgb, depth)``: uint8 [H, W, 3] RGB and float32 [H, W] metres (0 = invalid).
+    Raises:
+        DatasetError: as :func:`read_image` / :func:`read_depth_m`, or sizes differ (:func:`check_sizes`).
+    """
+    rgb = read_image(color, mode="RGB")
+    depth_m = read_depth_m(depth, scale, invalid)
+    check_sizes(rgb, depth_m, color, depth)
+    return rgb, depth_m
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """Read a single-channel integer label image (instance or class ids) as int32 [H, W] (0 = none)."""
+    raw = read_image(path)
+    if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.integer):
+        raise DatasetError(f"{path}: expected a single-channel integer label image, got {raw.dtype} {raw.shape}")
+    return raw.astype(np.int32)
+
+
+def pose_is_finite(T: np.ndarray) -> bool:
+    """True when every entry of the 4x4 pose is finite."""
+    return bool(np.all(np.isfinite(T)))
+
+
+def check_pose(T: np.ndarray, where: str, tol: float = 1e-2) -> np.ndarray:
+    """Check a finite camera-to-world 4x4 is rigid (orthonormal rotation, det +1, last row 0 0 0 1).
+
+    Args:
+        T: float64 [4, 4] pose (non-finite poses are filtered by the caller before this).
+        where: file/line named in the error.
+        tol: max abs deviation of ``R^T R`` from identity and of the last row (assumption: 1e-2, loose enough for
+            poses printed with few digits).
+    Returns:
+        ``T`` as float64.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    R = T[:3, :3]
+    if (
+        np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol
+        or np.abs(R.T @ R - np.eye(3)).max() > tol
+        or np.linalg.det(R) < 0
+    ):
+        raise DatasetError(f"{where}: pose is not a rigid camera-to-world transform")
+    return T
+
+
+def accept_pose(T: np.ndarray, source: str, skip_what: str, where: str, stacklevel: int = 2) -> np.ndarray | None:
+    """The checked pose of a frame, or ``None`` (after a warning) when it is not finite.
+
+    Args:
+        T: float64 [4, 4] camera-to-world pose as read.
+        source: loader name, for the warning (``"<source>: skipping <skip_what>"``).
+        skip_what: the skipped frame and why, for the warning.
+        where: file/line named in the error of :func:`check_pose`.
+        stacklevel: as for :func:`warnings.warn`, counted from the caller of this function (default 2: the code
+            that constructed the loader).
+    Returns:
+        ``check_pose(T, where)`` for a finite pose; ``None`` for a non-finite one (the caller counts the skip).
+    Raises:
+        DatasetError: finite but not rigid.
+    """
+    if not pose_is_finite(T):
+        warn_skip(source, skip_what, stacklevel=stacklevel + 2)
+        return None
+    return check_pose(T, where)
+
+
+def read_pose_file(path: Path, source: str, index: int, stacklevel: int = 2) -> np.ndarray | None:
+    """Read one frame's 4x4 camera-to-world text file (ScanNet / 7-Scenes) through :func:`accept_pose`.
+
+    Args:
+        path: pose file (16 numbers, row-major).
+        source: loader name, for the warning.
+        index: frame index, for the warning (``"frame <index>: non-finite pose in <path>"``).
+        stacklevel: as for :func:`accept_pose`.
+    Returns:
+        float64 [4, 4] checked pose, or ``None`` (after a warning) when it is not finite.
+    """
+    T = read_matrix(path, (4, 4))
+    return accept_pose(T, source, f"frame {index}: non-finite pose in {path}", str(path), stacklevel=stacklevel + 1)
+
+
+def check_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path) -> None:
+    """Raise :class:`DatasetError` naming both files and sizes (WxH) when colour and depth sizes differ."""
+    if rgb.shape[:2] != depth.shape:
+        raise DatasetError(
+            f"colour {rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but depth {depth_path} is "
+            f"{depth.shape[1]}x{depth.shape[0]}"
+        )
+
+
+def check_mask_size(mask: np.ndarray, depth: np.ndarray, mask_path: Path, depth_path: Path) -> None:
+    """Raise :class:`DatasetError` naming both files when a label image's size differs from the depth's."""
+    if mask.shape != depth.shape:
+        raise DatasetError(
+            f"label image {mask_path} is {mask.shape[1]}x{mask.shape[0]} but depth {depth_path} is "
+            f"{depth.shape[1]}x{depth.shape[0]}"
+        )
+
+
+def finish_frame(frame: Frame, options: SourceOptions, where: str) -> Frame:
+    """Validate a native-size frame, apply ``options.resize`` and validate again."""
+    frame.validate(where)
+    out = resize_frame(frame, options.resize)
+    if out is not frame:
+        out.validate(where)
+    return out
+
+
+def record_frame(
+    r: FrameRecord,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    options: SourceOptions,
+    *,
+    instance_mask: np.ndarray | None = None,
+    class_mask: np.ndarray | None = None,
+) -> Frame:
+    """The validated (and resized, per ``options``) :class:`Frame` of a record.
+
+    Args:
+        r: the record (index, timestamp, pose; its colour path names the frame in errors).
+        rgb: uint8 [H, W, 3]; depth: float32 [H, W] metres; K: float64 [3, 3] pixels (copied).
+        options: loader options (``resize``).
+        instance_mask / class_mask: optional int32 [H, W] labels.
+    """
+    frame = Frame(
+        rgb=rgb,
+        depth=depth,
+        K=K.copy(),
+        T_wc=r.T_wc.copy(),
+        index=r.index,
+        timestamp=r.timestamp,
+        instance_mask=instance_mask,
+        class_mask=class_mask,
+    )
+    return finish_frame(frame, options, str(r.color))
+
+
+def resize_image(arr: np.ndarray, size: tuple[int, int], *, bilinear: bool = False) -> np.ndarray:
+    """Resize to ``size = (width, height)``: bilinear for uint8 colour, else nearest (labels, returned as int32)."""
+    from PIL import Image
+
+    if (arr.shape[1], arr.shape[0]) == tuple(size):
+        return arr
+    if bilinear:
+        return np.array(Image.fromarray(arr).resize(size, Image.BILINEAR))
+    return np.array(Image.fromarray(arr.astype(np.int32)).resize(size, Image.NEAREST), dtype=np.int32)

@@ -14,26 +14,14 @@ Label images are loaded when the first selected frame has one; after that every 
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from opengs_fusion.datasets.base import DatasetError, Frame, SourceOptions, read_image, select_indices, warn_skip
-from opengs_fusion.datasets.registry import (
-    check_mask_size,
-    check_pose,
-    check_sizes,
-    finish_frame,
-    intrinsics_matrix,
-    pose_is_finite,
-    read_depth_m,
-    read_mask,
-    require_dir,
-    require_file,
-)
+from opengs_fusion.datasets import base
+from opengs_fusion.datasets.base import DatasetError, Frame, FrameRecord, SourceOptions
 
 DEFAULT_INTRINSICS: tuple[float, float, float, float] = (600.0, 600.0, 599.5, 339.5)
 """(fx, fy, cx, cy) of the NICE-SLAM Replica renders (their configs/Replica/replica.yaml)."""
@@ -45,14 +33,6 @@ DEPTH_SCALE: float = 6553.5
 _FRAME_RE = re.compile(r"^frame(\d+)\.jpg$")
 
 
-@dataclasses.dataclass(frozen=True)
-class _Record:
-    index: int
-    color: Path
-    depth: Path
-    T_wc: np.ndarray
-
-
 def read_trajectory(path: Path) -> list[np.ndarray]:
     """Parse traj.txt: one float64 [4, 4] camera-to-world per non-empty line (16 numbers, row-major).
 
@@ -60,7 +40,7 @@ def read_trajectory(path: Path) -> list[np.ndarray]:
     file and line on a malformed line.
     """
     poses: list[np.ndarray] = []
-    for n, line in enumerate(require_file(path, "trajectory").read_text().splitlines(), start=1):
+    for n, line in enumerate(base.require_file(path, "trajectory").read_text().splitlines(), start=1):
         if not line.strip():
             continue
         try:
@@ -101,13 +81,13 @@ class ReplicaSource:
         depth_scale: float = DEPTH_SCALE,
         fps: float = 30.0,
     ) -> None:
-        self.root = require_dir(Path(root), "Replica scene")
-        self.results = require_dir(self.root / "results", "Replica results (frame/depth images)")
+        self.root = base.require_dir(Path(root), "Replica scene")
+        self.results = base.require_dir(self.root / "results", "Replica results (frame/depth images)")
         traj_path = self.root / "traj.txt"
         poses = read_trajectory(traj_path)
         self.options = options or SourceOptions()
         self.name = f"replica:{self.root.name}"
-        self.K = intrinsics_matrix(*intrinsics)
+        self.K = base.intrinsics_matrix(*intrinsics)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.depth_scale = float(depth_scale)
         self.fps = float(fps)
@@ -118,19 +98,16 @@ class ReplicaSource:
             raise DatasetError(f"{self.results}: no frame%06d.jpg colour files found")
         if found[-1] >= len(poses):
             raise DatasetError(f"{traj_path}: has {len(poses)} poses but {self.results} has frame{found[-1]:06d}.jpg")
-        self._records: list[_Record] = []
-        for i in select_indices(len(found), self.options):
+        self._records: list[FrameRecord] = []
+        for i in base.select_indices(len(found), self.options):
             idx = found[i]
-            depth = self.results / f"depth{idx:06d}.png"
-            if not depth.is_file():
-                raise DatasetError(f"{depth}: depth file not found")
-            T = poses[idx]
-            if not pose_is_finite(T):
+            depth = base.require_file(self.results / f"depth{idx:06d}.png", "depth")
+            skip_what = f"frame {idx}: non-finite pose on line {idx + 1} of {traj_path}"
+            T = base.accept_pose(poses[idx], self.name, skip_what, f"{traj_path}: pose of frame {idx}")
+            if T is None:
                 self.skipped += 1
-                warn_skip(self.name, f"frame {idx}: non-finite pose on line {idx + 1} of {traj_path}")
                 continue
-            T = check_pose(T, f"{traj_path}: pose of frame {idx}")
-            self._records.append(_Record(idx, self.results / f"frame{idx:06d}.jpg", depth, T))
+            self._records.append(FrameRecord(idx, idx / self.fps, self.results / f"frame{idx:06d}.jpg", depth, T))
         first = self._records[0].index if self._records else 0
         self.has_instances = (self.results / f"instance{first:06d}.png").is_file()
         self.has_classes = (self.results / f"class{first:06d}.png").is_file()
@@ -142,28 +119,18 @@ class ReplicaSource:
         path = self.results / f"{kind}{index:06d}.png"
         if not path.is_file():
             raise DatasetError(f"{path}: {kind} label file not found (other frames of this scene have one)")
-        mask = read_mask(path)
-        check_mask_size(mask, depth, path, depth_path)
+        mask = base.read_mask(path)
+        base.check_mask_size(mask, depth, path, depth_path)
         return mask
 
     def __iter__(self) -> Iterator[Frame]:
         for r in self._records:
-            rgb = read_image(r.color, mode="RGB")
-            depth = read_depth_m(r.depth, self.depth_scale)
-            check_sizes(rgb, depth, r.color, r.depth)
+            rgb, depth = base.read_rgbd(r.color, r.depth, self.depth_scale)
             if (rgb.shape[1], rgb.shape[0]) != self.image_size:
                 raise DatasetError(
                     f"{r.color}: image is {rgb.shape[1]}x{rgb.shape[0]} but the intrinsics are for "
                     f"{self.image_size[0]}x{self.image_size[1]}; pass intrinsics= and image_size="
                 )
-            frame = Frame(
-                rgb=rgb,
-                depth=depth,
-                K=self.K.copy(),
-                T_wc=r.T_wc.copy(),
-                index=r.index,
-                timestamp=r.index / self.fps,
-                instance_mask=self._mask("instance", r.index, depth, r.depth) if self.has_instances else None,
-                class_mask=self._mask("class", r.index, depth, r.depth) if self.has_classes else None,
-            )
-            yield finish_frame(frame, self.options, str(r.color))
+            instances = self._mask("instance", r.index, depth, r.depth) if self.has_instances else None
+            classes = self._mask("class", r.index, depth, r.depth) if self.has_classes else None
+            yield base.record_frame(r, rgb, depth, self.K, self.options, instance_mask=instances, class_mask=classes)

@@ -15,39 +15,13 @@ used: after resizing, colour is treated as registered to depth with the depth K 
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from opengs_fusion.datasets.base import (
-    DatasetError,
-    Frame,
-    SourceOptions,
-    read_image,
-    read_matrix,
-    select_indices,
-    warn_skip,
-)
-from opengs_fusion.datasets.registry import (
-    check_pose,
-    finish_frame,
-    pose_is_finite,
-    read_depth_m,
-    read_mask,
-    require_dir,
-    require_file,
-    resize_image,
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class _Record:
-    index: int
-    color: Path
-    depth: Path
-    T_wc: np.ndarray
+from opengs_fusion.datasets import base
+from opengs_fusion.datasets.base import DatasetError, Frame, FrameRecord, SourceOptions
 
 
 class ScanNetSource:
@@ -73,14 +47,12 @@ class ScanNetSource:
         depth_scale: float = 1000.0,
         fps: float = 30.0,
     ) -> None:
-        self.root = require_dir(Path(root), "ScanNet scan")
-        self.color_dir = require_dir(self.root / "color", "ScanNet colour")
-        self.depth_dir = require_dir(self.root / "depth", "ScanNet depth")
-        self.pose_dir = require_dir(self.root / "pose", "ScanNet pose")
-        k_path = require_file(self.root / "intrinsic" / "intrinsic_depth.txt", "ScanNet depth intrinsics")
-        self.K = read_matrix(k_path, (4, 4))[:3, :3].copy()
-        if not np.all(np.isfinite(self.K)) or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-            raise DatasetError(f"{k_path}: intrinsics must be finite with positive focal lengths")
+        self.root = base.require_dir(Path(root), "ScanNet scan")
+        self.color_dir = base.require_dir(self.root / "color", "ScanNet colour")
+        self.depth_dir = base.require_dir(self.root / "depth", "ScanNet depth")
+        self.pose_dir = base.require_dir(self.root / "pose", "ScanNet pose")
+        k_path = base.require_file(self.root / "intrinsic" / "intrinsic_depth.txt", "ScanNet depth intrinsics")
+        self.K = base.read_intrinsics(k_path, (4, 4))
         self.options = options or SourceOptions()
         self.name = f"scannet:{self.root.name}"
         self.depth_scale = float(depth_scale)
@@ -94,19 +66,15 @@ class ScanNetSource:
         found = sorted(int(p.stem) for p in self.color_dir.glob("*.jpg") if p.stem.isdigit())
         if not found:
             raise DatasetError(f"{self.color_dir}: no %d.jpg colour files found")
-        self._records: list[_Record] = []
-        for i in select_indices(len(found), self.options):
+        self._records: list[FrameRecord] = []
+        for i in base.select_indices(len(found), self.options):
             idx = found[i]
-            depth = self.depth_dir / f"{idx}.png"
-            if not depth.is_file():
-                raise DatasetError(f"{depth}: depth file not found")
-            pose_path = self.pose_dir / f"{idx}.txt"
-            T = read_matrix(pose_path, (4, 4))
-            if not pose_is_finite(T):
+            depth = base.require_file(self.depth_dir / f"{idx}.png", "depth")
+            T = base.read_pose_file(self.pose_dir / f"{idx}.txt", self.name, idx)
+            if T is None:
                 self.skipped += 1
-                warn_skip(self.name, f"frame {idx}: non-finite pose in {pose_path}")
                 continue
-            self._records.append(_Record(idx, self.color_dir / f"{idx}.jpg", depth, check_pose(T, str(pose_path))))
+            self._records.append(FrameRecord(idx, idx / self.fps, self.color_dir / f"{idx}.jpg", depth, T))
 
     def __len__(self) -> int:
         return len(self._records)
@@ -115,21 +83,13 @@ class ScanNetSource:
         path = folder / f"{index}.png"
         if not path.is_file():
             raise DatasetError(f"{path}: label file not found ({folder.name}/ exists, so every frame needs one)")
-        return resize_image(read_mask(path), size)
+        return base.resize_image(base.read_mask(path), size)
 
     def __iter__(self) -> Iterator[Frame]:
         for r in self._records:
-            depth = read_depth_m(r.depth, self.depth_scale)
+            depth = base.read_depth_m(r.depth, self.depth_scale)
             size = (depth.shape[1], depth.shape[0])
-            rgb = resize_image(read_image(r.color, mode="RGB"), size, bilinear=True)
-            frame = Frame(
-                rgb=rgb,
-                depth=depth,
-                K=self.K.copy(),
-                T_wc=r.T_wc.copy(),
-                index=r.index,
-                timestamp=r.index / self.fps,
-                instance_mask=self._mask(self.instance_dir, r.index, size) if self.has_instances else None,
-                class_mask=self._mask(self.class_dir, r.index, size) if self.has_classes else None,
-            )
-            yield finish_frame(frame, self.options, str(r.color))
+            rgb = base.resize_image(base.read_image(r.color, mode="RGB"), size, bilinear=True)
+            instances = self._mask(self.instance_dir, r.index, size) if self.has_instances else None
+            classes = self._mask(self.class_dir, r.index, size) if self.has_classes else None
+            yield base.record_frame(r, rgb, depth, self.K, self.options, instance_mask=instances, class_mask=classes)

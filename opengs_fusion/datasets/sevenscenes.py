@@ -13,44 +13,17 @@ unregistered Kinect cameras; the loader uses one K for both, as the dataset's ow
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
-
-from opengs_fusion.datasets.base import (
-    DatasetError,
-    Frame,
-    SourceOptions,
-    read_image,
-    read_matrix,
-    select_indices,
-    warn_skip,
-)
-from opengs_fusion.datasets.registry import (
-    check_pose,
-    check_sizes,
-    finish_frame,
-    intrinsics_matrix,
-    pose_is_finite,
-    read_depth_m,
-    require_dir,
-)
+from opengs_fusion.datasets import base
+from opengs_fusion.datasets.base import DatasetError, Frame, FrameRecord, SourceOptions
 
 DEFAULT_INTRINSICS: tuple[float, float, float, float] = (585.0, 585.0, 320.0, 240.0)
 """(fx, fy, cx, cy) of the 7-Scenes Kinect when ``camera-intrinsics.txt`` is absent (dataset documentation)."""
 
 _COLOR_RE = re.compile(r"^frame-(\d{6})\.color\.(png|jpg)$")
-
-
-@dataclasses.dataclass(frozen=True)
-class _Record:
-    index: int
-    color: Path
-    depth: Path
-    T_wc: np.ndarray
 
 
 class SevenScenesSource:
@@ -77,7 +50,7 @@ class SevenScenesSource:
         depth_scale: float = 1000.0,
         fps: float = 30.0,
     ) -> None:
-        self.root = require_dir(Path(root), "7-Scenes sequence")
+        self.root = base.require_dir(Path(root), "7-Scenes sequence")
         self.options = options or SourceOptions()
         self.name = f"7scenes:{self.root.name}"
         self.depth_scale = float(depth_scale)
@@ -85,13 +58,11 @@ class SevenScenesSource:
         self.skipped = 0
         k_path = self.root / "camera-intrinsics.txt"
         if intrinsics is not None:
-            self.K = intrinsics_matrix(*intrinsics)
+            self.K = base.intrinsics_matrix(*intrinsics)
         elif k_path.is_file():
-            self.K = read_matrix(k_path, (3, 3))
-            if not np.all(np.isfinite(self.K)) or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-                raise DatasetError(f"{k_path}: intrinsics must be finite with positive focal lengths")
+            self.K = base.read_intrinsics(k_path, (3, 3))
         else:
-            self.K = intrinsics_matrix(*DEFAULT_INTRINSICS)
+            self.K = base.intrinsics_matrix(*DEFAULT_INTRINSICS)
 
         found: dict[int, Path] = {}
         for p in self.root.iterdir():
@@ -104,35 +75,21 @@ class SevenScenesSource:
         if not found:
             raise DatasetError(f"{self.root}: no frame-%06d.color.png|jpg files found (not a 7-Scenes sequence)")
         ordered = sorted(found)
-        self._records: list[_Record] = []
-        for i in select_indices(len(ordered), self.options):
+        self._records: list[FrameRecord] = []
+        for i in base.select_indices(len(ordered), self.options):
             idx = ordered[i]
             stem = self.root / f"frame-{idx:06d}"
-            depth = Path(f"{stem}.depth.png")
-            if not depth.is_file():
-                raise DatasetError(f"{depth}: depth file not found")
-            pose_path = Path(f"{stem}.pose.txt")
-            T = read_matrix(pose_path, (4, 4))
-            if not pose_is_finite(T):
+            depth = base.require_file(Path(f"{stem}.depth.png"), "depth")
+            T = base.read_pose_file(Path(f"{stem}.pose.txt"), self.name, idx)
+            if T is None:
                 self.skipped += 1
-                warn_skip(self.name, f"frame {idx}: non-finite pose in {pose_path}")
                 continue
-            self._records.append(_Record(idx, found[idx], depth, check_pose(T, str(pose_path))))
+            self._records.append(FrameRecord(idx, idx / self.fps, found[idx], depth, T))
 
     def __len__(self) -> int:
         return len(self._records)
 
     def __iter__(self) -> Iterator[Frame]:
         for r in self._records:
-            rgb = read_image(r.color, mode="RGB")
-            depth = read_depth_m(r.depth, self.depth_scale, invalid=(0, 65535))
-            check_sizes(rgb, depth, r.color, r.depth)
-            frame = Frame(
-                rgb=rgb,
-                depth=depth,
-                K=self.K.copy(),
-                T_wc=r.T_wc.copy(),
-                index=r.index,
-                timestamp=r.index / self.fps,
-            )
-            yield finish_frame(frame, self.options, str(r.color))
+            rgb, depth = base.read_rgbd(r.color, r.depth, self.depth_scale, invalid=(0, 65535))
+            yield base.record_frame(r, rgb, depth, self.K, self.options)

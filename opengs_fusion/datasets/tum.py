@@ -14,24 +14,14 @@ counted in ``skipped`` and warned about. Images are not undistorted (freiburg1/2
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from opengs_fusion.datasets.base import DatasetError, Frame, SourceOptions, read_image, select_indices, warn_skip
-from opengs_fusion.datasets.registry import (
-    check_pose,
-    check_sizes,
-    finish_frame,
-    intrinsics_matrix,
-    pose_is_finite,
-    read_depth_m,
-    require_dir,
-    require_file,
-)
+from opengs_fusion.datasets import base
+from opengs_fusion.datasets.base import DatasetError, Frame, FrameRecord, SourceOptions
 
 KNOWN_INTRINSICS: dict[str, tuple[float, float, float, float]] = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -47,15 +37,6 @@ DEPTH_SCALE: float = 5000.0
 _CAMERA_RE = re.compile(r"(?:freiburg|fr)([123])", re.IGNORECASE)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Record:
-    index: int
-    timestamp: float
-    color: Path
-    depth: Path
-    T_wc: np.ndarray
-
-
 def intrinsics_for_folder(name: str) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) for a TUM sequence folder name (``freiburgN``/``frN`` -> that camera, else ROS default)."""
     m = _CAMERA_RE.search(name)
@@ -69,7 +50,7 @@ def read_list(path: Path, columns: int) -> list[list[str]]:
     non-numeric timestamp.
     """
     rows: list[list[str]] = []
-    for n, line in enumerate(require_file(path, "TUM list").read_text().splitlines(), start=1):
+    for n, line in enumerate(base.require_file(path, "TUM list").read_text().splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -140,14 +121,14 @@ class TUMSource:
         max_dt_pose: float = 0.08,
         depth_scale: float = DEPTH_SCALE,
     ) -> None:
-        self.root = require_dir(Path(root), "TUM RGB-D sequence")
+        self.root = base.require_dir(Path(root), "TUM RGB-D sequence")
         rgb_rows = read_list(self.root / "rgb.txt", 2)
         depth_rows = read_list(self.root / "depth.txt", 2)
         gt_path = self.root / "groundtruth.txt"
         gt_rows = read_list(gt_path, 8)
         self.options = options or SourceOptions()
         self.name = f"tum:{self.root.name}"
-        self.K = intrinsics_matrix(*(intrinsics or intrinsics_for_folder(self.root.resolve().name)))
+        self.K = base.intrinsics_matrix(*(intrinsics or intrinsics_for_folder(self.root.resolve().name)))
         self.depth_scale = float(depth_scale)
         self.max_dt_rgb = float(max_dt_rgb)
         self.max_dt_pose = float(max_dt_pose)
@@ -159,8 +140,8 @@ class TUMSource:
         gt = np.array([[float(v) for v in r] for r in gt_rows], dtype=np.float64)
         gt = gt[np.argsort(gt[:, 0], kind="stable")]
 
-        self._records: list[_Record] = []
-        for i in select_indices(len(depth_rows), self.options):
+        self._records: list[FrameRecord] = []
+        for i in base.select_indices(len(depth_rows), self.options):
             td = float(depth_rows[i][0])
             j, dt_rgb = nearest(rgb_t, td)
             if dt_rgb > self.max_dt_rgb:
@@ -176,31 +157,24 @@ class TUMSource:
                     f"(nearest {dt_pose:.3f} s)",
                 )
                 continue
-            T = quat_to_pose(gt[k, 1:4], gt[k, 4:8])
-            if not pose_is_finite(T):
-                self._skip(i, f"non-finite pose at time {gt[k, 0]:.6f} in {gt_path}")
+            skip_what = f"depth frame {i}: non-finite pose at time {gt[k, 0]:.6f} in {gt_path}"
+            where = f"{gt_path}: pose at time {gt[k, 0]:.6f}"
+            T = base.accept_pose(quat_to_pose(gt[k, 1:4], gt[k, 4:8]), self.name, skip_what, where, stacklevel=1)
+            if T is None:
+                self.skipped += 1
                 continue
-            T = check_pose(T, f"{gt_path}: pose at time {gt[k, 0]:.6f}")
-            color = self.root / rgb_rows[j][1]
-            depth = self.root / depth_rows[i][1]
-            for p, what in ((color, "colour"), (depth, "depth")):
-                if not p.is_file():
-                    raise DatasetError(f"{p}: {what} file not found")
-            self._records.append(_Record(i, td, color, depth, T))
+            color = base.require_file(self.root / rgb_rows[j][1], "colour")
+            depth = base.require_file(self.root / depth_rows[i][1], "depth")
+            self._records.append(FrameRecord(i, td, color, depth, T))
 
     def _skip(self, index: int, why: str) -> None:
         self.skipped += 1
-        warn_skip(self.name, f"depth frame {index}: {why}")
+        base.warn_skip(self.name, f"depth frame {index}: {why}")
 
     def __len__(self) -> int:
         return len(self._records)
 
     def __iter__(self) -> Iterator[Frame]:
         for r in self._records:
-            rgb = read_image(r.color, mode="RGB")
-            depth = read_depth_m(r.depth, self.depth_scale)
-            check_sizes(rgb, depth, r.color, r.depth)
-            frame = Frame(
-                rgb=rgb, depth=depth, K=self.K.copy(), T_wc=r.T_wc.copy(), index=r.index, timestamp=r.timestamp
-            )
-            yield finish_frame(frame, self.options, str(r.color))
+            rgb, depth = base.read_rgbd(r.color, r.depth, self.depth_scale)
+            yield base.record_frame(r, rgb, depth, self.K, self.options)

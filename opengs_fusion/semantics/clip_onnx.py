@@ -15,15 +15,36 @@ with ``pad_id`` (open_clip convention: pad 0, the eos has the largest id). Embed
 from __future__ import annotations
 
 import dataclasses
-import json
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from opengs_fusion.semantics.base import ModelError, l2_normalize
+from opengs_fusion.semantics.onnx_utils import (
+    check_io,
+    config_json,
+    input_meta,
+    open_checked_sessions,
+    open_session,
+    output_meta,
+    read_config_json,
+    require_model_folder,
+)
+
+__all__ = [
+    "CONFIG_FILE",
+    "IMAGE_FILE",
+    "TEXT_FILE",
+    "TOKENIZER_FILE",
+    "ClipFolderConfig",
+    "ClipOnnx",
+    "ClipTokenizer",
+    # re-exported from onnx_utils (defined here before they moved)
+    "check_io",
+    "open_session",
+]
 
 IMAGE_FILE = "image_encoder.onnx"
 TEXT_FILE = "text_encoder.onnx"
@@ -58,17 +79,8 @@ class ClipFolderConfig:
     @classmethod
     def from_json(cls, path: Path) -> ClipFolderConfig:
         """Read and validate; :class:`ModelError` naming ``path`` on any problem."""
-        if not path.is_file():
-            raise ModelError(f"{path}: file not found (CLIP model folder needs {CONFIG_FILE})")
-        try:
-            raw = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ModelError(f"{path}: not valid JSON ({e})") from e
-        if not isinstance(raw, dict):
-            raise ModelError(f"{path}: expected a JSON object")
-        for key in ("image_size", "mean", "std", "embed_dim", "context_length"):
-            if key not in raw:
-                raise ModelError(f"{path}: missing field '{key}'")
+        required = ("image_size", "mean", "std", "embed_dim", "context_length")
+        raw = read_config_json(path, f"CLIP model folder needs {CONFIG_FILE}", required)
         try:
             cfg = cls(
                 image_size=int(raw["image_size"]),
@@ -92,50 +104,7 @@ class ClipFolderConfig:
         return cfg
 
     def to_json(self) -> str:
-        d = dataclasses.asdict(self)
-        d["mean"], d["std"] = list(self.mean), list(self.std)
-        return json.dumps(d, indent=2)
-
-
-def open_session(path: Path, num_threads: int = 0, providers: Sequence[str] | None = None) -> Any:
-    """An onnxruntime InferenceSession; :class:`ModelError` naming ``path`` if missing or unloadable.
-
-    Args:
-        path: .onnx file.
-        num_threads: intra-op threads (0 = onnxruntime default).
-        providers: execution providers (default: CPUExecutionProvider).
-    """
-    import onnxruntime as ort
-
-    if not path.is_file():
-        raise ModelError(f"{path}: file not found")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(num_threads)
-    opts.log_severity_level = 3
-    try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=list(providers or ["CPUExecutionProvider"]))
-    except Exception as e:  # onnxruntime raises its own exception types
-        raise ModelError(f"{path}: onnxruntime cannot load the model ({e})") from e
-
-
-def check_io(session: Any, path: Path, inputs: Sequence[str], outputs: Sequence[str]) -> None:
-    """Require the named inputs and outputs; :class:`ModelError` naming ``path`` and listing what it has."""
-    have_in = [i.name for i in session.get_inputs()]
-    have_out = [o.name for o in session.get_outputs()]
-    for name in inputs:
-        if name not in have_in:
-            raise ModelError(f"{path}: expected input '{name}', the model has inputs {have_in}")
-    for name in outputs:
-        if name not in have_out:
-            raise ModelError(f"{path}: expected output '{name}', the model has outputs {have_out}")
-
-
-def _input_meta(session: Any, name: str) -> Any:
-    return next(i for i in session.get_inputs() if i.name == name)
-
-
-def _output_meta(session: Any, name: str) -> Any:
-    return next(o for o in session.get_outputs() if o.name == name)
+        return config_json(self)
 
 
 class ClipTokenizer:
@@ -183,9 +152,7 @@ class ClipOnnx:
 
     def __init__(self, folder: Path | str, *, batch_size: int = 32, num_threads: int = 0,
                  providers: Sequence[str] | None = None) -> None:
-        self.folder = Path(folder)
-        if not self.folder.is_dir():
-            raise ModelError(f"{self.folder}: CLIP model folder not found")
+        self.folder = require_model_folder(folder, "CLIP")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = int(batch_size)
@@ -193,31 +160,32 @@ class ClipOnnx:
         self.tokenizer = ClipTokenizer(self.folder / TOKENIZER_FILE, self.config)
         self._image_path = self.folder / IMAGE_FILE
         self._text_path = self.folder / TEXT_FILE
-        self._image = open_session(self._image_path, num_threads, providers)
-        self._text = open_session(self._text_path, num_threads, providers)
-        check_io(self._image, self._image_path, ["pixel_values"], ["image_embeds"])
-        check_io(self._text, self._text_path, ["input_ids"], ["text_embeds"])
+        self._image, self._text = open_checked_sessions(
+            [(self._image_path, ["pixel_values"], ["image_embeds"]), (self._text_path, ["input_ids"], ["text_embeds"])],
+            num_threads,
+            providers,
+        )
         self.dim = self.config.embed_dim
         self.image_size = self.config.image_size
         self.mean = self.config.mean
         self.std = self.config.std
-        self._ids_dtype = np.int32 if _input_meta(self._text, "input_ids").type == "tensor(int32)" else np.int64
+        self._ids_dtype = np.int32 if input_meta(self._text, "input_ids").type == "tensor(int32)" else np.int64
         self._lock = threading.Lock()
         self._validate_shapes()
 
     def _validate_shapes(self) -> None:
         S, D, L = self.config.image_size, self.config.embed_dim, self.config.context_length
-        shape = _input_meta(self._image, "pixel_values").shape
+        shape = input_meta(self._image, "pixel_values").shape
         if len(shape) != 4 or any(isinstance(s, int) and s != want for s, want in zip(shape[1:], (3, S, S))):
             raise ModelError(
                 f"{self._image_path}: input 'pixel_values' has shape {shape}, config.json says [B, 3, {S}, {S}]"
             )
-        shape = _input_meta(self._text, "input_ids").shape
+        shape = input_meta(self._text, "input_ids").shape
         if len(shape) != 2 or (isinstance(shape[1], int) and shape[1] != L):
             raise ModelError(f"{self._text_path}: input 'input_ids' has shape {shape}, config says [B, {L}]")
         for sess, path, name in ((self._image, self._image_path, "image_embeds"),
                                  (self._text, self._text_path, "text_embeds")):
-            oshape = _output_meta(sess, name).shape
+            oshape = output_meta(sess, name).shape
             if len(oshape) != 2 or (isinstance(oshape[1], int) and oshape[1] != D):
                 raise ModelError(f"{path}: output '{name}' has shape {oshape}, config says embed_dim {D}")
         # symbolic sizes: check with one real call each

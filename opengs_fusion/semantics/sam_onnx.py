@@ -23,7 +23,6 @@ the first (single-mask token) is dropped as SamAutomaticMaskGenerator does; othe
 from __future__ import annotations
 
 import dataclasses
-import json
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,7 +32,13 @@ from PIL import Image
 
 from opengs_fusion.semantics.automask import AutoMaskConfig, filter_masks, nms, point_grid
 from opengs_fusion.semantics.base import ModelError
-from opengs_fusion.semantics.clip_onnx import check_io, open_session
+from opengs_fusion.semantics.onnx_utils import (
+    config_json,
+    input_meta,
+    open_checked_sessions,
+    read_config_json,
+    require_model_folder,
+)
 
 ENCODER_FILE = "encoder.onnx"
 DECODER_FILE = "decoder.onnx"
@@ -62,17 +67,7 @@ class SamFolderConfig:
     @classmethod
     def from_json(cls, path: Path) -> SamFolderConfig:
         """Read and validate; :class:`ModelError` naming ``path``."""
-        if not path.is_file():
-            raise ModelError(f"{path}: file not found (SAM model folder needs {CONFIG_FILE})")
-        try:
-            raw = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ModelError(f"{path}: not valid JSON ({e})") from e
-        if not isinstance(raw, dict):
-            raise ModelError(f"{path}: expected a JSON object")
-        for key in ("image_size", "mean", "std"):
-            if key not in raw:
-                raise ModelError(f"{path}: missing field '{key}'")
+        raw = read_config_json(path, f"SAM model folder needs {CONFIG_FILE}", ("image_size", "mean", "std"))
         try:
             s = int(raw["image_size"])
             cfg = cls(image_size=s, mean=tuple(float(x) for x in raw["mean"]),  # type: ignore[arg-type]
@@ -86,9 +81,7 @@ class SamFolderConfig:
         return cfg
 
     def to_json(self) -> str:
-        d = dataclasses.asdict(self)
-        d["mean"], d["std"] = list(self.mean), list(self.std)
-        return json.dumps(d, indent=2)
+        return config_json(self)
 
 
 def resized_size(height: int, width: int, side: int) -> tuple[int, int]:
@@ -109,18 +102,17 @@ class SamOnnx:
 
     def __init__(self, folder: Path | str, config: AutoMaskConfig | None = None, *, num_threads: int = 0,
                  providers: Sequence[str] | None = None) -> None:
-        self.folder = Path(folder)
-        if not self.folder.is_dir():
-            raise ModelError(f"{self.folder}: SAM model folder not found")
+        self.folder = require_model_folder(folder, "SAM")
         self.config = config or AutoMaskConfig()
         self.model_config = SamFolderConfig.from_json(self.folder / CONFIG_FILE)
         self._enc_path = self.folder / ENCODER_FILE
         self._dec_path = self.folder / DECODER_FILE
-        self._enc = open_session(self._enc_path, num_threads, providers)
-        self._dec = open_session(self._dec_path, num_threads, providers)
-        check_io(self._enc, self._enc_path, ["image"], ["image_embeddings"])
-        check_io(self._dec, self._dec_path, DECODER_INPUTS, DECODER_OUTPUTS)
-        shape = next(i for i in self._dec.get_inputs() if i.name == "point_coords").shape
+        self._enc, self._dec = open_checked_sessions(
+            [(self._enc_path, ["image"], ["image_embeddings"]), (self._dec_path, DECODER_INPUTS, DECODER_OUTPUTS)],
+            num_threads,
+            providers,
+        )
+        shape = input_meta(self._dec, "point_coords").shape
         if len(shape) != 3:
             raise ModelError(f"{self._dec_path}: input 'point_coords' must be [B, N, 2], has shape {shape}")
         self.decoder_batch = int(shape[0]) if isinstance(shape[0], int) else None

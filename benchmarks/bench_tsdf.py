@@ -71,8 +71,9 @@ def ours(frames, regions, cfg: TSDFConfig) -> tuple[float, int]:
             pts = backproject(f.depth, f.rgb, f.K, f.T_wc, DOWNSAMPLE)
             look = m.lookup(pts.points)
             gate = (np.abs(look.tsdf) <= gamma) & (look.weight >= 1)
-            ok, emb, conf = regions[i].pixel_embeddings(pts.v[gate], pts.u[gate])
-            m.fuse_semantics(m.voxel_ids(pts.points[gate][ok]), emb, conf)
+            ok, rows = regions[i].pixel_regions(pts.v[gate], pts.u[gate])
+            m.fuse_region_semantics(m.voxel_ids(pts.points[gate][ok]), rows, regions[i].confidences[rows],
+                                    regions[i].embeddings)
     return (time.perf_counter() - t0) / len(frames), len(m.semantics)
 
 

@@ -156,3 +156,20 @@ def test_hybrid_map_edit_keeps_semantics_consistent():
     assert len(removed) == 10 and len(m.gaussians) == 10
     assert moved_vox not in m.snapshot().semantics.voxel_ids  # exclusive voxel dropped with the object
     assert len(m.snapshot().semantics) == 1
+
+
+def test_region_fusion_equals_per_point_fusion():
+    rng = np.random.default_rng(3)
+    E = rng.normal(size=(5, 16)).astype(np.float32)
+    E /= np.linalg.norm(E, axis=1, keepdims=True)
+    vox = rng.integers(0, 50, 400)
+    reg = rng.integers(0, 5, 400)
+    conf = rng.uniform(0.1, 1.0, 400).astype(np.float32)
+    a, b = SemanticVoxelStore(), SemanticVoxelStore()
+    for half in (slice(0, 200), slice(200, 400)):  # two keyframes
+        a.fuse(vox[half], E[reg[half]], conf[half])
+        b.fuse_regions(vox[half], reg[half], conf[half], E)
+    sa, sb = a.arrays(), b.arrays()
+    np.testing.assert_array_equal(sa.voxel_ids, sb.voxel_ids)
+    np.testing.assert_allclose(sa.embeddings.astype(np.float32), sb.embeddings.astype(np.float32), atol=2e-3)
+    np.testing.assert_allclose(sa.confidences, sb.confidences, rtol=1e-5)

@@ -77,6 +77,13 @@ class HybridMap:
         with self.mutate():
             return self.semantics.fuse(vox, embeddings, confidences)
 
+    def fuse_region_semantics(
+        self, vox: np.ndarray, regions: np.ndarray, confidences: np.ndarray, region_embeddings: np.ndarray
+    ) -> int:
+        """Eq. (4) for points labelled with rows of ``region_embeddings`` (see SemanticVoxelStore.fuse_regions)."""
+        with self.mutate():
+            return self.semantics.fuse_regions(vox, regions, confidences, region_embeddings)
+
     # ------------------------------------------------------------------------------------------------------------
     # Edits on Gaussians by stable id
     def gaussian_rows(self, ids: np.ndarray) -> torch.Tensor:

@@ -101,6 +101,44 @@ class SemanticVoxelStore:
         ce = e[order].astype(np.float32) * c[order, None]
         sum_ce = np.add.reduceat(ce, starts, axis=0)
         sum_c = np.add.reduceat(c[order], starts)
+        return self._update(uniq, sum_ce, sum_c)
+
+    def fuse_regions(
+        self, voxel_ids: np.ndarray, regions: np.ndarray, confidences: np.ndarray, region_embeddings: np.ndarray
+    ) -> int:
+        """Eq. (4) for points that carry one of K region embeddings (the usual case: a keyframe's regions).
+
+        Same result as ``fuse(voxel_ids, region_embeddings[regions], confidences)``, computed as a per-voxel
+        [U, K] matrix of summed confidences times the [K, D] region embeddings, without the [P, D] gather.
+
+        Args:
+            voxel_ids: int64 [P]. regions: int [P] row of each point's region in ``region_embeddings``.
+            confidences: float [P] > 0. region_embeddings: float [K, D].
+        Returns:
+            number of voxels that were new.
+        """
+        ids = np.asarray(voxel_ids, dtype=np.int64).reshape(-1)
+        r = np.asarray(regions, dtype=np.int64).reshape(-1)
+        c = np.asarray(confidences, dtype=np.float32).reshape(-1)
+        E = np.asarray(region_embeddings, dtype=np.float32)
+        if not (ids.shape == r.shape == c.shape) or E.ndim != 2:
+            raise ValueError("fuse_regions: voxel_ids, regions and confidences must be [P]; region_embeddings [K, D]")
+        if self.dim is None:
+            self.dim = int(E.shape[1])
+            self._emb = np.zeros((0, self.dim), np.float16)
+        if E.shape[1] != self.dim:
+            raise ValueError(f"fuse_regions: embedding dimension {E.shape[1]} != store dimension {self.dim}")
+        keep = c > 0
+        ids, r, c = ids[keep], r[keep], c[keep]
+        if ids.size == 0:
+            return 0
+        uniq, inv = np.unique(ids, return_inverse=True)
+        K = E.shape[0]
+        Wm = np.bincount(inv * K + r, weights=c, minlength=uniq.size * K).reshape(uniq.size, K).astype(np.float32)
+        return self._update(uniq, Wm @ E, Wm.sum(1))
+
+    def _update(self, uniq: np.ndarray, sum_ce: np.ndarray, sum_c: np.ndarray) -> int:
+        """Apply eq. (4) given, per unique voxel id (sorted), sum_i c_i e_i [U, D] and sum_i c_i [U]."""
         # Existing rows, new rows.
         rows = self.rows_of(uniq)
         new = rows < 0

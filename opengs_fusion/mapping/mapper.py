@@ -235,9 +235,9 @@ class Mapper:
                 sgate = (
                     (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
                 )
-            ok, emb, conf = regions.pixel_embeddings(sp.v[sgate], sp.u[sgate])
+            ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
             vox = m.voxel_ids(sp.points[sgate][ok])
-            m.fuse_semantics(vox, emb, conf)
+            m.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
             info.semantic_points = int(ok.sum())
         cand = pts.select(gate)
         # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).

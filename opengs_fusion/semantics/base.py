@@ -51,6 +51,12 @@ class RegionSet:
         if self.label_map.size and int(self.label_map.max()) > self.num_regions:
             raise ValueError("label_map refers to a region index beyond embeddings")
 
+    def pixel_regions(self, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(valid bool [P], region rows int64 [P_valid]) of pixels (v=row, u=col)."""
+        lab = self.label_map[v, u]
+        valid = lab > 0
+        return valid, lab[valid].astype(np.int64) - 1
+
     def pixel_embeddings(self, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Embeddings and confidences at pixels (v=row, u=col).
 

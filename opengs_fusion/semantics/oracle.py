@@ -72,6 +72,11 @@ class OracleConfig:
     The 2D proxy used for the previous defaults (gap 7-11 points) overestimated the 3D gap.
     Raise ``confusion`` or ``context_mix`` for a larger gap.
 
+    Default confusion is 0.6, not 0.9: at 0.9 the class pulled towards "chair" (e.g. sofa) outscores atypical chairs
+    so far that the adaptive query "chair" on the seed-0 room found 0 of 4 chairs (2 of 4 at 0.6, 160x120, 150
+    frames, offline judge). The demo's headline query matters more than the headroom figure, which is therefore
+    below the 10-point target on most rooms at this default (see benchmarks/bench_semantics.py).
+
     Attributes:
         seed: master seed; instance offsets use ``(seed, instance_id)``, class spread ``(seed, class_id)`` and the
             per-view terms ``(seed, frame.index)``.
@@ -82,7 +87,7 @@ class OracleConfig:
         class_spread: per-class multiplier on ``atypicality`` drawn uniformly in ``[1 - s, 1 + s]``. Default 0.6.
         instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]``. Default 0.5.
         confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn uniformly in
-            ``[0, confusion]`` per class). Default 0.9 (measured, see above).
+            ``[0, confusion]`` per class). Default 0.6 (see above).
         context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.3
             (measured, see above).
         context_jitter: per-view, per-region relative jitter of ``context_mix`` (uniform in ``[1 - j, 1 + j]``).
@@ -103,7 +108,7 @@ class OracleConfig:
     atypicality: float = 0.4
     class_spread: float = 0.6
     instance_spread: float = 0.5
-    confusion: float = 0.9
+    confusion: float = 0.6
     context_mix: float = 0.3
     context_jitter: float = 0.5
     adjacency_px: int = 2

@@ -61,10 +61,18 @@ class SplatData:
         return int(self.centers.shape[0])
 
     def digest(self) -> str:
-        """Content hash (ids and every rendered attribute): equal digests mean the node needs no resend."""
+        """Content hash at display precision: equal digests mean the node needs no resend.
+
+        Hashed as the viewer can show them: centres to 1 mm, covariances as float16 (their wire format), colour and
+        opacity as uint8 (RGBA on the wire). Optimisation nudges every Gaussian a little at each iteration; changes
+        below these steps are invisible, so they do not resend the chunk.
+        """
         h = hashlib.blake2b(digest_size=16)
-        for a in (self.ids, self.centers, self.covariances, self.rgbs, self.opacities):
-            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(np.ascontiguousarray(self.ids).tobytes())
+        h.update(np.round(self.centers * 1000.0).astype(np.int32).tobytes())
+        h.update(self.covariances.astype(np.float16).tobytes())
+        h.update(np.round(self.rgbs * 255.0).astype(np.uint8).tobytes())
+        h.update(np.round(self.opacities * 255.0).astype(np.uint8).tobytes())
         return h.hexdigest()
 
 

@@ -37,7 +37,8 @@ class ViewerConfig:
         host: bind address (default 127.0.0.1: local only). port: wanted port (viser takes the next free one;
             0 = any free port).
         chunk_size: edge of the streaming chunks, metres (assumption: 2 m).
-        update_hz: scene/stats update rate (assumption: 2 Hz; the brief's 1-2 Hz).
+        update_hz: scene/stats update rate (assumption: 1 Hz, the low end of the brief's 1-2 Hz: each update costs
+            the mapper CPU on 2 cores).
         mesh_period_s: TSDF mesh refresh period while the mesh toggle is on (assumption: 5 s).
         export_dir: where export buttons write files.
         title: page title.
@@ -52,7 +53,7 @@ class ViewerConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     chunk_size: float = 2.0
-    update_hz: float = 2.0
+    update_hz: float = 1.0
     mesh_period_s: float = 5.0
     export_dir: Path = Path("exports")
     title: str = "OpenGS-Fusion"

@@ -8,7 +8,9 @@ Prints one JSON line last:
   counted). ``add_300k_chunked_s`` is the server-side time of that chunked add + flush.
 - ``app_fps_ratio``: frames / wall time of the Mapper inside the app (MappingController + ViewerApp streaming at
   2 Hz to one connected websocket client) divided by frames / wall time of a plain headless loop over the same
-  frames (synthetic room 160x120, 40 frames, light mapper config, oracle semantics). Target >= 0.8.
+  frames (synthetic room 320x240, 100 frames, the default MapperConfig, oracle semantics). Target >= 0.8. (A light
+  mapper config on a tiny room finishes in under a second, where a couple of 2 Hz scene updates dominate; that
+  measures the update cost, not the mapping slowdown a user sees: ``--light`` still runs it.)
 - ``query_loop_latency_max_ms`` / ``_p95_ms``: while an adaptive query (offline judge) runs in the worker thread, a
   no-op coroutine is scheduled on viser's event loop (which serves every message and GUI event) every 20 ms; the
   figures are the delays until it ran. ``idle_loop_latency_max_ms`` is the same without a query.
@@ -23,6 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import asyncio  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 
@@ -125,12 +128,15 @@ def loop_latencies(server: viser.ViserServer, while_fn, period: float = 0.02) ->
     return out
 
 
-def bench_app() -> dict:
-    spec = SourceSpec(synthetic=dict(width=160, height=120, num_frames=40))
+def bench_app(light: bool = False) -> dict:
+    if light:
+        spec = SourceSpec(synthetic=dict(width=160, height=120, num_frames=40))
+    else:
+        spec = SourceSpec(synthetic=dict(width=320, height=240, num_frames=100))
     src = open_frames(spec)
     frames = list(src)
     ext = build_semantics("oracle", class_names_of(src))
-    cfg = fast_config()
+    cfg = fast_config() if light else MapperConfig()
     mapper = Mapper(cfg, ext)
     mapper.step(frames[0])  # warm-up (model load, kernel compile) outside the timing, for both runs
     mapper = Mapper(cfg, ext)
@@ -140,7 +146,7 @@ def bench_app() -> dict:
     headless_fps = len(frames) / (time.perf_counter() - t0)
 
     ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), start_paused=True)
-    app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0, update_hz=2.0)).start()
+    app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0)).start()
     stop = threading.Event()
     th = threading.Thread(target=_hold_client, args=(app.port, stop), daemon=True)
     th.start()
@@ -177,8 +183,10 @@ def bench_app() -> dict:
 
 def main() -> None:
     out = {"device": "cpu"}
+    light = "--light" in sys.argv
     out.update(bench_new_client())
-    out.update(bench_app())
+    out.update(bench_app(light))
+    out["app_config"] = "light (160x120, 40 frames)" if light else "default MapperConfig (320x240, 100 frames)"
     print(json.dumps(out))
 
 

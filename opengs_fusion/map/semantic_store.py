@@ -9,6 +9,7 @@ below 12.5 %.
 from __future__ import annotations
 
 import numpy as np
+from scipy import sparse
 
 from opengs_fusion.map.snapshot import SemanticArrays
 
@@ -133,9 +134,10 @@ class SemanticVoxelStore:
         if ids.size == 0:
             return 0
         uniq, inv = np.unique(ids, return_inverse=True)
-        K = E.shape[0]
-        Wm = np.bincount(inv * K + r, weights=c, minlength=uniq.size * K).reshape(uniq.size, K).astype(np.float32)
-        return self._update(uniq, Wm @ E, Wm.sum(1))
+        # Sparse [U, K] summed confidences (each voxel sees one or two regions). A sparse product also keeps this
+        # off the BLAS thread pool, whose spinning threads would slow the next frames' TSDF integration on 2 cores.
+        Wm = sparse.csr_matrix((c, (inv, r)), shape=(uniq.size, E.shape[0]), dtype=np.float32)
+        return self._update(uniq, np.asarray(Wm @ E, dtype=np.float32), np.asarray(Wm.sum(1)).ravel())
 
     def _update(self, uniq: np.ndarray, sum_ce: np.ndarray, sum_c: np.ndarray) -> int:
         """Apply eq. (4) given, per unique voxel id (sorted), sum_i c_i e_i [U, D] and sum_i c_i [U]."""

@@ -149,9 +149,11 @@ class SemanticVoxelStore:
             new_rows = self._append(uniq[new])
             rows[new] = new_rows
         old_c = self._conf[rows]
-        old_f = self._emb[rows].astype(np.float32)
         tot = old_c + sum_c
-        self._emb[rows] = ((old_f * old_c[:, None] + sum_ce) / tot[:, None]).astype(np.float16)
+        f = self._emb[rows].astype(np.float32)  # a copy: update it in place
+        f *= (old_c / tot)[:, None]
+        f += sum_ce * (1.0 / tot)[:, None]
+        self._emb[rows] = f
         self._conf[rows] = tot
         return n_new
 
@@ -170,12 +172,10 @@ class SemanticVoxelStore:
         self._emb[rows] = 0
         self._conf[rows] = 0
         self._n = need
-        # Merge into the sorted index (new_ids arrive sorted from fuse()).
-        all_ids = np.concatenate([self._sorted_ids, new_ids])
-        all_rows = np.concatenate([self._sorted_rows, rows])
-        o = np.argsort(all_ids, kind="stable")
-        self._sorted_ids = all_ids[o]
-        self._sorted_rows = all_rows[o]
+        # Merge into the sorted index: new_ids arrive sorted and absent, so one insert keeps it sorted (O(V)).
+        pos = np.searchsorted(self._sorted_ids, new_ids)
+        self._sorted_ids = np.insert(self._sorted_ids, pos, new_ids)
+        self._sorted_rows = np.insert(self._sorted_rows, pos, rows)
         return rows
 
     # ------------------------------------------------------------------------------------------------------------
@@ -223,6 +223,13 @@ class SemanticVoxelStore:
 
 
 def _grow(a: np.ndarray, cap: int) -> np.ndarray:
+    """Grow the first axis to ``cap`` rows (new rows zero). In place (realloc) when nothing else views ``a``."""
+    if a.flags.owndata and a.base is None and a.flags.c_contiguous:
+        try:
+            a.resize((cap, *a.shape[1:]), refcheck=True)  # realloc; numpy zero-fills the new tail
+            return a
+        except (ValueError, SystemError):
+            pass  # referenced elsewhere: copy instead
     out = np.zeros((cap, *a.shape[1:]), dtype=a.dtype)
     out[: a.shape[0]] = a
     return out

@@ -119,7 +119,8 @@ class TSDFVolume:
             self.grid.integrate(blocks, depth_img, col, intr, intr, extr, 1.0, c.depth_max, self._trunc_mult)
         else:
             self.grid.integrate(blocks, depth_img, intr, extr, 1.0, c.depth_max, self._trunc_mult)
-        self._cap_weights(blocks)
+        if self.frames_integrated + 1 > c.w_max:  # before that, no voxel can have exceeded w_max (exact)
+            self._cap_weights(blocks)
         self.frames_integrated += 1
 
     def _cap_weights(self, blocks: o3c.Tensor) -> None:

@@ -168,17 +168,18 @@ class SceneStreamer:
 
     def push_mesh(self, mesh: object | None, visible: bool) -> int:
         """Show an Open3D TriangleMesh as ``/mesh`` (or remove it); returns its triangle count."""
-        self.mesh_triangles = 0
         if mesh is None or not visible:
             self.server.scene.remove_by_name("/mesh")
+            self.mesh_triangles = 0
             return 0
         v = np.asarray(mesh.vertices, np.float32)  # type: ignore[attr-defined]
         f = np.asarray(mesh.triangles, np.uint32)  # type: ignore[attr-defined]
         if len(f) == 0:
             self.server.scene.remove_by_name("/mesh")
+            self.mesh_triangles = 0
             return 0
         self.server.scene.add_mesh_simple("/mesh", vertices=v, faces=f, color=(180, 180, 190), side="double")
-        self.mesh_triangles = int(len(f))
+        self.mesh_triangles = int(len(f))  # set once, after the node exists (the update thread reads it)
         return self.mesh_triangles
 
     def clear(self) -> None:

@@ -352,13 +352,23 @@ def test_exports_write_readable_files(mapped_app: ViewerApp, tmp_path) -> None:
 
 def test_mesh_toggle_shows_and_hides_the_tsdf_mesh(mapped_app: ViewerApp) -> None:
     app = mapped_app
+    n = len(app.current_map().extract_mesh().triangles)
+    assert n > 0
+
+    def until(pred, timeout: float = 15.0) -> bool:
+        # the app's own update thread ticks too: poll instead of assuming our tick is the one that acts
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            app.tick()
+            if pred():
+                return True
+            time.sleep(0.05)
+        return False
+
     app.mesh_cb.value = True
-    app.tick()
-    n = app.current_map().extract_mesh()
-    assert app.streamer.mesh_triangles == len(n.triangles) > 0
+    assert until(lambda: app.streamer.mesh_triangles == n)
     app.mesh_cb.value = False
-    app.tick()
-    assert app.streamer.mesh_triangles == 0
+    assert until(lambda: app.streamer.mesh_triangles == 0)
 
 
 def test_cli_serve_bad_format_is_one_line_error(capsys) -> None:

@@ -30,9 +30,9 @@ class UserError(Exception):
     """An error caused by the user's input; reported in one line."""
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
-    errs: list[type[BaseException]] = [UserError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError]
-    return tuple(errs)
+# Errors caused by the user's input (DatasetError, ModelError, CheckpointError, EditError are ValueErrors).
+USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ValueError, FileNotFoundError, PermissionError,
+                                                IsADirectoryError)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except _user_errors() as e:
+    except USER_ERRORS as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"error: {msg}", file=sys.stderr)
         return 2

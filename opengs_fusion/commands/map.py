@@ -13,7 +13,7 @@ import logging
 import time
 from pathlib import Path
 
-from opengs_fusion.datasets.base import DatasetError, SourceOptions
+from opengs_fusion.datasets.base import SourceOptions
 
 log = logging.getLogger(__name__)
 
@@ -147,4 +147,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "run", "parse_size", "build_semantics", "DatasetError"]
+__all__ = ["add_arguments", "run", "parse_size", "build_semantics"]

@@ -7,7 +7,6 @@ lock and returns frozen numpy arrays.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -179,7 +178,3 @@ class HybridMap:
         with self.lock:
             return self.tsdf.extract_mesh(weight_threshold)
 
-
-def replace_keyframe(info: KeyframeInfo, **changes: object) -> KeyframeInfo:
-    """Copy of a keyframe with some fields replaced."""
-    return dataclasses.replace(info, **changes)

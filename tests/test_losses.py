@@ -54,3 +54,25 @@ def test_ssim_of_identical_images_is_one_and_loss_ignores_invalid_depth() -> Non
     color[:, :15] = 1 - color[:, :15]
     assert float(mapping_loss(color, depth, x, gt_depth)) < 0.2 * float(mapping_loss(1 - x, depth, x, gt_depth))
     assert float(mapping_loss(x, depth, x, depth)) == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.skipif(not _fused_available(torch.zeros(1, 1, 3), torch.zeros(1, 1, 3)), reason="C++ extension absent")
+@pytest.mark.parametrize("size", [(37, 53), (1, 1), (24, 32)])
+def test_fused_mapping_loss_matches_the_torch_loss_and_its_gradients(size: tuple[int, int]) -> None:
+    g = torch.Generator().manual_seed(3)
+    gt_c = torch.rand(*size, 3, generator=g)
+    gt_d = torch.rand(*size, generator=g) + 0.5
+    gt_d[torch.rand(*size, generator=g) < 0.3] = 0.0  # invalid pixels
+    c0 = (gt_c + 0.2 * torch.randn(*size, 3, generator=g)).clamp(0, 1)
+    d0 = gt_d + 0.1 * torch.randn(*size, generator=g)
+    vals, grads = [], []
+    for fused in (False, True):
+        c = c0.clone().requires_grad_()
+        d = d0.clone().requires_grad_()
+        loss = mapping_loss(c, d, gt_c, gt_d, 0.8, 0.2, 0.1, 10.0, fused=fused)
+        loss.backward()
+        vals.append(float(loss))
+        grads.append((c.grad, d.grad))
+    assert vals[1] == pytest.approx(vals[0], abs=1e-6)
+    for a, b in zip(grads[0], grads[1]):
+        assert float((a - b).abs().max()) <= 1e-6 + 1e-4 * float(a.abs().max())

@@ -221,6 +221,7 @@ class GaussianMap:
         b1, b2 = config.beta1, config.beta2
         bc1 = 1 - b1**self.adam_steps
         bc2 = 1 - b2**self.adam_steps
+        fused = getattr(torch, "_fused_adam_", None)
         for k in PARAMS:
             p = self.params[k]
             g = p.grad
@@ -228,10 +229,16 @@ class GaussianMap:
                 continue
             m = self.exp_avg[k]
             v = self.exp_avg_sq[k]
-            m.mul_(b1).add_(g, alpha=1 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1 - b2)
-            denom = (v / bc2).sqrt_().add_(config.eps)
-            p.addcdiv_(m, denom, value=-config.lr(k) / bc1)
+            if fused is not None and p.is_contiguous() and g.is_contiguous():
+                # one fused kernel per tensor (same update as below: lr / bc1 * m / (sqrt(v / bc2) + eps))
+                step = torch.tensor(float(self.adam_steps), dtype=torch.float32, device=p.device)
+                fused([p.data], [g], [m], [v], [], [step], lr=config.lr(k), beta1=b1, beta2=b2, weight_decay=0.0,
+                      eps=config.eps, amsgrad=False, maximize=False)
+            else:
+                m.mul_(b1).add_(g, alpha=1 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                denom = (v / bc2).sqrt_().add_(config.eps)
+                p.data.addcdiv_(m, denom, value=-config.lr(k) / bc1)
             p.grad = None
         self.params["colors"].clamp_(0.0, 1.0)
 

@@ -722,4 +722,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &rasterize_forward, "Gaussian rasteriser forward (CPU)");
   m.def("backward", &rasterize_backward, "Gaussian rasteriser backward (CPU)");
   m.def("ssim", &ogsf_ssim::ssim_fwd_bwd, "fused SSIM forward (+ analytic gradient) (CPU)");
+  m.def("mapping_loss", &ogsf_ssim::mapping_loss_fwd_bwd, "fused GS-ICP mapping loss forward + gradients (CPU)");
 }

@@ -203,6 +203,80 @@ def test_clusters_merging_at_lower_thresholds_give_one_object() -> None:
     assert len(ids) == len(np.unique(ids))
 
 
+def _blobs(weights: list[float], spacing: float = 0.6) -> MapSnapshot:
+    """"bin" blobs in a row, ``spacing`` apart (well beyond DBSCAN eps), with the given bin weights, on a floor."""
+    blobs = [grid_box(np.array([i * spacing, 0.0, 0.3]), (0.15, 0.15, 0.15), 0.03) for i in range(len(weights))]
+    floor = grid_box(np.array([0.0, 0.0, 0.0]), (3.0, 2.0, 0.0), 0.05)
+    means = np.concatenate([*blobs, floor]).astype(np.float32)
+    weight = np.concatenate([np.full(len(b), w) for b, w in zip(blobs, weights)] + [np.zeros(len(floor))])
+    n = len(means)
+    vid = voxel_ids(means, VOXEL)
+    uv, inv = np.unique(vid, return_inverse=True)
+    wv = np.zeros(len(uv))
+    np.maximum.at(wv, inv, weight)
+    emb = (1 - wv)[:, None] * class_vec("floor") + wv[:, None] * class_vec("bin")
+    g = GaussianArrays(
+        ids=np.arange(n, dtype=np.int64),
+        means=means,
+        quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
+        scales=np.full((n, 3), 0.02, np.float32),
+        opacities=np.full(n, 0.9, np.float32),
+        colors=np.full((n, 3), 0.5, np.float32),
+        voxel_ids=vid,
+        keyframes=np.zeros(n, np.int32),
+    )
+    sem = SemanticArrays(uv, emb.astype(np.float16), np.ones(len(uv), np.float32))
+    K = intrinsics(120, 90, 70.0)
+    c = np.array([spacing * (len(weights) - 1) / 2, 0.0, 0.3])
+    kfs = tuple(
+        KeyframeInfo(i, look_at(c + np.array([2.5 * np.cos(t), 2.5 * np.sin(t), 1.2]), c), K, 120, 90)
+        for i, t in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False) + 0.4)
+    )
+    return MapSnapshot(1, VOXEL, g, sem, kfs, 40)
+
+
+class AgreementJudge:
+    """Picks the middle candidate and reports a fixed agreement (None: an MLLM-like judge that cannot tell)."""
+
+    def __init__(self, agreement: float | None) -> None:
+        self.agreement = agreement
+
+    def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
+        return JudgeDecision(len(images) // 2, agreement=self.agreement)
+
+
+def test_low_seeds_found_only_when_the_judge_vouches_and_rejection() -> None:
+    snap = _blobs([1.0, 0.5])  # the second "bin" is atypical: below delta1 everywhere, above seed_floor 0.6
+    _, _, gsim = QueryEngine(FakeTextEncoder()).similarity(snap, "bin")
+    n_blob = 125
+    assert gsim[n_blob : 2 * n_blob].max() < 0.8 and gsim[n_blob : 2 * n_blob].min() >= 0.6
+    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2))
+    events: list[QueryProgress] = []
+    res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), cfg).query(snap, "bin", on_progress=events.append)
+    found = sorted(int(np.bincount(o.gaussian_index // n_blob).argmax()) for o in res.objects)
+    assert found == [0, 1]  # both bins, the atypical one through a low seed
+    assert any("below it" in e.message for e in events if e.stage == 1)
+    # a judge that cannot tell (MLLM) never sees low seeds: the paper's behaviour, one bin
+    res = QueryEngine(FakeTextEncoder(), AgreementJudge(None), cfg).query(snap, "bin")
+    assert len(res.objects) == 1 and np.all(res.objects[0].gaussian_index < n_blob)
+    # agreement below min_agreement rejects Stage-1 clusters too; min_agreement=0 keeps them
+    assert QueryEngine(FakeTextEncoder(), AgreementJudge(0.05), cfg).query(snap, "bin").objects == []
+    keep = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, min_agreement=0.0, seed_floor=None))
+    assert len(QueryEngine(FakeTextEncoder(), AgreementJudge(0.05), keep).query(snap, "bin").objects) == 1
+
+
+def test_growth_is_bounded_by_max_growth() -> None:
+    from opengs_fusion.query.adaptive import grow_object
+
+    line = np.stack([np.arange(0, 3.0, 0.02), np.zeros(150), np.zeros(150)], axis=1)  # a 3 m strip of Gaussians
+    above = np.ones(150, bool)
+    seed = np.arange(5)
+    full = grow_object(line, above, seed, 0.1, 0.05, 3)
+    assert full.size == 150  # unbounded: the component is followed to its end
+    bounded = grow_object(line, above, seed, 0.1, 0.05, 3, max_growth=4.0)
+    assert 5 <= bounded.size < 40 and np.all(line[bounded, 0] <= 0.08 + 0.1 + 1e-9)
+
+
 def test_cancel_between_steps(room) -> None:
     snap, _ = room
     stop = threading.Event()

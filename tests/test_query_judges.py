@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import logging
 import socket
@@ -17,10 +18,12 @@ from opengs_fusion.query.judges import (
     JudgeContext,
     JudgeError,
     OfflineJudge,
+    OfflineJudgeConfig,
     OpenAIJudge,
     OpenAIJudgeConfig,
     OracleJudge,
 )
+from opengs_fusion.query.judges.base import pick_best
 from opengs_fusion.query.judges.openai import parse_index
 
 KEY_ENV = "OGSF_TEST_MLLM_KEY"
@@ -233,15 +236,47 @@ def test_offline_judge_prefers_candidate_matching_region() -> None:
     assert dec2.index == 2
 
 
-def test_offline_judge_ties_go_to_higher_threshold_and_fallback_without_regions() -> None:
+def test_offline_judge_ties_go_to_lower_threshold_and_fallback_without_regions() -> None:
     h, w = 30, 30
     m = _box_mask(h, w, 5, 25, 5, 25)
     scattered = m.copy()
     scattered[0:2, 0:30] = True  # spill far away: bounding box grows, solidity drops
     masks = [scattered, m, m.copy(), _box_mask(h, w, 10, 20, 10, 20)]
     seed = _box_mask(h, w, 8, 22, 8, 22)
-    dec = OfflineJudge().pick("x", [], _ctx(masks, _kf(None, None, h, w), seed, np.ones(4, np.float32)))
-    assert dec.fallback and dec.index == 2  # full coverage, solid; tie between 1 and 2 -> higher threshold
+    ctx = _ctx(masks, _kf(None, None, h, w), seed, np.ones(4, np.float32))
+    dec = OfflineJudge().pick("x", [], ctx)
+    # full coverage, solid; tie between 1 and 2 -> the more inclusive (lower) threshold; no regions -> no agreement
+    assert dec.fallback and dec.index == 1 and dec.agreement is None
+    old_rule = OfflineJudge(OfflineJudgeConfig(tie_tolerance=-1.0)).pick("x", [], ctx)
+    assert old_rule.index == 2
+
+
+def test_pick_best_tolerance() -> None:
+    s = np.array([0.50, 0.79, 0.80, 0.30])
+    assert pick_best(s) == 2  # no tolerance: the best
+    assert pick_best(s, 0.02) == 1  # 0.79 is within 0.02 of 0.80: the lower threshold wins
+    assert pick_best(s, 0.5) == 0
+    assert pick_best(np.array([0.4, 0.4]), -1.0) == 1  # exclusive rule: exact ties to the higher threshold
+
+
+def test_offline_judge_agreement_and_map_reference() -> None:
+    h, w = 40, 50
+    labels = np.zeros((h, w), np.int32)
+    labels[10:30, 15:35] = 1  # a region that is this view's best match for the query, but a poor one for the map
+    labels[30:, :] = 2
+    emb = np.array([[0.6, 0.8, 0, 0], [0, 0, 1, 0]], np.float16)
+    q = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+    masks = [_box_mask(h, w, 5, 40, 10, 50), _box_mask(h, w, 10, 30, 15, 35), _box_mask(h, w, 14, 26, 19, 31)]
+    seed = _box_mask(h, w, 15, 25, 20, 30)
+    ctx = _ctx(masks, _kf(labels, emb, h, w), seed, q)
+    dec = OfflineJudge().pick("x", [], ctx)  # no map reference: the view's best region is the target
+    assert dec.index == 1 and not dec.fallback and dec.agreement == pytest.approx(1.0)
+    # elsewhere in the map a region matches the query with cosine 0.95: 0.6 is not a match at all -> agreement 0
+    far = dataclasses.replace(ctx, query_reference=0.95)
+    dec2 = OfflineJudge().pick("x", [], far)
+    assert dec2.fallback and dec2.agreement == 0.0
+    near = dataclasses.replace(ctx, query_reference=0.65)  # within the 0.12 reference margin
+    assert OfflineJudge().pick("x", [], near).agreement == pytest.approx(1.0)
 
 
 # ---------------------------------------------------------------- oracle judge
@@ -259,5 +294,6 @@ def test_oracle_judge_picks_highest_iou_with_gt() -> None:
 
     dec = OracleJudge(gt_fn).pick("x", [], _ctx(masks, _kf(None, None, h, w), None, np.ones(4, np.float32)))
     assert dec.index == 1 and not dec.fallback and seen == [0]
+    assert dec.agreement == pytest.approx(225 / 256)
     none = OracleJudge(lambda ctx: None).pick("x", [], _ctx(masks, _kf(None, None, h, w), None, np.ones(4)))
-    assert none.fallback and none.index == 1
+    assert none.fallback and none.index == 1 and none.agreement == 0.0

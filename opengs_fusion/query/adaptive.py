@@ -11,6 +11,20 @@ Each cluster ends with its own threshold; its object is the above-threshold Gaus
 that contain seed Gaussians (searched in the neighbourhood, grown while the component reaches its border).
 Clusters that merge at lower thresholds do not produce duplicate objects: a cluster whose seed is already mostly
 claimed by an earlier (larger) cluster's object is skipped, and objects are kept disjoint.
+
+Extensions beyond the paper (each a documented config field, "assumption"):
+
+- *Low seeds*: Stage 1 at delta1 misses instances that the language model finds atypical (their similarity stays
+  below delta1 everywhere). DBSCAN components of the Gaussians >= ``seed_floor`` that contain no Stage-1 seed
+  Gaussian become extra clusters (largest first, at most ``max_extra_clusters``); they go through Stages 2-4 like
+  the others but are kept only when the judge vouches for them (``JudgeDecision.agreement`` >=
+  ``min_agreement``); a judge that cannot tell (an MLLM: agreement None) never sees them.
+- *Rejection*: a Stage-1 cluster whose median agreement in the last iteration is below ``min_agreement`` (the
+  judge found no evidence that it is the queried object, e.g. the sofa for "chair" when the 2D regions say so) is
+  dropped.
+- *Bounded growth*: the final object may grow beyond the neighbourhood the judge saw (merging seeds), but at most to
+  ``max_growth`` times the neighbourhood's object; a small cluster that picked a low threshold cannot swallow the
+  room.
 """
 
 from __future__ import annotations
@@ -62,6 +76,15 @@ class AdaptiveConfig:
             skipped as a duplicate (assumption: 0.5).
         on_judge_error: "raise" (propagate :class:`JudgeError`) or "fallback" (stop calling the judge for this
             query and use ``fallback_threshold``) (assumption: "raise").
+        seed_floor: assumption: 0.6 (not in the paper). Level of the extra "low seed" clusters (components of the
+            Gaussians >= seed_floor without a Stage-1 seed Gaussian); None disables them.
+        max_extra_clusters: assumption: 8. At most this many low-seed clusters per query (largest first).
+        extra_min_gaussians: assumption: 30. Low-seed components smaller than this are ignored.
+        min_agreement: assumption: 0.2. Clusters whose judge agreement (median over the views of the last
+            iteration) is below this are rejected; only judges that report an agreement can reject. 0 disables
+            rejection of Stage-1 clusters (low seeds still need a reported agreement > 0).
+        max_growth: assumption: 4.0. The final object may grow beyond the judged neighbourhood to at most this
+            many times the neighbourhood's object; beyond that it stays the neighbourhood's object.
     """
 
     delta1: float = 0.8
@@ -83,6 +106,11 @@ class AdaptiveConfig:
     fallback_threshold: float = 0.6
     dedupe_overlap: float = 0.5
     on_judge_error: str = "raise"
+    seed_floor: float | None = 0.6
+    max_extra_clusters: int = 8
+    extra_min_gaussians: int = 30
+    min_agreement: float = 0.2
+    max_growth: float = 4.0
 
     def validate(self) -> None:
         lo, hi = self.window
@@ -142,7 +170,10 @@ class ClusterResult:
         threshold: final threshold.
         source: "adaptive" or "adaptive-fallback".
         history: aggregated threshold after each iteration.
-        skipped: True when the cluster duplicated an earlier object.
+        skipped: True when the cluster duplicated an earlier object or was rejected (``indices`` empty).
+        extra: True for a low-seed cluster (below delta1, see ``AdaptiveConfig.seed_floor``).
+        agreement: median judge agreement of the last iteration, or None when the judge reported none.
+        rejected: True when the judge's agreement was below ``AdaptiveConfig.min_agreement``.
     """
 
     cluster_index: int
@@ -152,6 +183,9 @@ class ClusterResult:
     source: str
     history: list[float]
     skipped: bool = False
+    extra: bool = False
+    agreement: float | None = None
+    rejected: bool = False
 
 
 @dataclasses.dataclass
@@ -163,7 +197,13 @@ class AdaptiveOutcome:
 
 
 def grow_object(
-    means: np.ndarray, above: np.ndarray, seed: np.ndarray, margin: float, eps: float, min_samples: int
+    means: np.ndarray,
+    above: np.ndarray,
+    seed: np.ndarray,
+    margin: float,
+    eps: float,
+    min_samples: int,
+    max_growth: float | None = None,
 ) -> np.ndarray:
     """The final object of a cluster: DBSCAN components of the above-threshold Gaussians that contain seed points.
 
@@ -176,18 +216,25 @@ def grow_object(
         above: bool [N] similarity >= the cluster's threshold.
         seed: int64 row indices of the seed cluster.
         margin, eps: metres; min_samples: DBSCAN core size.
+        max_growth: when the grown object exceeds this many times the object found within the first margin, the
+            first-margin object is returned instead (None: unbounded).
     Returns:
         int64 sorted row indices (may be empty).
     """
     lo_b, hi_b = means[seed].min(axis=0), means[seed].max(axis=0)
     map_lo, map_hi = means.min(axis=0), means.max(axis=0)
     m = max(margin, eps)
+    first: np.ndarray | None = None
     while True:
         lo, hi = lo_b - m, hi_b + m
         cand = np.flatnonzero(above & np.all((means >= lo) & (means <= hi), axis=1))
         if cand.size == 0:
             return cand
         final = cand[keep_seed_components(means[cand], np.isin(cand, seed), eps, min_samples)]
+        if first is None:
+            first = final
+        elif max_growth is not None and final.size > max_growth * max(first.size, 1):
+            return first
         whole_map = bool(np.all(lo <= map_lo) and np.all(hi >= map_hi))
         if final.size == 0 or whole_map:
             return final
@@ -195,6 +242,51 @@ def grow_object(
         if not (np.any(fmin <= lo + eps) or np.any(fmax >= hi - eps)):
             return final
         m *= 2.0
+
+
+def low_seeds(
+    means: np.ndarray, gaussian_sim: np.ndarray, sel1: np.ndarray, config: AdaptiveConfig, eps: float
+) -> list[np.ndarray]:
+    """Extra clusters below delta1: DBSCAN components of the Gaussians >= ``config.seed_floor`` that contain no
+    Gaussian >= delta1, with at least ``extra_min_gaussians`` members; largest first, at most ``max_extra_clusters``.
+
+    Args:
+        means: float64 [N, 3] Gaussian centres, metres.
+        gaussian_sim: float32 [N] normalised similarity.
+        sel1: int64 rows >= delta1 (the Stage-1 selection).
+        config: settings; eps: DBSCAN radius, metres.
+    Returns:
+        int64 row-index arrays.
+    """
+    assert config.seed_floor is not None
+    low = np.flatnonzero(gaussian_sim >= config.seed_floor)
+    if low.size == 0:
+        return []
+    above1 = np.zeros(gaussian_sim.shape[0], dtype=bool)
+    above1[sel1] = True
+    out = []
+    for c in dbscan_clusters(means[low], eps, config.dbscan_min_samples):
+        rows = low[c]
+        if rows.size >= config.extra_min_gaussians and not above1[rows].any():
+            out.append(rows)
+        if len(out) >= config.max_extra_clusters:
+            break
+    return out
+
+
+def query_reference(snapshot: MapSnapshot, query_embedding: np.ndarray) -> float | None:
+    """Best cosine between the query and any region embedding stored in the snapshot's keyframes, or None."""
+    q = np.asarray(query_embedding, dtype=np.float32).reshape(-1)
+    q = q / max(float(np.linalg.norm(q)), 1e-12)
+    best: float | None = None
+    for kf in snapshot.keyframes:
+        e = kf.region_embeddings
+        if e is None or len(e) == 0 or np.asarray(e).shape[1] != q.shape[0]:
+            continue
+        e = np.asarray(e, dtype=np.float32)
+        c = float(((e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)) @ q).max())
+        best = c if best is None else max(best, c)
+    return best
 
 
 def run_adaptive(
@@ -241,14 +333,25 @@ def run_adaptive(
     t0 = time.perf_counter()
     sel1 = np.flatnonzero(gaussian_sim >= config.delta1)
     seeds = [sel1[c] for c in dbscan_clusters(means[sel1], eps, config.dbscan_min_samples)]
+    n_main = len(seeds)
+    if config.seed_floor is not None and config.seed_floor < config.delta1 and judge is not None:
+        seeds += low_seeds(means, gaussian_sim, sel1, config, eps)
     timings["stage1_ms"] = (time.perf_counter() - t0) * 1e3
     nc = len(seeds)
-    emit(QueryProgress(1, -1, -1, nc, f"stage 1: {sel1.size} Gaussians >= {config.delta1:g} -> {nc} clusters"))
+    emit(
+        QueryProgress(
+            1, -1, -1, nc,
+            f"stage 1: {sel1.size} Gaussians >= {config.delta1:g} -> {n_main} clusters"
+            + (f" (+{nc - n_main} below it, >= {config.seed_floor:g})" if nc > n_main else ""),
+        )
+    )
+    reference = query_reference(snapshot, query_embedding)
 
     claimed = np.zeros(len(g), dtype=bool)
     results: list[ClusterResult] = []
     for l, seed in enumerate(seeds):
         check()
+        extra = l >= n_main
         if claimed[seed].mean() >= config.dedupe_overlap:
             results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float("nan"), "adaptive", [], skipped=True))
             emit(QueryProgress(2, -1, l, nc, f"cluster {l}: merged into an earlier object, skipped"))
@@ -279,7 +382,13 @@ def run_adaptive(
         )
 
         history: list[float] = []
+        last_agreements: list[float] = []
         source = "adaptive"
+        if extra and (not views or judge_broken):
+            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float("nan"), "adaptive", [], skipped=True,
+                                         extra=True, rejected=True))
+            emit(QueryProgress(2, -1, l, nc, f"cluster {l}: below delta1 and no usable view, dropped"))
+            continue
         if not views or judge is None or judge_broken:
             delta = config.fallback_threshold
             source = "adaptive-fallback"
@@ -293,6 +402,7 @@ def run_adaptive(
                 cands = [nb[nb_sim >= t] for t in thresholds]
                 superset = cands[0] if cands[0].size else seed
                 picks: list[float] = []
+                agreements: list[float] = []
                 for v in views:
                     check()
                     kf = snapshot.keyframes[v.keyframe_index]
@@ -316,6 +426,7 @@ def run_adaptive(
                         cluster_index=l,
                         cluster_centroid=centroid.copy(),
                         iteration=it,
+                        query_reference=reference,
                     )
                     emit(
                         QueryProgress(
@@ -348,6 +459,8 @@ def run_adaptive(
                         judge_fallbacks += 1
                         fallbacks_here += 1
                     picks.append(float(thresholds[dec.index]))
+                    if dec.agreement is not None:
+                        agreements.append(float(dec.agreement))
                     emit(
                         QueryProgress(
                             4,
@@ -366,6 +479,7 @@ def run_adaptive(
                     break
                 delta = float(np.median(picks))
                 history.append(delta)
+                last_agreements = agreements
                 xi = config.xi * config.xi_decay**it
                 lo_w, hi_w = max(0.0, delta - xi), min(1.0, delta + xi)
                 emit(
@@ -384,13 +498,24 @@ def run_adaptive(
                 source = "adaptive-fallback"
 
         check()
+        agreement = float(np.median(last_agreements)) if last_agreements else None
+        rejected = (agreement is None or agreement <= 0.0 or agreement < config.min_agreement) if extra else (
+            agreement is not None and agreement < config.min_agreement
+        )
+        if rejected:
+            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float(delta), source, history, skipped=True,
+                                         extra=extra, agreement=agreement, rejected=True))
+            emit(QueryProgress(4, -1, l, nc, f"cluster {l}: judge agreement "
+                               + ("none" if agreement is None else f"{agreement:.2f}") + ", rejected"))
+            continue
         final = grow_object(
-            means, gaussian_sim >= delta, seed, config.neighbourhood_margin, eps, config.dbscan_min_samples
+            means, gaussian_sim >= delta, seed, config.neighbourhood_margin, eps, config.dbscan_min_samples,
+            config.max_growth,
         )
         if final.size == 0:
             final = seed
         final = final[~claimed[final]]
         claimed[final] = True
-        results.append(ClusterResult(l, seed, final, float(delta), source, history))
+        results.append(ClusterResult(l, seed, final, float(delta), source, history, extra=extra, agreement=agreement))
     emit(QueryProgress(0, -1, -1, nc, f"done: {sum(not r.skipped for r in results)} objects"))
     return AdaptiveOutcome(results, judge_calls, judge_fallbacks, timings)

@@ -31,6 +31,9 @@ class JudgeContext:
         cluster_index: index of the Stage-1 cluster.
         cluster_centroid: float64 [3] world centroid of the seed cluster, metres.
         iteration: refinement iteration (0-based).
+        query_reference: the best cosine between ``query_embedding`` and any region embedding stored in any
+            keyframe of the map (the query's own scale in this map), or None when the map stores no regions.
+            Lets a judge tell "the best match in this view" from "a match for the query at all".
     """
 
     thresholds: np.ndarray
@@ -44,6 +47,7 @@ class JudgeContext:
     cluster_index: int = 0
     cluster_centroid: np.ndarray | None = None
     iteration: int = 0
+    query_reference: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,11 +59,16 @@ class JudgeDecision:
         fallback: True when the judge could not decide from evidence (unparseable answer, no regions, ...) and
             used its documented default.
         raw: the raw answer text (MLLM) or a short explanation, or None.
+        agreement: how well the chosen candidate agrees with the judge's evidence, in [0, 1] (offline: IoU with
+            the relevant 2D regions; oracle: IoU with the GT mask; 0 = no evidence that the queried object is
+            there at all), or None when the judge cannot tell (an MLLM only ranks). The adaptive loop rejects
+            clusters whose agreement stays below ``AdaptiveConfig.min_agreement``.
     """
 
     index: int
     fallback: bool = False
     raw: str | None = None
+    agreement: float | None = None
 
 
 @runtime_checkable
@@ -83,6 +92,21 @@ def resample_nearest(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     rows = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
     cols = np.minimum(((np.arange(W) + 0.5) * w / W).astype(np.int64), w - 1)
     return labels[rows[:, None], cols[None, :]]
+
+
+def pick_best(scores: np.ndarray, tolerance: float = 0.0) -> int:
+    """Index of the best score; candidates within ``tolerance`` of the best count as tied and the tie goes to the
+    lowest index (= the lowest, most inclusive threshold: thresholds are ascending).
+
+    Why inclusive: a rendered mask saturates (dropping interior Gaussians hardly changes alpha > 0.5), so among
+    candidates that agree equally well in 2D the most inclusive one keeps most of the object's 3D surface.
+    ``tolerance`` < 0 selects the old rule (exact ties to the highest index, the least inclusive).
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    best = float(s.max())
+    if tolerance < 0:
+        return int(np.flatnonzero(s >= best - 1e-12)[-1])
+    return int(np.flatnonzero(s >= best - tolerance - 1e-12)[0])
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

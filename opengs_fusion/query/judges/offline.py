@@ -5,18 +5,27 @@ Criterion ("agreement with the keyframe's own 2D segmentation"):
 1. Relevant regions. The keyframe stores the extractor's region label map and one embedding per region. A region
    is *relevant* to the query when the cosine of its embedding with the query embedding is within ``margin`` of the
    best region in that view (the view's own best match defines the scale, so the rule works for CLIP-like and
-   sentence-encoder spaces alike).
+   sentence-encoder spaces alike) and within ``reference_margin`` of the best region of the whole map
+   (``context.query_reference``; without it this second test is skipped), so that the best match of a view that
+   does not show the queried object at all (a floor for "chair") is not taken for it.
 2. Target. Of the relevant regions, those that overlap the cluster's footprint (the rendered seed cluster, or the
    union of the candidate masks when there is no seed mask) with overlap coefficient
    |R & S| / min(|R|, |S|) >= ``min_overlap`` form the target T (their union). If none qualifies, the single
-   region with the largest overlap coefficient times cosine is the target, if it overlaps at all.
+   region that passes the reference test with the largest overlap coefficient times cosine is the target, if it
+   overlaps at all.
 3. Score. score(q) = IoU(M_q, T), where M_q is candidate q's rendered mask. A threshold that is too low spills
    into neighbouring surfaces (the union grows, IoU drops); one that is too high leaves holes (the intersection
-   shrinks). Ties go to the higher threshold (the less inclusive selection).
+   shrinks). Scores within ``tie_tolerance`` of the best count as tied and the tie goes to the lower threshold
+   (the more inclusive selection: rendered masks saturate, so equal 2D agreement hides more 3D surface at the
+   lower threshold; see :func:`pick_best`).
+4. Agreement (``JudgeDecision.agreement``): the chosen candidate's score; 0 when the view has regions but none
+   relevant to the query overlaps the footprint (the cluster is probably not the queried object), None when the
+   keyframe stores no regions (no evidence either way).
 
-Fallback (``fallback=True``): when the keyframe has no regions, or no region overlaps the footprint, the score is
-coverage x solidity, coverage = |M_q & S| / |S| (how much of the confident seed footprint the candidate shows) and
-solidity = |M_q| / area of M_q's bounding box (scattered spill lowers it); S = seed mask (or union of masks).
+Fallback (``fallback=True``): when the keyframe has no regions, or no relevant region overlaps the footprint, the
+score is coverage x solidity, coverage = |M_q & S| / |S| (how much of the confident seed footprint the candidate
+shows) and solidity = |M_q| / area of M_q's bounding box (scattered spill lowers it); S = seed mask (or union of
+masks).
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import dataclasses
 
 import numpy as np
 
-from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, resample_nearest
+from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, pick_best, resample_nearest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,17 +43,17 @@ class OfflineJudgeConfig:
     margin: cosine margin below the view's best region for a region to count as relevant (assumption: 0.05).
     min_overlap: overlap coefficient with the cluster footprint for a relevant region to join the target
         (assumption: 0.3).
+    reference_margin: cosine margin below the best region of the whole map (``JudgeContext.query_reference``)
+        for a region to count as relevant at all (assumption: 0.12, measured on the synthetic rooms: atypical
+        instances of the queried class stay within it, unrelated surfaces fall outside).
+    tie_tolerance: IoU scores within this of the best are tied; ties go to the lowest threshold (assumption: 0.02;
+        a negative value restores exact ties to the highest threshold).
     """
 
     margin: float = 0.05
     min_overlap: float = 0.3
-
-
-def _pick_best(scores: np.ndarray) -> int:
-    """argmax with ties to the highest index (= highest threshold, thresholds are ascending)."""
-    s = np.asarray(scores, dtype=np.float64)
-    best = s.max()
-    return int(np.flatnonzero(s >= best - 1e-12)[-1])
+    reference_margin: float = 0.12
+    tie_tolerance: float = 0.02
 
 
 def _bbox_solidity(mask: np.ndarray) -> float:
@@ -81,6 +90,8 @@ class OfflineJudge:
         if present.size == 0:
             return None
         best_cos = float(cos[present].max())
+        ref = context.query_reference
+        floor = -np.inf if ref is None else float(ref) - self.config.reference_margin
         fp_area = max(1, int(np.count_nonzero(footprint)))
         target = np.zeros_like(footprint)
         fallback_region, fallback_score = -1, 0.0
@@ -90,6 +101,8 @@ class OfflineJudge:
             if inter == 0:
                 continue
             coeff = inter / min(int(np.count_nonzero(region)), fp_area)
+            if cos[r] < floor:
+                continue
             if cos[r] >= best_cos - self.config.margin and coeff >= self.config.min_overlap:
                 target |= region
             elif coeff * float(cos[r]) > fallback_score:
@@ -108,14 +121,19 @@ class OfflineJudge:
         if footprint is None:
             footprint = np.logical_or.reduce(masks)
         target = self.target_mask(context, footprint) if footprint.any() else None
+        tol = self.config.tie_tolerance
         if target is not None:
             scores = np.array([iou(m, target) for m in masks])
             if scores.max() > 0:
-                i = _pick_best(scores)
-                return JudgeDecision(index=i, fallback=False, raw=f"region IoU {np.round(scores, 3).tolist()}")
+                i = pick_best(scores, tol)
+                return JudgeDecision(index=i, fallback=False, raw=f"region IoU {np.round(scores, 3).tolist()}",
+                                     agreement=float(scores[i]))
+        kf = context.keyframe
+        has_regions = kf.region_labels is not None and kf.region_embeddings is not None and len(kf.region_embeddings)
         fp = max(1, int(np.count_nonzero(footprint)))
         scores = np.array([np.count_nonzero(m & footprint) / fp * _bbox_solidity(m) for m in masks])
-        i = _pick_best(scores)
+        i = pick_best(scores, tol)
         return JudgeDecision(
-            index=i, fallback=True, raw=f"no matching regions; coverage*solidity {np.round(scores, 3).tolist()}"
+            index=i, fallback=True, raw=f"no matching regions; coverage*solidity {np.round(scores, 3).tolist()}",
+            agreement=0.0 if has_regions else None,
         )

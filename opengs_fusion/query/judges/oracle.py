@@ -2,8 +2,10 @@
 
 It is constructed with a callable that returns the ground-truth instance mask of the target instance in the
 keyframe of a given context (the caller decides which GT instance a cluster corresponds to, e.g. from
-``context.cluster_centroid``), and picks the candidate whose rendered mask has the highest IoU with it (ties: the
-higher threshold). Never use it for reported "adaptive" results without naming it as the oracle.
+``context.cluster_centroid``), and picks the candidate whose rendered mask has the highest IoU with it (scores
+within ``tie_tolerance`` of the best are tied, ties go to the lower threshold, as in the offline judge). Its
+``agreement`` is that IoU (0 without a GT mask), so the adaptive loop drops clusters that are not the queried
+class. Never use it for reported "adaptive" results without naming it as the oracle.
 """
 
 from __future__ import annotations
@@ -12,7 +14,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, middle_index, resample_nearest
+from opengs_fusion.query.judges.base import (
+    JudgeContext,
+    JudgeDecision,
+    iou,
+    middle_index,
+    pick_best,
+    resample_nearest,
+)
 
 GtMaskFn = Callable[[JudgeContext], "np.ndarray | None"]
 
@@ -23,11 +32,14 @@ class OracleJudge:
     Args:
         gt_mask: context -> bool [H, W] GT instance mask in the keyframe (any resolution; resampled to the
             candidate masks' resolution), or None when the instance is not known there (-> middle candidate,
-            fallback=True).
+            fallback=True, agreement 0).
+        tie_tolerance: IoU scores within this of the best are tied (see :func:`pick_best`; assumption: 0.02, as the
+            offline judge).
     """
 
-    def __init__(self, gt_mask: GtMaskFn) -> None:
+    def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02) -> None:
         self._gt_mask = gt_mask
+        self.tie_tolerance = float(tie_tolerance)
 
     def __repr__(self) -> str:
         return "OracleJudge(<ground-truth mask callable>)"
@@ -36,9 +48,11 @@ class OracleJudge:
         n = len(context.masks)
         gt = self._gt_mask(context)
         if gt is None or n == 0:
-            return JudgeDecision(index=middle_index(max(n, len(images))), fallback=True, raw="no GT mask")
+            return JudgeDecision(
+                index=middle_index(max(n, len(images))), fallback=True, raw="no GT mask", agreement=0.0
+            )
         gt = resample_nearest(np.asarray(gt).astype(bool), context.masks[0].shape)
         scores = np.array([iou(np.asarray(m, dtype=bool), gt) for m in context.masks])
-        best = scores.max()
-        i = int(np.flatnonzero(scores >= best - 1e-12)[-1])
-        return JudgeDecision(index=i, fallback=False, raw=f"oracle IoU {np.round(scores, 3).tolist()}")
+        i = pick_best(scores, self.tie_tolerance)
+        return JudgeDecision(index=i, fallback=False, raw=f"oracle IoU {np.round(scores, 3).tolist()}",
+                             agreement=float(scores[i]))

@@ -9,6 +9,7 @@ below 12.5 %.
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy import sparse
 
 from opengs_fusion.map.snapshot import SemanticArrays
@@ -99,7 +100,8 @@ class SemanticVoxelStore:
         ids_s = ids[order]
         starts = np.flatnonzero(np.r_[True, ids_s[1:] != ids_s[:-1]])
         uniq = ids_s[starts]
-        ce = e[order].astype(np.float32) * c[order, None]
+        ce = _to_f32(np.take(e, order, axis=0))
+        ce *= c[order, None]
         sum_ce = np.add.reduceat(ce, starts, axis=0)
         sum_c = np.add.reduceat(c[order], starts)
         return self._update(uniq, sum_ce, sum_c)
@@ -150,10 +152,10 @@ class SemanticVoxelStore:
             rows[new] = new_rows
         old_c = self._conf[rows]
         tot = old_c + sum_c
-        f = self._emb[rows].astype(np.float32)  # a copy: update it in place
+        f = _to_f32(np.take(self._emb, rows, axis=0))  # a copy: update it in place
         f *= (old_c / tot)[:, None]
         f += sum_ce * (1.0 / tot)[:, None]
-        self._emb[rows] = f
+        self._emb[rows] = _to_f16(f)
         self._conf[rows] = tot
         return n_new
 
@@ -220,6 +222,22 @@ class SemanticVoxelStore:
         o = np.argsort(self._ids, kind="stable")
         self._sorted_ids = self._ids[o]
         self._sorted_rows = o.astype(np.int64)
+
+
+def _to_f32(a: np.ndarray) -> np.ndarray:
+    """float16/float32 [N, D] -> new float32 [N, D] array.
+
+    float16 goes through torch's vectorised (F16C) cast: numpy's float16 cast is 3-5x slower and was most of a
+    keyframe's fusion time. Exact either way (every float16 is a float32).
+    """
+    if a.dtype == np.float16:
+        return torch.from_numpy(np.ascontiguousarray(a)).float().numpy()
+    return np.array(a, dtype=np.float32)
+
+
+def _to_f16(a: np.ndarray) -> np.ndarray:
+    """float32 [N, D] -> float16, round to nearest even (bit-identical to numpy's cast, 3x faster)."""
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).half().numpy()
 
 
 def _grow(a: np.ndarray, cap: int) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from opengs_fusion.map.voxels import voxel_coords
+from opengs_fusion.map.voxels import pack_coords, unpack_ids, voxel_coords
 
 
 @dataclasses.dataclass
@@ -140,28 +140,29 @@ class TSDFVolume:
             w2[b] = w2[b].clip(0.0, self.config.w_max)
 
     # ------------------------------------------------------------------------------------------------------------
-    def lookup(self, points: np.ndarray) -> VoxelLookup:
-        """TSDF value and weight of the voxels containing ``points``.
+    def _voxel_values(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raw values of integer voxels.
 
         Args:
-            points: float [P, 3] world coordinates, metres.
+            v: int64 [M, 3] voxel coordinates.
         Returns:
-            :class:`VoxelLookup` (unobserved voxels: tsdf = +truncation, weight 0).
+            (tsdf float32 [M] in metres, weight float32 [M]); weight 0 (and tsdf = truncation) where the voxel's
+            block is not allocated or the voxel was never observed.
         """
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        P = p.shape[0]
-        tsdf = np.full(P, self.config.truncation, np.float32)
-        weight = np.zeros(P, np.float32)
-        if P == 0:
-            return VoxelLookup(tsdf, weight, np.zeros(0, bool))
+        M = v.shape[0]
+        tsdf = np.full(M, self.config.truncation, np.float32)
+        weight = np.zeros(M, np.float32)
+        if M == 0:
+            return tsdf, weight
         res = self.config.block_resolution
-        v = voxel_coords(p, self.config.voxel_size)
         blk = np.floor_divide(v, res)
         loc = v - blk * res
-        keys = o3c.Tensor(blk.astype(np.int32)).to(self.device)
+        # one hash-map query per distinct block (neighbouring points share blocks)
+        uid, inv = np.unique(pack_coords(blk), return_inverse=True)
+        keys = o3c.Tensor(unpack_ids(uid).astype(np.int32)).to(self.device)
         buf, found = self.grid.hashmap().find(keys)
-        buf_np = buf.cpu().numpy().astype(np.int64)
-        found_np = found.cpu().numpy().astype(bool)
+        buf_np = buf.cpu().numpy().astype(np.int64)[inv.reshape(-1)]
+        found_np = found.cpu().numpy().astype(bool)[inv.reshape(-1)]
         lin = buf_np * res**3 + loc[:, 0] + res * loc[:, 1] + res * res * loc[:, 2]
         lin_f = lin[found_np]
         if lin_f.size:
@@ -174,8 +175,86 @@ class TSDFVolume:
                 idx = o3c.Tensor(lin_f).to(self.device)
                 tsdf[found_np] = self.grid.attribute("tsdf").reshape((-1,))[idx].cpu().numpy() * self.config.truncation
                 weight[found_np] = self.grid.attribute("weight").reshape((-1,))[idx].cpu().numpy()
-        observed = weight > 0
-        tsdf[~observed] = self.config.truncation
+        tsdf[weight <= 0] = self.config.truncation
+        return tsdf, weight
+
+    def lookup(self, points: np.ndarray, interpolate: bool = False) -> VoxelLookup:
+        """TSDF value and weight at ``points``.
+
+        Args:
+            points: float [P, 3] world coordinates, metres.
+            interpolate: False: the value of the voxel containing each point (nearest voxel centre). True:
+                trilinear interpolation over the 8 surrounding voxel centres, renormalised over the observed ones
+                (exact for a planar surface, where the nearest-voxel value is off by up to half a voxel diagonal,
+                about 4 cm at 5 cm voxels); the weight is interpolated the same way.
+        Returns:
+            :class:`VoxelLookup` (unobserved: tsdf = +truncation, weight 0).
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        P = p.shape[0]
+        if P == 0:
+            return VoxelLookup(np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros(0, bool))
+        if not interpolate:
+            tsdf, weight = self._voxel_values(voxel_coords(p, self.config.voxel_size))
+            return VoxelLookup(tsdf=tsdf, weight=weight, observed=weight > 0)
+        return self._trilinear(p)
+
+    def _trilinear(self, p: np.ndarray) -> VoxelLookup:
+        """Trilinear lookup (see :meth:`lookup`): one hash-map query for the blocks around the distinct base
+        blocks, then 8 gathers of [P] values (the 8 corners of a point lie in its base block or the next one
+        along each axis)."""
+        c = self.config
+        res = c.block_resolution
+        P = p.shape[0]
+        u = p / c.voxel_size
+        v0 = np.floor(u).astype(np.int64)
+        fr = (u - v0).astype(np.float32)  # [P, 3] in [0, 1)
+        blk0 = np.floor_divide(v0, res)
+        loc0 = v0 - blk0 * res
+        ub, inv = np.unique(pack_coords(blk0), return_inverse=True)
+        inv = inv.reshape(-1)
+        offs = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)  # code = 4i + 2j + k
+        cand = (unpack_ids(ub)[:, None, :] + offs[None]).reshape(-1, 3)
+        buf, found = self.grid.hashmap().find(o3c.Tensor(cand.astype(np.int32)).to(self.device))
+        buf_np = buf.cpu().numpy().astype(np.int64).reshape(-1, 8)
+        found_np = found.cpu().numpy().astype(bool).reshape(-1, 8)
+        on_cpu = self.device.get_type() == o3c.Device.DeviceType.CPU
+        t_all = self.grid.attribute("tsdf").reshape((-1,))
+        w_all = self.grid.attribute("weight").reshape((-1,))
+        if on_cpu:
+            t_all, w_all = t_all.numpy(), w_all.numpy()  # shared memory, no copy
+        acc_t = np.zeros(P, np.float32)
+        acc_w = np.zeros(P, np.float32)
+        acc_f = np.zeros(P, np.float32)
+        for i, j, k in offs:
+            loc = loc0 + (i, j, k)
+            carry = loc // res
+            loc -= carry * res
+            cc = carry[:, 0] * 4 + carry[:, 1] * 2 + carry[:, 2]
+            ok = found_np[inv, cc]
+            lin = buf_np[inv, cc] * res**3 + loc[:, 0] + res * loc[:, 1] + res * res * loc[:, 2]
+            tv = np.zeros(P, np.float32)
+            wv = np.zeros(P, np.float32)
+            if ok.any():
+                li = lin[ok]
+                if on_cpu:
+                    tv[ok] = t_all[li]
+                    wv[ok] = w_all[li]
+                else:
+                    idx = o3c.Tensor(li).to(self.device)
+                    tv[ok] = t_all[idx].cpu().numpy().reshape(-1)
+                    wv[ok] = w_all[idx].cpu().numpy().reshape(-1)
+            f = np.ones(P, np.float32)
+            for axis, bit in enumerate((i, j, k)):
+                f *= fr[:, axis] if bit else 1 - fr[:, axis]
+            f = np.where(wv > 0, f, np.float32(0))
+            acc_t += f * tv
+            acc_w += f * wv
+            acc_f += f
+        observed = acc_f > 1e-6
+        den = np.where(observed, acc_f, np.float32(1))
+        tsdf = np.where(observed, acc_t / den * c.truncation, c.truncation).astype(np.float32)
+        weight = np.where(observed, acc_w / den, 0.0).astype(np.float32)
         return VoxelLookup(tsdf=tsdf, weight=weight, observed=observed)
 
     def num_blocks(self) -> int:

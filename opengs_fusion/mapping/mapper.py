@@ -49,6 +49,10 @@ class MapperConfig:
         min_scale: smallest initial std-dev, metres (assumption: 1 mm; the surface-normal axis is clamped to it).
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
+        tsdf_trilinear: read the TSDF for gating and pruning by trilinear interpolation at the point instead of the
+            value at the nearest voxel centre (assumption: on; the nearest-voxel value is off by up to half a voxel
+            diagonal, which at 5 cm voxels rejected most points of thin or small objects: measured on the
+            synthetic room, the table kept Gaussians on 18 % of its surface with nearest-voxel values).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
         w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
             fused first, so a higher value would discard the first keyframe).
@@ -83,6 +87,7 @@ class MapperConfig:
     min_scale: float = 1e-3
     init_opacity: float = 0.5
     tsdf_gating: bool = True
+    tsdf_trilinear: bool = True
     gamma: float | None = None
     w_min: float = 1.0
     overlap_radius: float | None = 0.02
@@ -220,7 +225,7 @@ class Mapper:
 
         t = time.perf_counter()
         pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample)
-        look = m.lookup(pts.points)
+        look = m.tsdf.lookup(pts.points, interpolate=c.tsdf_trilinear)
         gate = np.ones(len(pts), bool)
         if c.tsdf_gating:
             gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
@@ -231,7 +236,7 @@ class Mapper:
             sgate = gate
             if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
                 sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
-                sl = m.lookup(sp.points)
+                sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
                 sgate = (
                     (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
                 )
@@ -315,7 +320,7 @@ class Mapper:
                 means = g.means.detach().cpu().numpy()
                 op = torch.sigmoid(g.params["opacity_logits"]).cpu().numpy()
                 smax = torch.exp(g.params["log_scales"]).max(-1).values.cpu().numpy()
-            look = m.tsdf.lookup(means)
+            look = m.tsdf.lookup(means, interpolate=c.tsdf_trilinear)
             behind = look.observed & (look.tsdf < c.theta_m)
             bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale)
             return g.keep(torch.from_numpy(~bad))

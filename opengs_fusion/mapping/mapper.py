@@ -25,6 +25,7 @@ from opengs_fusion.map.snapshot import KeyframeInfo
 from opengs_fusion.map.tsdf import TSDFConfig
 from opengs_fusion.mapping.densify import backproject, count_in, gicp_covariances, overlap_mask, per_voxel_cap
 from opengs_fusion.mapping.losses import mapping_loss
+from opengs_fusion.render.api import Camera
 from opengs_fusion.semantics.base import RegionExtractor
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,8 @@ class MapperConfig:
         iters_window: further iterations on random keyframes of the window (assumption: 20; 15 + 25 gave
             32.4 dB vs 30.2 dB for 8 + 12 on 60 synthetic frames, at about half the speed).
         window_size: the window is the last W keyframes (assumption: 12).
+        window_scale: the window iterations render at 1 / window_scale of the keyframe resolution against
+            block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper).
         adam: learning rates (GS-ICP's).
         loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
         render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
@@ -98,6 +101,7 @@ class MapperConfig:
     iters_new: int = 10
     iters_window: int = 20
     window_size: int = 12
+    window_scale: int = 1
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
     loss_l1: float = 0.8
     loss_ssim: float = 0.2
@@ -173,6 +177,7 @@ class Mapper:
         self._last_kf_pose: np.ndarray | None = None
         self._since_kf = 0
         self._backend: str | None = None
+        self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
 
     # ------------------------------------------------------------------------------------------------------------
     def step(self, frame: Frame) -> StepInfo:
@@ -274,7 +279,8 @@ class Mapper:
         t = time.perf_counter()
         window = list(range(max(0, len(m.keyframes) - c.window_size), len(m.keyframes)))
         schedule = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
-        info.loss = self.optimise(schedule)
+        scales = [1] * c.iters_new + [c.window_scale] * c.iters_window
+        info.loss = self.optimise(schedule, scales)
         info.seconds["optimise"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -282,31 +288,54 @@ class Mapper:
         info.seconds["prune"] = time.perf_counter() - t
 
     # ------------------------------------------------------------------------------------------------------------
-    def optimise(self, keyframe_indices: list[int]) -> float:
-        """One Adam iteration per listed keyframe (GS-ICP loss); returns the last loss."""
-        from opengs_fusion.render.rasterize import camera_from, render
+    def optimise(self, keyframe_indices: list[int], scales: list[int] | None = None) -> float:
+        """One Adam iteration per listed keyframe (GS-ICP loss); returns the last loss.
+
+        Args:
+            keyframe_indices: keyframe of each iteration.
+            scales: per iteration, render at 1 / scale of the keyframe resolution (None = all full resolution).
+        """
+        from opengs_fusion.render.rasterize import render
 
         c = self.config
         m = self.map
         loss_v = float("nan")
-        for k in keyframe_indices:
-            kf = m.keyframes[k]
+        for i, k in enumerate(keyframe_indices):
+            cam, gt_c, gt_d = self._target(k, 1 if scales is None else int(scales[i]))
             with m.mutate():
                 if len(m.gaussians) == 0:
                     return loss_v
                 m.gaussians.leaf_params()
                 a = m.gaussians.activated()
-                cam = camera_from(kf.K, kf.T_wc, kf.width, kf.height)
                 out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam,
                              backend=c.render_backend)
-                gt_c = torch.from_numpy(kf.rgb).to(out.color.device, torch.float32) / 255.0
-                gt_d = torch.from_numpy(kf.depth).to(out.color.device)
-                loss = mapping_loss(out.color, out.depth, gt_c, gt_d, c.loss_l1, c.loss_ssim, c.loss_depth,
-                                    c.depth_div)
+                loss = mapping_loss(out.color, out.depth, gt_c.to(out.color.device), gt_d.to(out.color.device),
+                                    c.loss_l1, c.loss_ssim, c.loss_depth, c.depth_div)
                 loss.backward()
                 m.gaussians.adam_step(c.adam)
                 loss_v = float(loss.detach())
         return loss_v
+
+    def _target(self, k: int, scale: int) -> tuple[Camera, torch.Tensor, torch.Tensor]:
+        """Camera and float32 targets (rgb [h, w, 3] in [0, 1], depth [h, w] metres) of keyframe k at 1 / scale,
+        cached (keyframes are immutable once added)."""
+        key = (k, scale)
+        hit = self._targets.get(key)
+        if hit is not None:
+            return hit
+        from opengs_fusion.render.rasterize import camera_from
+
+        kf = self.map.keyframes[k]
+        rgb = kf.rgb.astype(np.float32) / 255.0
+        if scale == 1:
+            out = (camera_from(kf.K, kf.T_wc, kf.width, kf.height), torch.from_numpy(rgb),
+                   torch.from_numpy(np.ascontiguousarray(kf.depth, dtype=np.float32)))
+        else:
+            K, rgb_s, depth_s = downscale_target(kf.K, rgb, kf.depth, scale)
+            out = (camera_from(K, kf.T_wc, depth_s.shape[1], depth_s.shape[0]), torch.from_numpy(rgb_s),
+                   torch.from_numpy(depth_s))
+        self._targets[key] = out
+        return out
 
     def prune(self) -> int:
         """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent or oversized."""
@@ -351,6 +380,35 @@ class Mapper:
         self._since_kf = int(state["since_kf"])  # type: ignore[arg-type]
         lp = state.get("last_kf_pose")
         self._last_kf_pose = None if lp is None else np.asarray(lp, np.float64)
+
+
+def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: int,
+                     max_depth_range: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block-average a training view by an integer factor.
+
+    Args:
+        K: [3, 3] intrinsics (px). rgb: float32 [H, W, 3] in [0, 1]. depth: float32 [H, W] metres, 0 = invalid.
+        scale: block size s >= 1 (the last H % s rows / W % s columns are dropped).
+        max_depth_range: a block whose valid depths span more than this (metres) is marked invalid (a depth edge).
+    Returns:
+        (K' [3, 3] for the s x s-block pixel grid with pixel centres at +0.5, rgb float32 [H/s, W/s, 3] block means,
+        depth float32 [H/s, W/s] block means, 0 where any pixel of the block is invalid or the block spans an edge).
+    """
+    s = int(scale)
+    if s < 1:
+        raise ValueError(f"scale must be >= 1, got {scale}")
+    H, W = depth.shape
+    h, w = H // s, W // s
+    c = rgb[: h * s, : w * s].reshape(h, s, w, s, 3).mean(axis=(1, 3)).astype(np.float32)
+    d = depth[: h * s, : w * s].reshape(h, s, w, s)
+    ok = (d > 0).all(axis=(1, 3)) & ((d.max(axis=(1, 3)) - d.min(axis=(1, 3))) <= max_depth_range)
+    dm = np.where(ok, d.mean(axis=(1, 3)), 0.0).astype(np.float32)
+    K2 = np.asarray(K, dtype=np.float64).copy()
+    K2[0, 0] /= s
+    K2[1, 1] /= s
+    K2[0, 2] = (K2[0, 2] + 0.5) / s - 0.5
+    K2[1, 2] = (K2[1, 2] + 0.5) / s - 0.5
+    return K2, np.ascontiguousarray(c), np.ascontiguousarray(dm)
 
 
 def _rotmats_to_quats(R: np.ndarray) -> np.ndarray:

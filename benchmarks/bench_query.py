@@ -61,6 +61,7 @@ def sweep(sizes: list[int], dims: list[int], repeats: int, rounds: int = 3) -> d
             t_old: list[float] = []
             for _ in range(rounds):  # blocks alternate: a call right after the other path's call would also time
                 for mat, ts in ((new, t_new), (old, t_old)):  # the other's thread pool (OpenBLAS spins on 2 cores)
+                    time.sleep(0.3)  # let the other path's pool threads stop spinning (OpenBLAS spins ~0.1 s)
                     minmax(cosine_similarity(mat, q))  # unrecorded warm-up of this block
                     for _ in range(repeats):
                         t0 = time.perf_counter()

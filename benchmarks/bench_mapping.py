@@ -50,6 +50,8 @@ def run(frames, config: MapperConfig, refine: int = 0) -> dict:
         "psnr": round(m.psnr, 2),
         "ssim": round(m.ssim, 4),
         "depth_l1_cm": round(m.depth_l1_cm, 2),
+        "depth_l1_cm_normalized": round(m.depth_l1_cm_normalized, 2),
+        "alpha_mean": round(m.alpha_mean, 4),
         "gaussians": len(mapper.map.gaussians),
         "keyframes": len(mapper.map.keyframes),
         "frames": len(frames),
@@ -61,7 +63,8 @@ def run(frames, config: MapperConfig, refine: int = 0) -> dict:
         mapper.refine(refine)
         r = evaluate_views(mapper.map, views)
         out["refined"] = {"iterations": refine, "seconds": round(time.perf_counter() - t1, 1),
-                          "psnr": round(r.psnr, 2), "ssim": round(r.ssim, 4), "depth_l1_cm": round(r.depth_l1_cm, 2)}
+                          "psnr": round(r.psnr, 2), "ssim": round(r.ssim, 4), "depth_l1_cm": round(r.depth_l1_cm, 2),
+                          "depth_l1_cm_normalized": round(r.depth_l1_cm_normalized, 2)}
     return out
 
 

@@ -37,7 +37,12 @@ def depth_l1_cm(pred: np.ndarray, gt: np.ndarray) -> float:
 
 @dataclasses.dataclass
 class ViewMetrics:
-    """Mean metrics over views. ``lpips`` is None when its weights are not available locally (see ``note``)."""
+    """Mean metrics over views. ``lpips`` is None when its weights are not available locally (see ``note``).
+
+    ``depth_l1_cm`` uses the rendered depth of paper eq. (2) (sum of w_i z_i, not divided by the accumulated alpha),
+    the usual 3DGS-SLAM convention; ``depth_l1_cm_normalized`` divides by alpha first (diagnostic: it separates
+    geometry error from incomplete opacity). ``alpha_mean`` is the mean accumulated alpha over valid pixels.
+    """
 
     psnr: float
     ssim: float
@@ -45,6 +50,8 @@ class ViewMetrics:
     views: int
     lpips: float | None = None
     note: str = ""
+    depth_l1_cm_normalized: float = float("nan")
+    alpha_mean: float = float("nan")
 
 
 def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
@@ -60,7 +67,7 @@ def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np
     """
     from opengs_fusion.render.rasterize import camera_from, render
 
-    ps, ss, ds = [], [], []
+    ps, ss, ds, dn, am = [], [], [], [], []
     with hmap.lock:
         a = {k: v.detach() for k, v in hmap.gaussians.activated().items()}
     for rgb, depth, K, T_wc in views:
@@ -73,6 +80,11 @@ def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np
         m = depth > 0
         ps.append(psnr(pred, gt, m))
         ss.append(ssim(pred * m[..., None], gt * m[..., None]))
-        ds.append(depth_l1_cm(out.depth.cpu().numpy(), depth))
+        d_img = out.depth.cpu().numpy()
+        a_img = out.alpha.cpu().numpy()
+        ds.append(depth_l1_cm(d_img, depth))
+        dn.append(depth_l1_cm(d_img / np.maximum(a_img, 1e-6), depth))
+        am.append(float(a_img[m].mean()) if m.any() else float("nan"))
     note = "LPIPS skipped: no local LPIPS weights (none can be downloaded here)"
-    return ViewMetrics(float(np.mean(ps)), float(np.mean(ss)), float(np.mean(ds)), len(views), None, note)
+    return ViewMetrics(float(np.mean(ps)), float(np.mean(ss)), float(np.mean(ds)), len(views), None, note,
+                       float(np.mean(dn)), float(np.mean(am)))

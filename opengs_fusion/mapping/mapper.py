@@ -66,7 +66,11 @@ class MapperConfig:
         iters_new: optimisation iterations on the new keyframe (assumption: 10).
         iters_window: further iterations on random keyframes of the window (assumption: 20; 15 + 25 gave
             32.4 dB vs 30.2 dB for 8 + 12 on 60 synthetic frames, at about half the speed).
-        window_size: the window is the last W keyframes (assumption: 12).
+        window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, i.e. random
+            past keyframes as MonoGS does. Measured on the synthetic room, 57 keyframes: 32.0 dB with all vs 29.9 dB
+            with the last 12, whose older views drift as later iterations reshape shared Gaussians. Uniform draws
+            favour early keyframes, which hold most Gaussians; drawing the least-trained keyframe instead gave
+            26.7 dB vs 31.7 dB at 36 keyframes).
         window_scale: the window iterations render at 1 / window_scale of the keyframe resolution against
             block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper).
         adam: learning rates (GS-ICP's).
@@ -100,7 +104,7 @@ class MapperConfig:
     prune_max_scale: float = 0.3
     iters_new: int = 10
     iters_window: int = 20
-    window_size: int = 12
+    window_size: int | None = None
     window_scale: int = 1
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
     loss_l1: float = 0.8
@@ -277,7 +281,8 @@ class Mapper:
         info.seconds["densify"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        window = list(range(max(0, len(m.keyframes) - c.window_size), len(m.keyframes)))
+        first = 0 if c.window_size is None else max(0, len(m.keyframes) - c.window_size)
+        window = list(range(first, len(m.keyframes)))
         schedule = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
         scales = [1] * c.iters_new + [c.window_scale] * c.iters_window
         info.loss = self.optimise(schedule, scales)

@@ -39,8 +39,9 @@ class MapperConfig:
         tsdf: TSDF settings (paper: voxel 0.05 m, truncation 0.07 m).
         keyframe_every: a keyframe every N frames (paper: 10 on Replica-like data, 8 on ScanNet-like data).
         keyframe_translation: also a keyframe when the camera moved this far (metres) since the last one
-            (assumption: 0.3).
-        keyframe_rotation_deg: ... or turned this much (degrees; assumption: 20).
+            (assumption: 0.5; 0.3 made 57 instead of 36 keyframes on the synthetic room for +0.3 dB at 1.6x the
+            cost).
+        keyframe_rotation_deg: ... or turned this much (degrees; assumption: 30).
         downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 4, which 320x240 input needs for
             detail: 8 gave 29.0 dB vs 30.2 dB at 4 on the synthetic room).
         knn: neighbours for the G-ICP covariance (10).
@@ -64,15 +65,16 @@ class MapperConfig:
         prune_min_opacity: prune below this opacity (0.005).
         prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
         iters_new: optimisation iterations on the new keyframe (assumption: 10).
-        iters_window: further iterations on random keyframes of the window (assumption: 20; 15 + 25 gave
-            32.4 dB vs 30.2 dB for 8 + 12 on 60 synthetic frames, at about half the speed).
+        iters_window: further iterations on random keyframes of the window (assumption: 30; on the synthetic room,
+            36 keyframes, 10 + 30 gave 32.2 dB vs 31.7 dB for 10 + 20).
         window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, i.e. random
             past keyframes as MonoGS does. Measured on the synthetic room, 57 keyframes: 32.0 dB with all vs 29.9 dB
             with the last 12, whose older views drift as later iterations reshape shared Gaussians. Uniform draws
             favour early keyframes, which hold most Gaussians; drawing the least-trained keyframe instead gave
             26.7 dB vs 31.7 dB at 36 keyframes).
         window_scale: the window iterations render at 1 / window_scale of the keyframe resolution against
-            block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper).
+            block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper but
+            cost 1.4 dB on the synthetic room: the coarse targets cannot teach the fine texture).
         adam: learning rates (GS-ICP's).
         loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
         render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
@@ -85,8 +87,8 @@ class MapperConfig:
 
     tsdf: TSDFConfig = dataclasses.field(default_factory=TSDFConfig)
     keyframe_every: int = 10
-    keyframe_translation: float = 0.3
-    keyframe_rotation_deg: float = 20.0
+    keyframe_translation: float = 0.5
+    keyframe_rotation_deg: float = 30.0
     downsample: int = 4
     knn: int = 10
     scale_shrink: bool = False
@@ -103,7 +105,7 @@ class MapperConfig:
     prune_min_opacity: float = 0.005
     prune_max_scale: float = 0.3
     iters_new: int = 10
-    iters_window: int = 20
+    iters_window: int = 30
     window_size: int | None = None
     window_scale: int = 1
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)

@@ -485,10 +485,20 @@ std::vector<torch::Tensor> rasterize_backward(
   const int ntx = (s.W + ts - 1) / ts, nty = (s.H + ts - 1) / ts, ntiles = ntx * nty;
   const int64_t E = entries.size(0);
   std::vector<float> eg(static_cast<size_t>(E) * kGrad, 0.f);
+  const bool timing = std::getenv("OGSF_RASTER_TIMING") != nullptr;
+  auto t_start = std::chrono::steady_clock::now();
+  auto lap = [&](const char* what) {
+    if (!timing) return;
+    auto now = std::chrono::steady_clock::now();
+    std::fprintf(stderr, "[raster-bwd] %s %.2f ms\n", what,
+                 std::chrono::duration<double, std::milli>(now - t_start).count());
+    t_start = now;
+  };
   const std::vector<Packed> pk = pack(pp, rp, cp, order.data_ptr<int32_t>(), order.size(0), nthreads);
   const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
   const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
   const int P = S * ts;
+  lap("pack");
 
 #pragma omp parallel num_threads(nthreads)
   {
@@ -608,6 +618,7 @@ std::vector<torch::Tensor> rasterize_backward(
     }
   }
 
+  lap("tiles");
   // Per-Gaussian sums of the entries (serial, deterministic).
   std::vector<double> gg(static_cast<size_t>(N) * kGrad, 0.0);
   for (int64_t e = 0; e < E; ++e) {
@@ -616,6 +627,7 @@ std::vector<torch::Tensor> rasterize_backward(
     for (int k = 0; k < kGrad; ++k) dst[k] += src[k];
   }
 
+  lap("reduce");
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
   auto d_means = torch::zeros({N, 3}, f32), d_quats = torch::zeros({N, 4}, f32);
   auto d_scales = torch::zeros({N, 3}, f32), d_opac = torch::zeros({N}, f32), d_colors = torch::zeros({N, 3}, f32);
@@ -715,6 +727,7 @@ std::vector<torch::Tensor> rasterize_backward(
     const double dotq = gq[0] * d.qn[0] + gq[1] * d.qn[1] + gq[2] * d.qn[2] + gq[3] * d.qn[3];
     for (int i = 0; i < 4; ++i) dq[4 * g + i] = static_cast<float>((gq[i] - d.qn[i] * dotq) / d.qnorm);
   }
+  lap("per-gaussian");
   return {d_means, d_quats, d_scales, d_opac, d_colors};
 }
 

@@ -83,6 +83,9 @@ class AdaptiveConfig:
         min_agreement: assumption: 0.2. Clusters whose judge agreement (median over the views of the last
             iteration) is below this are rejected; only judges that report an agreement can reject. 0 disables
             rejection of Stage-1 clusters (low seeds still need a reported agreement > 0).
+        min_threshold: assumption: 0.3 (the paper clips the refined window to [0, 1] only). Refined windows never
+            reach below this, so a judge that keeps preferring the most inclusive candidate cannot drift to
+            selecting the whole room.
         max_growth: assumption: 4.0. The final object may grow beyond the judged neighbourhood to at most this
             many times the neighbourhood's object; beyond that it stays the neighbourhood's object.
     """
@@ -110,6 +113,7 @@ class AdaptiveConfig:
     max_extra_clusters: int = 8
     extra_min_gaussians: int = 30
     min_agreement: float = 0.2
+    min_threshold: float = 0.3
     max_growth: float = 4.0
 
     def validate(self) -> None:
@@ -481,7 +485,7 @@ def run_adaptive(
                 history.append(delta)
                 last_agreements = agreements
                 xi = config.xi * config.xi_decay**it
-                lo_w, hi_w = max(0.0, delta - xi), min(1.0, delta + xi)
+                lo_w, hi_w = max(min(config.min_threshold, lo_w), delta - xi), min(1.0, delta + xi)
                 emit(
                     QueryProgress(
                         4,

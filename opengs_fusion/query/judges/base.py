@@ -59,9 +59,10 @@ class JudgeDecision:
         fallback: True when the judge could not decide from evidence (unparseable answer, no regions, ...) and
             used its documented default.
         raw: the raw answer text (MLLM) or a short explanation, or None.
-        agreement: how well the chosen candidate agrees with the judge's evidence, in [0, 1] (offline: IoU with
-            the relevant 2D regions; oracle: IoU with the GT mask; 0 = no evidence that the queried object is
-            there at all), or None when the judge cannot tell (an MLLM only ranks). The adaptive loop rejects
+        agreement: how much of the chosen candidate the judge's evidence confirms, in [0, 1]: the precision
+            |M & T| / |M| of its mask M against the target T (offline: the relevant 2D regions; oracle: the GT
+            mask), so a partially reconstructed object still agrees fully; 0 = no evidence that the queried object
+            is there at all; None when the judge cannot tell (an MLLM only ranks). The adaptive loop rejects
             clusters whose agreement stays below ``AdaptiveConfig.min_agreement``.
     """
 
@@ -107,6 +108,12 @@ def pick_best(scores: np.ndarray, tolerance: float = 0.0) -> int:
     if tolerance < 0:
         return int(np.flatnonzero(s >= best - 1e-12)[-1])
     return int(np.flatnonzero(s >= best - tolerance - 1e-12)[0])
+
+
+def precision(mask: np.ndarray, target: np.ndarray) -> float:
+    """|mask & target| / |mask| of two bool masks of equal shape (0 when ``mask`` is empty)."""
+    n = np.count_nonzero(mask)
+    return float(np.count_nonzero(mask & target)) / n if n else 0.0
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

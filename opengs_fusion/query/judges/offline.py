@@ -18,9 +18,9 @@ Criterion ("agreement with the keyframe's own 2D segmentation"):
    shrinks). Scores within ``tie_tolerance`` of the best count as tied and the tie goes to the lower threshold
    (the more inclusive selection: rendered masks saturate, so equal 2D agreement hides more 3D surface at the
    lower threshold; see :func:`pick_best`).
-4. Agreement (``JudgeDecision.agreement``): the chosen candidate's score; 0 when the view has regions but none
-   relevant to the query overlaps the footprint (the cluster is probably not the queried object), None when the
-   keyframe stores no regions (no evidence either way).
+4. Agreement (``JudgeDecision.agreement``): the chosen candidate's precision |M & T| / |M|; 0 when the view has
+   regions but none relevant to the query overlaps the footprint (the cluster is probably not the queried object),
+   None when the keyframe stores no regions (no evidence either way).
 
 Fallback (``fallback=True``): when the keyframe has no regions, or no relevant region overlaps the footprint, the
 score is coverage x solidity, coverage = |M_q & S| / |S| (how much of the confident seed footprint the candidate
@@ -34,7 +34,14 @@ import dataclasses
 
 import numpy as np
 
-from opengs_fusion.query.judges.base import JudgeContext, JudgeDecision, iou, pick_best, resample_nearest
+from opengs_fusion.query.judges.base import (
+    JudgeContext,
+    JudgeDecision,
+    iou,
+    pick_best,
+    precision,
+    resample_nearest,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +134,7 @@ class OfflineJudge:
             if scores.max() > 0:
                 i = pick_best(scores, tol)
                 return JudgeDecision(index=i, fallback=False, raw=f"region IoU {np.round(scores, 3).tolist()}",
-                                     agreement=float(scores[i]))
+                                     agreement=precision(masks[i], target))
         kf = context.keyframe
         has_regions = kf.region_labels is not None and kf.region_embeddings is not None and len(kf.region_embeddings)
         fp = max(1, int(np.count_nonzero(footprint)))

@@ -4,8 +4,8 @@ It is constructed with a callable that returns the ground-truth instance mask of
 keyframe of a given context (the caller decides which GT instance a cluster corresponds to, e.g. from
 ``context.cluster_centroid``), and picks the candidate whose rendered mask has the highest IoU with it (scores
 within ``tie_tolerance`` of the best are tied, ties go to the lower threshold, as in the offline judge). Its
-``agreement`` is that IoU (0 without a GT mask), so the adaptive loop drops clusters that are not the queried
-class. Never use it for reported "adaptive" results without naming it as the oracle.
+``agreement`` is the chosen mask's precision against the GT mask (0 without a GT mask), so the adaptive loop drops
+clusters that are not the queried class. Never use it for reported "adaptive" results without naming it as the oracle.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from opengs_fusion.query.judges.base import (
     iou,
     middle_index,
     pick_best,
+    precision,
     resample_nearest,
 )
 
@@ -55,4 +56,4 @@ class OracleJudge:
         scores = np.array([iou(np.asarray(m, dtype=bool), gt) for m in context.masks])
         i = pick_best(scores, self.tie_tolerance)
         return JudgeDecision(index=i, fallback=False, raw=f"oracle IoU {np.round(scores, 3).tolist()}",
-                             agreement=float(scores[i]))
+                             agreement=precision(np.asarray(context.masks[i], dtype=bool), gt))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
 from opengs_fusion.eval.metrics import evaluate_views
@@ -24,3 +25,23 @@ def test_psnr_rises_monotonically_over_keyframes():
     assert len(psnr) == 6
     assert np.all(np.diff(psnr) > 0), f"PSNR over keyframes: {np.round(psnr, 2)}"
     assert psnr[-1] > psnr[0] + 8
+
+
+def test_a_diverged_gaussian_is_pruned_and_mapping_goes_on():
+    """NaN parameters (e.g. a diverged update) never crash the next keyframe: the rows are pruned, the rest stays."""
+    src = SyntheticSource(SyntheticConfig(num_frames=300, width=64, height=48))
+    cfg = MapperConfig(keyframe_every=3, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
+                       iters_new=2, iters_window=1)  # fmt: skip
+    mapper = Mapper(cfg)
+    for i in range(4):
+        mapper.step(src.frame(i))
+    g = mapper.map.gaussians
+    n = len(g)
+    bad_id = int(g.ids[0])
+    g.params["means"].data[0] = float("nan")
+    g.params["opacity_logits"].data[1] = float("inf")
+    for i in range(4, 10):
+        mapper.step(src.frame(i))
+    assert len(g) > n - 2
+    assert torch.isfinite(g.params["means"]).all() and torch.isfinite(g.params["opacity_logits"]).all()
+    assert bad_id not in set(g.ids.tolist())

@@ -104,7 +104,11 @@ def gicp_covariances(
 def overlap_mask(
     new_points: np.ndarray, existing: np.ndarray, radius: float
 ) -> np.ndarray:
-    """bool [P]: True where no existing Gaussian centre lies within ``radius`` (metres) of the new point."""
+    """bool [P]: True where no existing Gaussian centre lies within ``radius`` (metres) of the new point.
+
+    Non-finite existing centres (a diverged Gaussian awaiting pruning) are ignored.
+    """
+    existing = existing[np.isfinite(existing).all(axis=1)]
     if existing.shape[0] == 0 or new_points.shape[0] == 0:
         return np.ones(new_points.shape[0], bool)
     tree = cKDTree(existing)

@@ -184,6 +184,7 @@ class Mapper:
         self._since_kf = 0
         self._backend: str | None = None
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
+        self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
 
     # ------------------------------------------------------------------------------------------------------------
     def step(self, frame: Frame) -> StepInfo:
@@ -318,6 +319,12 @@ class Mapper:
                              backend=c.render_backend)
                 loss = mapping_loss(out.color, out.depth, gt_c.to(out.color.device), gt_d.to(out.color.device),
                                     c.loss_l1, c.loss_ssim, c.loss_depth, c.depth_div)
+                if not bool(torch.isfinite(loss)):
+                    # never let one bad iteration poison the map: skip the update, the next prune drops bad rows
+                    self.skipped_iterations += 1
+                    log.warning("keyframe %d: non-finite mapping loss, update skipped (%d so far)", k,
+                                self.skipped_iterations)
+                    continue
                 loss.backward()
                 m.gaussians.adam_step(c.adam)
                 loss_v = float(loss.detach())
@@ -356,9 +363,16 @@ class Mapper:
                 means = g.means.detach().cpu().numpy()
                 op = torch.sigmoid(g.params["opacity_logits"]).cpu().numpy()
                 smax = torch.exp(g.params["log_scales"]).max(-1).values.cpu().numpy()
+            finite = np.ones(len(g), bool)
+            with torch.no_grad():
+                for v in g.params.values():
+                    finite &= torch.isfinite(v.detach().reshape(len(g), -1)).all(1).cpu().numpy()
+            if not finite.all():
+                log.warning("pruning %d Gaussians with non-finite parameters", int((~finite).sum()))
+                means = np.where(finite[:, None], means, 0.0)
             look = m.tsdf.lookup(means, interpolate=c.tsdf_trilinear)
             behind = look.observed & (look.tsdf < c.theta_m)
-            bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale)
+            bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale) | ~finite
             return g.keep(torch.from_numpy(~bad))
 
     def refine(self, iterations: int | None = None) -> float:

@@ -498,6 +498,15 @@ std::vector<torch::Tensor> rasterize_backward(
   const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
   const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
   const int P = S * ts;
+  // Per-entry gradients are stored grouped by Gaussian (slot = the entry's tile within the Gaussian's tile box, in
+  // row-major order), so the per-Gaussian sums below are contiguous, parallel and independent of the thread count.
+  const int64_t nv = order.size(0);
+  std::vector<int64_t> slot_off(static_cast<size_t>(nv) + 1, 0);
+  for (int64_t i = 0; i < nv; ++i) {
+    const Packed& q = pk[i];
+    slot_off[i + 1] = slot_off[i] + static_cast<int64_t>(q.x1 / ts - q.x0 / ts + 1) * (q.y1 / ts - q.y0 / ts + 1);
+  }
+  TORCH_CHECK(slot_off[nv] == E, "rasterize_backward: entry count does not match the tile boxes");
   lap("pack");
 
 #pragma omp parallel num_threads(nthreads)
@@ -603,7 +612,11 @@ std::vector<torch::Tensor> rasterize_backward(
           s2 += acc[8][k];
           sz += acc[9][k];
         }
-        float* out = eg.data() + static_cast<size_t>(e) * kGrad;
+        const Packed& qe = pk[ep[e]];
+        const int tile_x = t % ntx, tile_y = t / ntx;
+        const int64_t slot = slot_off[ep[e]] + static_cast<int64_t>(tile_y - qe.y0 / ts) * (qe.x1 / ts - qe.x0 / ts + 1) +
+                             (tile_x - qe.x0 / ts);
+        float* out = eg.data() + static_cast<size_t>(slot) * kGrad;
         out[0] = su;
         out[1] = sv;
         out[2] = sA;
@@ -619,12 +632,15 @@ std::vector<torch::Tensor> rasterize_backward(
   }
 
   lap("tiles");
-  // Per-Gaussian sums of the entries (serial, deterministic).
+  // Per-Gaussian sums of the entries (contiguous slots, fixed order: deterministic).
   std::vector<double> gg(static_cast<size_t>(N) * kGrad, 0.0);
-  for (int64_t e = 0; e < E; ++e) {
-    double* dst = gg.data() + static_cast<size_t>(pk[ep[e]].gid) * kGrad;
-    const float* src = eg.data() + static_cast<size_t>(e) * kGrad;
-    for (int k = 0; k < kGrad; ++k) dst[k] += src[k];
+#pragma omp parallel for schedule(static) num_threads(nthreads)
+  for (int64_t i = 0; i < nv; ++i) {
+    double* dst = gg.data() + static_cast<size_t>(pk[i].gid) * kGrad;
+    for (int64_t sl = slot_off[i]; sl < slot_off[i + 1]; ++sl) {
+      const float* src = eg.data() + static_cast<size_t>(sl) * kGrad;
+      for (int k = 0; k < kGrad; ++k) dst[k] += src[k];
+    }
   }
 
   lap("reduce");

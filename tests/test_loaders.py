@@ -20,7 +20,7 @@ from opengs_fusion.datasets.base import DatasetError, Frame, SourceOptions
 from opengs_fusion.datasets.registry import FORMATS, open_source
 from opengs_fusion.datasets.replica import ReplicaSource
 from opengs_fusion.datasets.scannet import ScanNetSource
-from opengs_fusion.datasets.sevenscenes import SevenScenesSource
+from opengs_fusion.datasets.sevenscenes import ColorRegistration, SevenScenesSource, register_color
 from opengs_fusion.datasets.tum import ROS_DEFAULT_INTRINSICS, TUMSource, quat_to_pose
 
 W, H = 32, 24
@@ -225,7 +225,10 @@ def _check_frames(frames: list[Frame], truth: Truth, fmt: str, indices: list[int
         np.testing.assert_allclose(f.K, truth.K, atol=1e-9)
         np.testing.assert_allclose(f.T_wc, truth.T_wc[i], atol=1e-6)
         assert f.rgb.dtype == np.uint8 and f.rgb.shape == (H, W, 3)
-        err = np.abs(f.rgb.astype(int) - truth.rgb[i].astype(int))
+        want = truth.rgb[i]
+        if fmt == "7scenes":  # the loader registers the (unregistered Kinect) colour to the depth pixels
+            want = register_color(truth.rgb[i], truth.depth[i], truth.K, ColorRegistration())
+        err = np.abs(f.rgb.astype(int) - want.astype(int))
         assert err.mean() < (4.0 if fmt in LOSSY else 1e-9), err.mean()
 
 
@@ -571,3 +574,28 @@ def test_real_7scenes_reprojection(redkitchen: SevenScenesSource) -> None:
     # The pose convention matters: reading the files as world-to-camera instead gives a far larger error.
     a, b = (dataclasses.replace(f, T_wc=f.T_cw) for f in (frames[0], frames[10]))
     assert float(np.median(_reproject_depth_error(a, b))) > 2 * float(np.median(err))
+
+
+def test_7scenes_colour_registration_maps_the_colour_camera_onto_the_depth_pixels() -> None:
+    """A textured plane seen by a colour camera with its own focal length and baseline, resampled onto the depth
+    camera's pixels, equals what the depth camera's pixels see (up to bilinear interpolation)."""
+    Hn, Wn = 120, 160
+    K = np.array([[146.25, 0, 80.0], [0, 146.25, 60.0], [0, 0, 1]])  # 585 px at 640 wide, scaled to 160
+    reg = ColorRegistration()
+    Z = 1.5
+
+    def texture(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        return (127.5 + 100 * np.sin(9 * X) * np.cos(7 * Y)).astype(np.float64)
+
+    v, u = np.mgrid[0:Hn, 0:Wn].astype(np.float64)
+    fc = reg.focal_ratio * K[0, 0]
+    Xc = (u - K[0, 2]) * Z / fc - reg.baseline_x  # point seen by colour pixel (u, v), depth-camera frame
+    Yc = (v - K[1, 2] - reg.dy * K[1, 1]) * Z / (reg.focal_ratio * K[1, 1])
+    colour_cam = np.repeat(np.clip(texture(Xc, Yc), 0, 255).round().astype(np.uint8)[..., None], 3, 2)
+    depth = np.full((Hn, Wn), Z, np.float32)
+    got = register_color(colour_cam, depth, K, reg)
+    Xd, Yd = (u - K[0, 2]) * Z / K[0, 0], (v - K[1, 2]) * Z / K[1, 1]
+    want = texture(Xd, Yd)
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.abs(got[..., 0].astype(float) - want)[inner].mean() < 3.0
+    assert np.abs(colour_cam[..., 0].astype(float) - want)[inner].mean() > 15.0  # unregistered: clearly off

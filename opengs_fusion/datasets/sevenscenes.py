@@ -8,20 +8,76 @@ Layout (one sequence folder)::
     camera-intrinsics.txt                           optional 3x3 K (else fx=fy=585, cx=320, cy=240)
 
 Frames are found by globbing the colour files and sorted by their number. Colour and depth come from two
-unregistered Kinect cameras; the loader uses one K for both, as the dataset's own tools do.
+unregistered Kinect cameras. By default the loader registers colour to depth (:class:`ColorRegistration`):
+every depth pixel is back-projected with the depth K, shifted by the colour camera's baseline and projected with
+the colour camera's own focal length, and the colour is sampled there (bilinear). Using one K for both, as the
+dataset's tools do, leaves the colour 10 % too wide and shifted by the parallax, up to about 30 px at the image
+border at 640x480 (measured on RedKitchen by depth-edge / colour-edge alignment).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Iterator
 from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
 
 from opengs_fusion.datasets import base
 from opengs_fusion.datasets.base import DatasetError, Frame, FrameRecord, SourceOptions
 
 DEFAULT_INTRINSICS: tuple[float, float, float, float] = (585.0, 585.0, 320.0, 240.0)
 """(fx, fy, cx, cy) of the 7-Scenes Kinect when ``camera-intrinsics.txt`` is absent (dataset documentation)."""
+
+
+
+@dataclasses.dataclass(frozen=True)
+class ColorRegistration:
+    """Colour-camera model relative to the depth camera, for depth intrinsics (fx, fy, cx, cy) of any resolution.
+
+    u_c = r fx (X + baseline_x) / Z + cx,  v_c = r fy Y / Z + cy + dy fy  for the depth-camera point (X, Y, Z),
+    with r = ``focal_ratio``.
+
+    Attributes:
+        focal_ratio: colour focal length over depth focal length (assumption: 527 / 585, fitted on RedKitchen
+            frames 0-290 by maximising the alignment of colour edges with depth edges; Kinect v1 nominal 525 / 585).
+        baseline_x: colour-camera centre minus depth-camera centre along the depth camera's x axis, metres
+            (assumption: -0.022, fitted as above; the Kinect v1 cameras are about 2.5 cm apart).
+        dy: vertical principal-point offset of the colour camera in units of the depth focal length (assumption:
+            -1 / 585, i.e. -1 px at 640x480, fitted as above).
+    """
+
+    focal_ratio: float = 527.0 / 585.0
+    baseline_x: float = -0.022
+    dy: float = -1.0 / 585.0
+
+
+def register_color(rgb: np.ndarray, depth: np.ndarray, K_depth: np.ndarray, reg: ColorRegistration) -> np.ndarray:
+    """Resample a colour image onto the depth camera's pixel grid.
+
+    Args:
+        rgb: uint8 [H, W, 3] colour image. depth: float32 [H, W] metres (0 = invalid; those pixels use the frame's
+            median depth for the parallax). K_depth: [3, 3] depth intrinsics. reg: colour-camera model.
+    Returns:
+        uint8 [H, W, 3] colour registered to the depth pixels (bilinear; outside the colour image: edge pixels).
+    """
+    H, W = depth.shape
+    valid = depth > 0
+    z = np.where(valid, depth, np.median(depth[valid]) if valid.any() else 2.0).astype(np.float64)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    fx, fy, cx, cy = K_depth[0, 0], K_depth[1, 1], K_depth[0, 2], K_depth[1, 2]
+    X = (u - cx) / fx * z
+    Y = (v - cy) / fy * z
+    uc = reg.focal_ratio * fx * (X + reg.baseline_x) / z + cx
+    vc = reg.focal_ratio * fy * Y / z + cy + reg.dy * fy
+    out = np.empty_like(rgb)
+    for c in range(3):
+        out[..., c] = np.clip(ndimage.map_coordinates(rgb[..., c].astype(np.float32), [vc, uc], order=1,
+                                                      mode="nearest") + 0.5, 0, 255).astype(np.uint8)
+    return out
+
 
 _COLOR_RE = re.compile(r"^frame-(\d{6})\.color\.(png|jpg)$")
 
@@ -35,6 +91,8 @@ class SevenScenesSource:
         intrinsics: ``(fx, fy, cx, cy)`` in pixels overriding ``camera-intrinsics.txt`` / the default.
         depth_scale: raw depth units per metre (default 1000: millimetres).
         fps: frame rate for ``timestamp = index / fps`` (7-Scenes has no timestamps; 30 Hz Kinect).
+        color_registration: colour-camera model used to register colour to depth (see :func:`register_color`);
+            None = use the colour image as it is (one K for both). Applied at the native resolution.
     Attributes:
         name: ``"7scenes:<folder name>"``.
         skipped: frames dropped (non-finite pose), each with a warning; known after construction.
@@ -49,7 +107,9 @@ class SevenScenesSource:
         intrinsics: tuple[float, float, float, float] | None = None,
         depth_scale: float = 1000.0,
         fps: float = 30.0,
+        color_registration: ColorRegistration | None = ColorRegistration(),  # noqa: B008 - frozen dataclass
     ) -> None:
+        self.color_registration = color_registration
         self.root = base.require_dir(Path(root), "7-Scenes sequence")
         self.options = options or SourceOptions()
         self.name = f"7scenes:{self.root.name}"
@@ -92,4 +152,6 @@ class SevenScenesSource:
     def __iter__(self) -> Iterator[Frame]:
         for r in self._records:
             rgb, depth = base.read_rgbd(r.color, r.depth, self.depth_scale, invalid=(0, 65535))
+            if self.color_registration is not None and rgb.shape[:2] == depth.shape:
+                rgb = register_color(rgb, depth, self.K, self.color_registration)
             yield base.record_frame(r, rgb, depth, self.K, self.options)

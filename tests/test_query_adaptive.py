@@ -311,3 +311,21 @@ def test_mllm_judge_through_the_engine(room, monkeypatch: pytest.MonkeyPatch) ->
     soft = QueryConfig(adaptive=AdaptiveConfig(iterations=2, num_views=2, on_judge_error="fallback"))
     res2 = QueryEngine(FakeTextEncoder(), dead, soft).query(snap, "bin")
     assert len(res2.objects) == 2 and {o.threshold_source for o in res2.objects} == {"adaptive-fallback"}
+
+
+class AbstainingJudge:
+    """Finds every candidate equally good: the lowest index, flagged as an abstention."""
+
+    def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
+        return JudgeDecision(0, abstain=True, agreement=1.0)
+
+
+def test_abstentions_do_not_drag_the_threshold_to_the_window_floor(room) -> None:
+    snap, _ = room
+    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=3, seed_floor=None))
+    res = QueryEngine(FakeTextEncoder(), AbstainingJudge(), cfg).query(snap, "bin")
+    # first iteration: the abstaining picks are all there is (0.5); then nothing more is learnt -> it stays 0.5
+    assert res.objects and all(o.threshold == pytest.approx(0.5) for o in res.objects)
+    old = QueryConfig(adaptive=AdaptiveConfig(iterations=3, seed_floor=None, ignore_abstentions=False))
+    drift = QueryEngine(FakeTextEncoder(), AbstainingJudge(), old).query(snap, "bin")
+    assert all(o.threshold == pytest.approx(0.3) for o in drift.objects)  # the floor of the refined windows

@@ -297,3 +297,27 @@ def test_oracle_judge_picks_highest_iou_with_gt() -> None:
     assert dec.agreement == pytest.approx(225 / 256)
     none = OracleJudge(lambda ctx: None).pick("x", [], _ctx(masks, _kf(None, None, h, w), None, np.ones(4)))
     assert none.fallback and none.index == 1 and none.agreement == 0.0
+
+
+def test_tolerant_iou_forgives_the_border_only_and_abstention_on_ties() -> None:
+    from opengs_fusion.query.judges.base import all_tied, iou, tolerant_iou
+
+    h, w = 40, 40
+    target = _box_mask(h, w, 10, 30, 10, 30)
+    overhang = _box_mask(h, w, 8, 32, 8, 32)  # 2 px larger all round: rendered Gaussians overhang the silhouette
+    spill = target | _box_mask(h, w, 10, 30, 30, 40)  # a real spill onto the neighbour
+    assert iou(overhang, target) < 0.75
+    assert tolerant_iou(overhang, target, 2) == pytest.approx(1.0)
+    assert tolerant_iou(spill, target, 2) < 0.75  # far spill still counts
+    assert tolerant_iou(overhang, target, 0) == pytest.approx(iou(overhang, target))
+    # every candidate identical (a wall filling the view) -> the judge abstains; distinct ones -> it votes
+    full = np.ones((h, w), bool)
+    labels = np.ones((h, w), np.int32)
+    emb = np.array([[1, 0, 0, 0]], np.float16)
+    q = np.array([1.0, 0, 0, 0], np.float32)
+    dec = OfflineJudge().pick("wall", [], _ctx([full, full.copy(), full.copy()], _kf(labels, emb, h, w), full, q))
+    assert dec.abstain and all_tied(np.array([0.5, 0.51]), 0.02) and not all_tied(np.array([0.5, 0.6]), 0.02)
+    masks = [full, target, _box_mask(h, w, 15, 25, 15, 25)]
+    labels2 = target.astype(np.int32)
+    dec2 = OfflineJudge().pick("x", [], _ctx(masks, _kf(labels2, emb, h, w), target, q))
+    assert dec2.index == 1 and not dec2.abstain

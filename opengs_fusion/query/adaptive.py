@@ -88,6 +88,12 @@ class AdaptiveConfig:
             selecting the whole room.
         max_growth: assumption: 4.0. The final object may grow beyond the judged neighbourhood to at most this
             many times the neighbourhood's object; beyond that it stays the neighbourhood's object.
+        ignore_abstentions: assumption: True. A judge decision with ``abstain`` set (all candidates tied in that
+            view) is not a vote: the iteration's threshold is the median of the other views' picks, and an
+            iteration in which every view abstains ends the refinement with the previous iteration's threshold
+            (in the first iteration the abstaining picks are used). Without this, ties going to the lowest
+            threshold let clusters whose views are saturated (a wall filling the image) drift to the window floor
+            and swallow the floor.
     """
 
     delta1: float = 0.8
@@ -115,6 +121,7 @@ class AdaptiveConfig:
     min_agreement: float = 0.2
     min_threshold: float = 0.3
     max_growth: float = 4.0
+    ignore_abstentions: bool = True
 
     def validate(self) -> None:
         lo, hi = self.window
@@ -407,6 +414,8 @@ def run_adaptive(
                 superset = cands[0] if cands[0].size else seed
                 picks: list[float] = []
                 agreements: list[float] = []
+                abstained: list[float] = []
+                abstained_agreements: list[float] = []
                 for v in views:
                     check()
                     kf = snapshot.keyframes[v.keyframe_index]
@@ -431,6 +440,7 @@ def run_adaptive(
                         cluster_centroid=centroid.copy(),
                         iteration=it,
                         query_reference=reference,
+                        voxel_size=vs,
                     )
                     emit(
                         QueryProgress(
@@ -462,9 +472,14 @@ def run_adaptive(
                     if dec.fallback:
                         judge_fallbacks += 1
                         fallbacks_here += 1
-                    picks.append(float(thresholds[dec.index]))
-                    if dec.agreement is not None:
-                        agreements.append(float(dec.agreement))
+                    if dec.abstain and config.ignore_abstentions:
+                        abstained.append(float(thresholds[dec.index]))
+                        if dec.agreement is not None:
+                            abstained_agreements.append(float(dec.agreement))
+                    else:
+                        picks.append(float(thresholds[dec.index]))
+                        if dec.agreement is not None:
+                            agreements.append(float(dec.agreement))
                     emit(
                         QueryProgress(
                             4,
@@ -479,7 +494,11 @@ def run_adaptive(
                             chosen_threshold=float(thresholds[dec.index]),
                         )
                     )
-                if judge_broken or not picks:
+                if judge_broken:
+                    break
+                if not picks and abstained and not history:
+                    picks, agreements = abstained, abstained_agreements
+                if not picks:
                     break
                 delta = float(np.median(picks))
                 history.append(delta)

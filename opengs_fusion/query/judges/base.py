@@ -34,6 +34,7 @@ class JudgeContext:
         query_reference: the best cosine between ``query_embedding`` and any region embedding stored in any
             keyframe of the map (the query's own scale in this map), or None when the map stores no regions.
             Lets a judge tell "the best match in this view" from "a match for the query at all".
+        voxel_size: the map's TSDF voxel edge, metres, or None (sets the scale of :func:`boundary_radius_px`).
     """
 
     thresholds: np.ndarray
@@ -48,6 +49,7 @@ class JudgeContext:
     cluster_centroid: np.ndarray | None = None
     iteration: int = 0
     query_reference: float | None = None
+    voxel_size: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,12 +66,16 @@ class JudgeDecision:
             mask), so a partially reconstructed object still agrees fully; 0 = no evidence that the queried object
             is there at all; None when the judge cannot tell (an MLLM only ranks). The adaptive loop rejects
             clusters whose agreement stays below ``AdaptiveConfig.min_agreement``.
+        abstain: True when the judge found every candidate equally good (all scores tied, e.g. a wall that fills
+            the whole view: every candidate mask is the full image); the index is then only a default, and the
+            adaptive loop does not count it as a vote (``AdaptiveConfig.ignore_abstentions``).
     """
 
     index: int
     fallback: bool = False
     raw: str | None = None
     agreement: float | None = None
+    abstain: bool = False
 
 
 @runtime_checkable
@@ -110,6 +116,28 @@ def pick_best(scores: np.ndarray, tolerance: float = 0.0) -> int:
     return int(np.flatnonzero(s >= best - tolerance - 1e-12)[0])
 
 
+def boundary_radius_px(context: JudgeContext, voxels: float) -> int:
+    """``voxels`` voxel edges at the cluster centroid's depth, in pixels of the candidate masks (rounded; 0 when
+    the context lacks the voxel size or the centroid, or the centroid is behind the camera).
+
+    That is how far a rendered candidate overhangs the object's silhouette (Gaussians are about a voxel wide).
+    """
+    if voxels <= 0 or context.voxel_size is None or context.cluster_centroid is None:
+        return 0
+    T_cw = np.linalg.inv(np.asarray(context.keyframe.T_wc, dtype=np.float64))
+    z = float(T_cw[2, :3] @ np.asarray(context.cluster_centroid, dtype=np.float64) + T_cw[2, 3])
+    if z <= 1e-3:
+        return 0
+    f = float(np.asarray(context.keyframe.K, dtype=np.float64)[0, 0]) * float(context.scale)
+    return int(round(voxels * float(context.voxel_size) * f / z))
+
+
+def all_tied(scores: np.ndarray, tolerance: float) -> bool:
+    """True when every score lies within ``max(tolerance, 0)`` of the best (the candidates are indistinguishable)."""
+    s = np.asarray(scores, dtype=np.float64)
+    return bool(s.size > 1 and float(s.max() - s.min()) <= max(tolerance, 0.0) + 1e-12)
+
+
 def precision(mask: np.ndarray, target: np.ndarray) -> float:
     """|mask & target| / |mask| of two bool masks of equal shape (0 when ``mask`` is empty)."""
     n = np.count_nonzero(mask)
@@ -120,3 +148,24 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     """IoU of two bool masks of equal shape (0 when both are empty)."""
     union = np.count_nonzero(a | b)
     return float(np.count_nonzero(a & b)) / union if union else 0.0
+
+
+def tolerant_iou(mask: np.ndarray, target: np.ndarray, tolerance_px: int) -> float:
+    """IoU of two bool masks of equal shape that forgives disagreement within ``tolerance_px`` of the target's
+    border: |M & T| / (|M & T| + |erode(T) \\ M| + |M \\ dilate(T)|) (square structuring element of radius
+    ``tolerance_px``; 0 -> the plain IoU). Rendered Gaussians overhang an object's silhouette by a pixel or two and
+    2D region borders bleed into their neighbours, so near-border pixels say nothing about the threshold; counting
+    them makes the tightest (highest-threshold) candidate win only because it overhangs least.
+    """
+    m, t = np.asarray(mask, dtype=bool), np.asarray(target, dtype=bool)
+    r = int(tolerance_px)
+    if r <= 0:
+        return iou(m, t)
+    from scipy import ndimage
+
+    st = np.ones((2 * r + 1, 2 * r + 1), dtype=bool)
+    inter = int(np.count_nonzero(m & t))
+    miss = int(np.count_nonzero(ndimage.binary_erosion(t, st) & ~m))
+    spill = int(np.count_nonzero(m & ~ndimage.binary_dilation(t, st)))
+    den = inter + miss + spill
+    return inter / den if den else 0.0

@@ -37,10 +37,12 @@ import numpy as np
 from opengs_fusion.query.judges.base import (
     JudgeContext,
     JudgeDecision,
-    iou,
+    all_tied,
+    boundary_radius_px,
     pick_best,
     precision,
     resample_nearest,
+    tolerant_iou,
 )
 
 
@@ -55,12 +57,20 @@ class OfflineJudgeConfig:
         instances of the queried class stay within it, unrelated surfaces fall outside).
     tie_tolerance: IoU scores within this of the best are tied; ties go to the lowest threshold (assumption: 0.02;
         a negative value restores exact ties to the highest threshold).
+    boundary_voxels: assumption: 1.2. Disagreement within this many voxel edges (projected at the cluster's
+        depth, :func:`~opengs_fusion.query.judges.base.boundary_radius_px`) of the target's border is not counted
+        in the score (:func:`~opengs_fusion.query.judges.base.tolerant_iou`; 0 = plain IoU). On 3 synthetic rooms
+        (300 frames, 320x240, about 4 px at 1.4 m) a fixed 4 px tolerance gave 45.63 mIoU vs 44.68 with plain
+        IoU (2 px 44.56, 6 px 45.56); with plain IoU the judge kept choosing the tightest candidate (rug, vase,
+        bin at 0.93) because it overhangs the 2D region least. In voxels (with abstentions ignored by the
+        loop): 0.5 -> 44.85, 0.8 -> 44.69, 1.2 -> 46.59 mIoU (noisy: single picks flip between neighbours).
     """
 
     margin: float = 0.05
     min_overlap: float = 0.3
     reference_margin: float = 0.12
     tie_tolerance: float = 0.02
+    boundary_voxels: float = 1.2
 
 
 def _bbox_solidity(mask: np.ndarray) -> float:
@@ -130,11 +140,12 @@ class OfflineJudge:
         target = self.target_mask(context, footprint) if footprint.any() else None
         tol = self.config.tie_tolerance
         if target is not None:
-            scores = np.array([iou(m, target) for m in masks])
+            r = boundary_radius_px(context, self.config.boundary_voxels)
+            scores = np.array([tolerant_iou(m, target, r) for m in masks])
             if scores.max() > 0:
                 i = pick_best(scores, tol)
                 return JudgeDecision(index=i, fallback=False, raw=f"region IoU {np.round(scores, 3).tolist()}",
-                                     agreement=precision(masks[i], target))
+                                     agreement=precision(masks[i], target), abstain=all_tied(scores, tol))
         kf = context.keyframe
         has_regions = kf.region_labels is not None and kf.region_embeddings is not None and len(kf.region_embeddings)
         fp = max(1, int(np.count_nonzero(footprint)))
@@ -142,5 +153,5 @@ class OfflineJudge:
         i = pick_best(scores, tol)
         return JudgeDecision(
             index=i, fallback=True, raw=f"no matching regions; coverage*solidity {np.round(scores, 3).tolist()}",
-            agreement=0.0 if has_regions else None,
+            agreement=0.0 if has_regions else None, abstain=all_tied(scores, tol),
         )

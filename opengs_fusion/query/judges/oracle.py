@@ -17,11 +17,13 @@ import numpy as np
 from opengs_fusion.query.judges.base import (
     JudgeContext,
     JudgeDecision,
-    iou,
+    all_tied,
+    boundary_radius_px,
     middle_index,
     pick_best,
     precision,
     resample_nearest,
+    tolerant_iou,
 )
 
 GtMaskFn = Callable[[JudgeContext], "np.ndarray | None"]
@@ -36,11 +38,15 @@ class OracleJudge:
             fallback=True, agreement 0).
         tie_tolerance: IoU scores within this of the best are tied (see :func:`pick_best`; assumption: 0.02, as the
             offline judge).
+        boundary_voxels: disagreement within this many voxel edges (projected) of the GT mask's border is not
+            counted (see :func:`~opengs_fusion.query.judges.base.tolerant_iou`; assumption: 0.5, as the offline
+            judge; 0 = plain IoU; 3 rooms with a fixed 4 px: 50.72 -> 52.66 mIoU).
     """
 
-    def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02) -> None:
+    def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02, boundary_voxels: float = 0.5) -> None:
         self._gt_mask = gt_mask
         self.tie_tolerance = float(tie_tolerance)
+        self.boundary_voxels = float(boundary_voxels)
 
     def __repr__(self) -> str:
         return "OracleJudge(<ground-truth mask callable>)"
@@ -53,7 +59,9 @@ class OracleJudge:
                 index=middle_index(max(n, len(images))), fallback=True, raw="no GT mask", agreement=0.0
             )
         gt = resample_nearest(np.asarray(gt).astype(bool), context.masks[0].shape)
-        scores = np.array([iou(np.asarray(m, dtype=bool), gt) for m in context.masks])
+        r = boundary_radius_px(context, self.boundary_voxels)
+        scores = np.array([tolerant_iou(np.asarray(m, dtype=bool), gt, r) for m in context.masks])
         i = pick_best(scores, self.tie_tolerance)
         return JudgeDecision(index=i, fallback=False, raw=f"oracle IoU {np.round(scores, 3).tolist()}",
-                             agreement=precision(np.asarray(context.masks[i], dtype=bool), gt))
+                             agreement=precision(np.asarray(context.masks[i], dtype=bool), gt),
+                             abstain=all_tied(scores, self.tie_tolerance))

@@ -163,9 +163,12 @@ def tolerant_iou(mask: np.ndarray, target: np.ndarray, tolerance_px: int) -> flo
         return iou(m, t)
     from scipy import ndimage
 
-    st = np.ones((2 * r + 1, 2 * r + 1), dtype=bool)
+    k = 2 * r + 1  # square element: separable min/max filters, O(pixels) whatever the radius
+    t8 = t.view(np.uint8)
+    core = ndimage.minimum_filter(t8, size=k, mode="constant", cval=0).astype(bool)
+    grown = ndimage.maximum_filter(t8, size=k, mode="constant", cval=0).astype(bool)
     inter = int(np.count_nonzero(m & t))
-    miss = int(np.count_nonzero(ndimage.binary_erosion(t, st) & ~m))
-    spill = int(np.count_nonzero(m & ~ndimage.binary_dilation(t, st)))
+    miss = int(np.count_nonzero(core & ~m))
+    spill = int(np.count_nonzero(m & ~grown))
     den = inter + miss + spill
     return inter / den if den else 0.0

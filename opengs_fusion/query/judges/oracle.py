@@ -39,11 +39,11 @@ class OracleJudge:
         tie_tolerance: IoU scores within this of the best are tied (see :func:`pick_best`; assumption: 0.02, as the
             offline judge).
         boundary_voxels: disagreement within this many voxel edges (projected) of the GT mask's border is not
-            counted (see :func:`~opengs_fusion.query.judges.base.tolerant_iou`; assumption: 0.5, as the offline
-            judge; 0 = plain IoU; 3 rooms with a fixed 4 px: 50.72 -> 52.66 mIoU).
+            counted (see :func:`~opengs_fusion.query.judges.base.tolerant_iou`; assumption: 1.2, as the offline
+            judge; 0 = plain IoU; 3 rooms, 300 frames: 0.5 voxels 51.20, 1.2 voxels 53.73 mIoU).
     """
 
-    def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02, boundary_voxels: float = 0.5) -> None:
+    def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02, boundary_voxels: float = 1.2) -> None:
         self._gt_mask = gt_mask
         self.tie_tolerance = float(tie_tolerance)
         self.boundary_voxels = float(boundary_voxels)

@@ -12,16 +12,15 @@ force the fallback.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
-import platform
-import sys
 import threading
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+
+from opengs_fusion import native_build
 
 _LOG = logging.getLogger(__name__)
 _CSRC = Path(__file__).resolve().parent / "csrc"
@@ -39,29 +38,9 @@ _module: ModuleType | None = None
 _error: str | None = None
 
 
-def _cpu_flags() -> str:
-    """The ``flags`` line of /proc/cpuinfo (or the platform's processor string where there is none)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def build_key() -> str:
-    """Hash of source + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
-    import torch
-
-    h = hashlib.sha256()
-    for name in _SOURCES:
-        h.update((_CSRC / name).read_bytes())
-    h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
-    h.update(_cpu_flags().encode())
-    h.update(torch.__version__.encode())
-    h.update(sys.version.encode())
-    return h.hexdigest()[:16]
+    """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
+    return native_build.build_key(_CSRC, _SOURCES, _CFLAGS + _LDFLAGS)
 
 
 def load_extension() -> ModuleType:
@@ -79,8 +58,7 @@ def load_extension() -> ModuleType:
             from torch.utils import cpp_extension
 
             key = build_key()
-            root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-            out = root / "opengs_fusion" / "torch_extensions" / f"sim_{key}"
+            out = native_build.cache_root() / f"sim_{key}"
             out.mkdir(parents=True, exist_ok=True)
             _module = cpp_extension.load(
                 name=f"ogsf_similarity_{key}",

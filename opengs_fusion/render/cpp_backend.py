@@ -8,17 +8,14 @@ Set ``OGSF_RASTER_TIMING=1`` to print per-stage forward timings (project / sort 
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
-import platform
-import sys
 import threading
 from pathlib import Path
 from types import ModuleType
 
 import torch
 
+from opengs_fusion import native_build
 from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
 
 _LOG = logging.getLogger(__name__)
@@ -32,33 +29,14 @@ _module: ModuleType | None = None
 _error: str | None = None
 
 
-def _cpu_flags() -> str:
-    """The ``flags`` line of /proc/cpuinfo (or the platform's processor string where there is none)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def build_key() -> str:
     """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
-    h = hashlib.sha256()
-    for name in _SOURCES:
-        h.update((_CSRC / name).read_bytes())
-    h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
-    h.update(_cpu_flags().encode())
-    h.update(torch.__version__.encode())
-    h.update(sys.version.encode())
-    return h.hexdigest()[:16]
+    return native_build.build_key(_CSRC, _SOURCES, _CFLAGS + _LDFLAGS)
 
 
 def build_dir() -> Path:
     """Cache directory of the compiled extension for this machine."""
-    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return root / "opengs_fusion" / "torch_extensions" / build_key()
+    return native_build.cache_root() / build_key()
 
 
 def load_extension() -> ModuleType:

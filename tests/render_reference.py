@@ -34,7 +34,9 @@ def render_reference(
     camera: Camera,
     settings: RasterSettings | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Render in float64. Returns color [H,W,3], depth [H,W], alpha [H,W] and diagnostics:
+    """Render in float64 (``settings.depth_mode`` "center" or "planar", see ``api.py``).
+
+    Returns color [H,W,3], depth [H,W], alpha [H,W] and diagnostics:
     ``n_clamped`` (blended contributions where the alpha clamp was active) and ``n_stopped`` (pixels that hit t_min).
     """
     s = settings or RasterSettings()
@@ -65,6 +67,10 @@ def render_reference(
     JW = J @ T[:3, :3]
     cov = JW @ Sigma @ JW.transpose(1, 2) + s.eps2d * torch.eye(2, dtype=d64)
     conic = torch.linalg.inv(cov)
+    if s.depth_mode == "planar":
+        # d_i(p) = z_i + s_i . (p - mu2d_i), s_i = Sigma2D^-1 (J W) Sigma3D W[2, :]^T  [m / px]
+        bvec = JW @ Sigma @ T[2, :3]
+        slope = (conic @ bvec[..., None])[..., 0]  # [N, 2]
     u = fx * x / zs + cx
     v = fy * y / zs + cy
     k = torch.clamp(
@@ -96,7 +102,10 @@ def render_reference(
         n_clamped += int(((a > 0) & (raw[:, i] > s.alpha_clamp)).sum())
         w = a * Tr
         C = C + w[:, None] * colors[i][None]
-        D = D + w * z[i]
+        if s.depth_mode == "planar":
+            D = D + w * (z[i] + slope[i, 0] * dx[:, i] + slope[i, 1] * dy[:, i])
+        else:
+            D = D + w * z[i]
         Tr = Tr * (1 - a)
     color = C + Tr[:, None] * bg[None]
     return {

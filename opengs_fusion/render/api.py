@@ -15,8 +15,14 @@ Semantics shared by all backends (and checked by the tests against a float64 den
 - alpha_i(p) = min(alpha_clamp, opacity_i * exp(-0.5 d^T Sigma'^-1 d)); contributions with alpha < ``min_alpha``
   are skipped; front-to-back compositing in increasing camera z; a pixel stops when the transmittance before the
   next Gaussian would fall to <= ``t_min`` (the Gaussian that crosses it is not blended).
-- colour(p) = sum c_i a_i T_i + T_final * background; depth(p) = sum z_i a_i T_i (paper eq. 2, not normalised);
+- colour(p) = sum c_i a_i T_i + T_final * background; depth(p) = sum d_i(p) a_i T_i (paper eq. 2, not normalised);
   alpha(p) = 1 - T_final.
+- Per-Gaussian depth d_i(p) (``RasterSettings.depth_mode``): ``"center"`` (default) d_i = z_i, the camera z of the
+  mean; ``"planar"`` d_i(p) = z_i + s_i . (p - mu2d_i), the Gaussian's depth at the pixel (conditional mean of z
+  given the pixel, linearised like the 2D covariance, RaDe-GS style), with p the pixel centre, mu2d_i the 2D mean and
+  s_i = Sigma2D_i^-1 b_i [metres / px], Sigma2D_i the dilated 2D covariance above (its inverse is the conic),
+  b_i = (J W) Sigma3D_i W[2, :]^T the covariance of the projected pixel coordinates with camera z (same clamped J,
+  W = T_cw[:3, :3]). Alpha, weights, stopping and colour do not depend on the mode.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from __future__ import annotations
 import dataclasses
 
 import torch
+
+DEPTH_MODES = ("center", "planar")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +63,9 @@ class RasterSettings:
         near: cull Gaussians whose camera z <= near (metres).
         background: RGB in [0, 1] added with the final transmittance.
         tile_size: tile edge in pixels for tiled backends (16).
+        depth_mode: per-Gaussian depth d_i blended into the depth image: ``"center"`` (camera z of the mean, the
+            paper's eq. 2 as written; default) or ``"planar"`` (z_i + s_i . (p - mu2d_i), see the module docstring;
+            assumption: not in the paper, unbiased on slanted surfaces). Any other value raises ValueError.
     """
 
     eps2d: float = 0.3
@@ -65,6 +76,11 @@ class RasterSettings:
     near: float = 0.01
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     tile_size: int = 16
+    depth_mode: str = "center"
+
+    def __post_init__(self) -> None:
+        if self.depth_mode not in DEPTH_MODES:
+            raise ValueError(f"RasterSettings.depth_mode must be one of {DEPTH_MODES}, got {self.depth_mode!r}")
 
 
 @dataclasses.dataclass

@@ -96,17 +96,18 @@ class _RasterizeCpp(torch.autograd.Function):
         intr, view = _camera_args(camera)
         params, bg = _settings_args(settings)
         args = [t.detach().contiguous().float() for t in (means, quats, scales, opacities, colors)]
-        outs = ext.forward(*args, intr, view, camera.width, camera.height, params, bg, settings.tile_size)
+        planar = settings.depth_mode == "planar"
+        outs = ext.forward(*args, intr, view, camera.width, camera.height, params, bg, settings.tile_size, planar)
         color, depth, alpha = outs[0], outs[1], outs[2]
         ctx.save_for_backward(*args, *outs[3:])
-        ctx.cfg = (intr, view, camera.width, camera.height, params, bg, settings.tile_size)
+        ctx.cfg = (intr, view, camera.width, camera.height, params, bg, settings.tile_size, planar)
         return color, depth, alpha
 
     @staticmethod
     def backward(ctx, g_color, g_depth, g_alpha):  # type: ignore[override]
         ext = load_extension()
-        means, quats, scales, opac, colors, proj, rect, offsets, entries, tfinal, last, order = ctx.saved_tensors
-        intr, view, W, H, params, bg, tile = ctx.cfg
+        means, quats, scales, opac, colors, proj, rect, offsets, entries, tfinal, last, order, slope = ctx.saved_tensors
+        intr, view, W, H, params, bg, tile, planar = ctx.cfg
 
         def _g(g: torch.Tensor | None, shape: tuple[int, ...]) -> torch.Tensor:
             return torch.zeros(shape) if g is None else g.detach().contiguous().float()
@@ -114,7 +115,7 @@ class _RasterizeCpp(torch.autograd.Function):
         grads = ext.backward(
             _g(g_color, (H, W, 3)), _g(g_depth, (H, W)), _g(g_alpha, (H, W)),
             means, quats, scales, opac, colors, intr, view, W, H, params, bg, tile,
-            proj, rect, offsets, entries, tfinal, last, order,
+            proj, rect, offsets, entries, tfinal, last, order, planar, slope,
         )  # fmt: skip
         return (*grads, None, None)
 

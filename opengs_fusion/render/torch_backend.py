@@ -31,6 +31,8 @@ class Projected:
         u, v: [N] 2D mean, pixels (pixel (i, j) has centre (j + 0.5, i + 0.5)).
         conic: [N, 3] inverse 2D covariance (A, B, C) = [[A, B], [B, C]], px^-2.
         z: [N] camera-frame depth of the mean, metres.
+        slope: [N, 2] planar-depth slope s = Sigma2D^-1 (J W) Sigma3D W[2, :]^T, metres / px (depth at pixel p is
+            z + s . (p - (u, v)) in ``depth_mode="planar"``; see ``api.py``).
         kk: [N] squared extent in standard deviations (no grad).
         rect: [N, 4] int64 inclusive pixel box (x0, x1, y0, y1); rows of culled Gaussians are -1.
         visible: [N] bool.
@@ -40,6 +42,7 @@ class Projected:
     v: torch.Tensor
     conic: torch.Tensor
     z: torch.Tensor
+    slope: torch.Tensor
     kk: torch.Tensor
     rect: torch.Tensor
     visible: torch.Tensor
@@ -104,6 +107,10 @@ def project(
     ok = in_front & (o >= settings.min_alpha) & (det > 0) & (a > 0) & (c > 0)
     dets = torch.where(ok, det, torch.ones_like(det))
     conic = torch.stack([c / dets, -b / dets, a / dets], -1)
+    bz = JW @ Sigma @ T[2, :3]  # [N, 2] covariance of the projected pixel coordinates with camera z
+    slope = torch.stack(
+        [conic[:, 0] * bz[:, 0] + conic[:, 1] * bz[:, 1], conic[:, 1] * bz[:, 0] + conic[:, 2] * bz[:, 1]], -1
+    )
     u = fx * x / zs + cx
     v = fy * y / zs + cy
     with torch.no_grad():
@@ -124,7 +131,7 @@ def project(
         lim = torch.tensor([W - 1, W - 1, H - 1, H - 1], dtype=d64, device=dev)
         rect = torch.minimum(fin.clamp_min(0), lim).long()
         rect = torch.where(ok[:, None], rect, torch.full_like(rect, -1))
-    return Projected(u=u, v=v, conic=conic, z=z, kk=kk, rect=rect, visible=ok)
+    return Projected(u=u, v=v, conic=conic, z=z, slope=slope, kk=kk, rect=rect, visible=ok)
 
 
 def bin_tiles(proj: Projected, width: int, height: int, tile: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
@@ -170,11 +177,13 @@ def _composite_chunk(
     alpha_clamp: float,
     min_alpha: float,
     t_min: float,
+    slope: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Composite B tiles of L padded entries over P pixels.
 
     Args: ul, vl [B, L] tile-local 2D means (px); conic [B, L, 3]; opac, z, kk [B, L]; col [B, L, 3];
-        valid [B, L] bool (padding False); pix [P, 2] tile-local pixel centres (x, y). All float32.
+        valid [B, L] bool (padding False); pix [P, 2] tile-local pixel centres (x, y); slope [B, L, 2] planar-depth
+        slopes (m / px) or None for centre depth. All float32.
     Returns: [B, P, 5] = colour sum without background (3), depth sum, T_final.
     """
     dx = pix[None, None, :, 0] - ul[..., None]  # [B, L, P]
@@ -189,7 +198,10 @@ def _composite_chunk(
     alpha = torch.where(t_incl > t_min, alpha, torch.zeros_like(alpha))
     w = alpha * t_excl
     csum = torch.einsum("blp,blc->bpc", w, col)
-    dsum = (w * z[..., None]).sum(1)
+    if slope is None:
+        dsum = (w * z[..., None]).sum(1)
+    else:
+        dsum = (w * (z[..., None] + slope[..., 0:1] * dx + slope[..., 1:2] * dy)).sum(1)
     t_final = torch.prod(1 - alpha, dim=1)
     return torch.cat([csum, dsum[..., None], t_final[..., None]], -1)
 
@@ -224,6 +236,7 @@ def render_torch(
     tiles_list = tiles.tolist()
     conic32, opac32, col32, z32 = proj.conic.to(f32), opacities.to(f32), colors.to(f32), proj.z.to(f32)
     kk32 = proj.kk.to(f32)
+    slope32 = proj.slope.to(f32) if settings.depth_mode == "planar" else None
     results: list[torch.Tensor] = []
     idx_done: list[torch.Tensor] = []
     i = 0
@@ -240,7 +253,7 @@ def render_torch(
         ul = (proj.u[gi] - tile_x0[tb][:, None]).to(f32)
         vl = (proj.v[gi] - tile_y0[tb][:, None]).to(f32)
         args = (ul, vl, conic32[gi], opac32[gi], col32[gi], z32[gi], kk32[gi], valid, pix)
-        consts = (settings.alpha_clamp, settings.min_alpha, settings.t_min)
+        consts = (settings.alpha_clamp, settings.min_alpha, settings.t_min, None if slope32 is None else slope32[gi])
         if torch.is_grad_enabled():
             res = checkpoint(_composite_chunk, *args, *consts, use_reentrant=False)
         else:

@@ -28,6 +28,7 @@ namespace {
 
 constexpr int kProj = 8;  // per Gaussian: u, v, A, B, C, z, opacity, kk (squared extent)
 constexpr int kGrad = 10;  // per entry: du, dv, dA, dB, dC, dopacity, dcolor[3], dz
+constexpr int kGradPlanar = 12;  // planar depth mode: + sum w dL/dD dx, sum w dL/dD dy (slope gradient)
 
 struct Settings {
   double fx, fy, cx, cy;
@@ -87,6 +88,8 @@ struct ProjDetail {
   double Tm[6];  // J W, 2x3
   double cov[3];  // 2D covariance a, b, c (with eps2d)
   double conic[3];
+  double bz[2];     // (J W) Sigma W[2, :]^T: covariance of the projected pixel coordinates with camera z
+  double slope[2];  // planar-depth slope conic * bz, metres / px
 };
 
 // Clamp x/z, y/z to the frustum widened by 30 % of the half-FOV (as gsplat). Returns bit 1 / bit 2 when x / y clip.
@@ -148,6 +151,10 @@ inline bool project_one(const Settings& s, const float* m, const float* q, const
   d.conic[0] = c / det;
   d.conic[1] = -b / det;
   d.conic[2] = a / det;
+  d.bz[0] = TS[0] * T[8] + TS[1] * T[9] + TS[2] * T[10];
+  d.bz[1] = TS[3] * T[8] + TS[4] * T[9] + TS[5] * T[10];
+  d.slope[0] = d.conic[0] * d.bz[0] + d.conic[1] * d.bz[1];
+  d.slope[1] = d.conic[1] * d.bz[0] + d.conic[2] * d.bz[1];
   u = s.fx * x / z + s.cx;
   v = s.fy * y / z + s.cy;
   const double k = std::min(s.extent_sigma, std::sqrt(std::max(0.0, 2.0 * std::log(o / s.min_alpha))));
@@ -239,16 +246,261 @@ void check_inputs(const torch::Tensor& means, const torch::Tensor& quats, const 
   }
 }
 
+// Front-to-back compositing of every tile (step 3). kPlanar: per-pixel planar depth z + s . (p - mu2d) instead of
+// the centre depth z (a compile-time switch, so the centre-depth loop is the same code as without the option).
+template <bool kPlanar>
+void raster_forward_tiles(const Settings& s, const std::vector<Packed>& pk, const float* psl, const int32_t* off,
+                          const int32_t* ep, int ntx, int ntiles, int nthreads, float* colp, float* dep, float* alp,
+                          float* tfp, int32_t* lp) {
+  const int ts = s.tile;
+  const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
+  const float tmin = static_cast<float>(s.t_min);
+  const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
+  const int P = S * ts;
+#pragma omp parallel num_threads(nthreads)
+  {
+    const ogsf::ScopedFlushDenormals ftz;
+    std::vector<float> Tb(P), C0(P), C1(P), C2(P), Db(P);
+    std::vector<int32_t> Lb(P), done(P);
+#pragma omp for schedule(dynamic, 1)
+    for (int t = 0; t < ntiles; ++t) {
+      const int tx0 = (t % ntx) * ts, ty0 = (t / ntx) * ts;
+      const int tw = std::min(ts, s.W - tx0), th = std::min(ts, s.H - ty0);
+      int ndone = 0;
+      for (int p = 0; p < P; ++p) {
+        const bool inside = (p % S) < tw && (p / S) < th;
+        Tb[p] = 1.f;
+        C0[p] = C1[p] = C2[p] = Db[p] = 0.f;
+        Lb[p] = 0;
+        done[p] = inside ? 0 : 1;
+        ndone += inside ? 0 : 1;
+      }
+      const int e0 = off[t], e1 = off[t + 1];
+      for (int e = e0; e < e1 && ndone < P; ++e) {
+        const Packed& q = pk[ep[e]];
+        const float ul = static_cast<float>(q.u - tx0), vl = static_cast<float>(q.v - ty0);
+        const float A = q.A, B = q.B, Cc = q.C, z = q.z, o = q.o, kk = q.kk;
+        const float c0 = q.c0, c1 = q.c1, c2 = q.c2;
+        const float sx = kPlanar ? psl[2 * ep[e]] : 0.f, sy = kPlanar ? psl[2 * ep[e] + 1] : 0.f;
+        const int32_t li = e - e0 + 1;
+        const int r0 = std::max(q.y0 - ty0, 0), r1 = std::min(q.y1 - ty0, th - 1);
+        int j0, j1;
+        col_range(q, tx0, S, j0, j1);
+        for (int r = r0; r <= r1; ++r) {
+          const float dy = (static_cast<float>(r) + 0.5f) - vl;
+          const float zrow = kPlanar ? z + sy * dy : z;  // planar depth along this row: zrow + sx * dx
+          for (int jb = j0; jb <= j1; jb += 8) {
+            const int b = r * S + jb;
+            float* __restrict T = Tb.data() + b;
+            float* __restrict q0 = C0.data() + b;
+            float* __restrict q1 = C1.data() + b;
+            float* __restrict q2 = C2.data() + b;
+            float* __restrict qd = Db.data() + b;
+            int32_t* __restrict L = Lb.data() + b;
+            int32_t* __restrict dn = done.data() + b;
+            const float x0 = static_cast<float>(jb) + 0.5f - ul;
+#pragma GCC ivdep
+            for (int k = 0; k < 8; ++k) {
+              const float dx = x0 + static_cast<float>(k);
+              const float power = ogsf::power_of(A, B, Cc, dx, dy);
+              const float a = std::min(aclamp, o * ogsf::exp_neg(-power));
+              const bool ok0 = (2.f * power <= kk) & (a >= amin) & (dn[k] == 0);
+              const float tt = T[k] * (1.f - a);
+              const bool stop = ok0 & (tt <= tmin);
+              const bool ok = ok0 & !stop;
+              const float w = ok ? a * T[k] : 0.f;
+              q0[k] += w * c0;
+              q1[k] += w * c1;
+              q2[k] += w * c2;
+              qd[k] += kPlanar ? w * (zrow + sx * dx) : w * z;
+              T[k] = ok ? tt : T[k];
+              L[k] = ok ? li : L[k];
+              dn[k] = stop ? 1 : dn[k];
+            }
+          }
+        }
+        if (((e - e0) & 15) == 15) {
+          ndone = 0;
+          for (int p = 0; p < P; ++p) ndone += done[p];
+        }
+      }
+      for (int r = 0; r < th; ++r)
+        for (int j = 0; j < tw; ++j) {
+          const int p = r * S + j;
+          const int64_t pix = static_cast<int64_t>(ty0 + r) * s.W + (tx0 + j);
+          colp[3 * pix] = C0[p] + Tb[p] * static_cast<float>(s.bg[0]);
+          colp[3 * pix + 1] = C1[p] + Tb[p] * static_cast<float>(s.bg[1]);
+          colp[3 * pix + 2] = C2[p] + Tb[p] * static_cast<float>(s.bg[2]);
+          dep[pix] = Db[p];
+          alp[pix] = 1.f - Tb[p];
+          tfp[pix] = Tb[p];
+          lp[pix] = Lb[p];
+        }
+    }
+  }
+}
+
+// Per-entry gradients of every tile, back to front (step 4, first half); kG = kGradPlanar in planar mode (two more
+// per-entry sums: sum w dL/dD dx and sum w dL/dD dy, the gradient of the slope s).
+template <bool kPlanar>
+void raster_backward_tiles(const Settings& s, const std::vector<Packed>& pk, const float* psl, const int32_t* off,
+                           const int32_t* ep, int ntx, int ntiles, int nthreads, const float* tfp, const int32_t* lp,
+                           const float* gcp, const float* gdp, const float* gap, const std::vector<int64_t>& slot_off,
+                           float* eg) {
+  constexpr int kG = kPlanar ? kGradPlanar : kGrad;
+  const int ts = s.tile;
+  const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
+  const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
+  const int P = S * ts;
+#pragma omp parallel num_threads(nthreads)
+  {
+    const ogsf::ScopedFlushDenormals ftz;
+    std::vector<float> Tb(P), R0(P), R1(P), R2(P), RD(P), RA(P), G0(P), G1(P), G2(P), GD(P), GA(P);
+    std::vector<int32_t> Lb(P);
+#pragma omp for schedule(dynamic, 1)
+    for (int t = 0; t < ntiles; ++t) {
+      const int tx0 = (t % ntx) * ts, ty0 = (t / ntx) * ts;
+      const int tw = std::min(ts, s.W - tx0), th = std::min(ts, s.H - ty0);
+      const int e0 = off[t], e1 = off[t + 1];
+      if (e1 == e0) continue;
+      int maxlast = 0;
+      for (int p = 0; p < P; ++p) {
+        const int r = p / S, j = p % S;
+        const bool inside = j < tw && r < th;
+        const int64_t pix = inside ? static_cast<int64_t>(ty0 + r) * s.W + (tx0 + j) : 0;
+        Tb[p] = inside ? tfp[pix] : 1.f;
+        Lb[p] = inside ? lp[pix] : 0;
+        R0[p] = static_cast<float>(s.bg[0]);
+        R1[p] = static_cast<float>(s.bg[1]);
+        R2[p] = static_cast<float>(s.bg[2]);
+        RD[p] = RA[p] = 0.f;
+        G0[p] = inside ? gcp[3 * pix] : 0.f;
+        G1[p] = inside ? gcp[3 * pix + 1] : 0.f;
+        G2[p] = inside ? gcp[3 * pix + 2] : 0.f;
+        GD[p] = inside ? gdp[pix] : 0.f;
+        GA[p] = inside ? gap[pix] : 0.f;
+        maxlast = std::max(maxlast, Lb[p]);
+      }
+      for (int li = maxlast - 1; li >= 0; --li) {
+        const int e = e0 + li;
+        const Packed& q = pk[ep[e]];
+        const float ul = static_cast<float>(q.u - tx0), vl = static_cast<float>(q.v - ty0);
+        const float A = q.A, B = q.B, Cc = q.C, z = q.z, o = q.o, kk = q.kk;
+        const float c0 = q.c0, c1 = q.c1, c2 = q.c2;
+        const float sx = kPlanar ? psl[2 * ep[e]] : 0.f, sy = kPlanar ? psl[2 * ep[e] + 1] : 0.f;
+        const int r0 = std::max(q.y0 - ty0, 0), r1 = std::min(q.y1 - ty0, th - 1);
+        int j0, j1;
+        col_range(q, tx0, S, j0, j1);
+        alignas(32) float acc[kG][8] = {};
+        for (int r = r0; r <= r1; ++r) {
+          const float dy = (static_cast<float>(r) + 0.5f) - vl;
+          const float zrow = kPlanar ? z + sy * dy : z;
+          for (int jb = j0; jb <= j1; jb += 8) {
+            const int b = r * S + jb;
+            float* __restrict Tp = Tb.data() + b;
+            float* __restrict r0p = R0.data() + b;
+            float* __restrict r1p = R1.data() + b;
+            float* __restrict r2p = R2.data() + b;
+            float* __restrict rdp = RD.data() + b;
+            float* __restrict rap = RA.data() + b;
+            const float* __restrict g0p = G0.data() + b;
+            const float* __restrict g1p = G1.data() + b;
+            const float* __restrict g2p = G2.data() + b;
+            const float* __restrict gdp2 = GD.data() + b;
+            const float* __restrict gap2 = GA.data() + b;
+            const int32_t* __restrict L = Lb.data() + b;
+            const float x0 = static_cast<float>(jb) + 0.5f - ul;
+#pragma GCC ivdep
+            for (int k = 0; k < 8; ++k) {
+              const float dx = x0 + static_cast<float>(k);
+              const float power = ogsf::power_of(A, B, Cc, dx, dy);
+              const float zp = kPlanar ? zrow + sx * dx : z;  // this Gaussian's depth at the pixel
+              const float G = ogsf::exp_neg(-power);
+              const float oG = o * G;
+              const float a = std::min(aclamp, oG);
+              const bool ok = (li < L[k]) & (2.f * power <= kk) & (a >= amin);
+              const float Ti = ok ? Tp[k] / (1.f - a) : Tp[k];
+              const float w = ok ? a * Ti : 0.f;
+              acc[6][k] += w * g0p[k];
+              acc[7][k] += w * g1p[k];
+              acc[8][k] += w * g2p[k];
+              acc[9][k] += w * gdp2[k];
+              if constexpr (kPlanar) {
+                acc[10][k] += w * gdp2[k] * dx;
+                acc[11][k] += w * gdp2[k] * dy;
+              }
+              const float dLda = Ti * (g0p[k] * (c0 - r0p[k]) + g1p[k] * (c1 - r1p[k]) + g2p[k] * (c2 - r2p[k]) +
+                                       gdp2[k] * (zp - rdp[k]) + gap2[k] * (1.f - rap[k]));
+              const float na = 1.f - a;
+              r0p[k] = ok ? a * c0 + na * r0p[k] : r0p[k];
+              r1p[k] = ok ? a * c1 + na * r1p[k] : r1p[k];
+              r2p[k] = ok ? a * c2 + na * r2p[k] : r2p[k];
+              rdp[k] = ok ? a * zp + na * rdp[k] : rdp[k];
+              rap[k] = ok ? a + na * rap[k] : rap[k];
+              Tp[k] = Ti;
+              const bool nc = ok & (oG <= aclamp);
+              const float gpow = nc ? -dLda * a : 0.f;
+              acc[5][k] += nc ? dLda * G : 0.f;
+              acc[0][k] -= gpow * (A * dx + B * dy);
+              acc[1][k] -= gpow * (B * dx + Cc * dy);
+              acc[2][k] += gpow * 0.5f * dx * dx;
+              acc[3][k] += gpow * dx * dy;
+              acc[4][k] += gpow * 0.5f * dy * dy;
+            }
+          }
+        }
+        float su = 0, sv = 0, sA = 0, sB = 0, sC = 0, so = 0, s0 = 0, s1 = 0, s2 = 0, sz = 0, ssx = 0, ssy = 0;
+        for (int k = 0; k < 8; ++k) {
+          if constexpr (kPlanar) {
+            ssx += acc[10][k];
+            ssy += acc[11][k];
+          }
+          su += acc[0][k];
+          sv += acc[1][k];
+          sA += acc[2][k];
+          sB += acc[3][k];
+          sC += acc[4][k];
+          so += acc[5][k];
+          s0 += acc[6][k];
+          s1 += acc[7][k];
+          s2 += acc[8][k];
+          sz += acc[9][k];
+        }
+        const Packed& qe = pk[ep[e]];
+        const int tile_x = t % ntx, tile_y = t / ntx;
+        const int64_t slot = slot_off[ep[e]] + static_cast<int64_t>(tile_y - qe.y0 / ts) * (qe.x1 / ts - qe.x0 / ts + 1) +
+                             (tile_x - qe.x0 / ts);
+        float* out = eg + static_cast<size_t>(slot) * kG;
+        out[0] = su;
+        out[1] = sv;
+        out[2] = sA;
+        out[3] = sB;
+        out[4] = sC;
+        out[5] = so;
+        out[6] = s0;
+        out[7] = s1;
+        out[8] = s2;
+        out[9] = sz;
+        if constexpr (kPlanar) {
+          out[10] = ssx;
+          out[11] = ssy;
+        }
+      }
+    }
+  }
+}
+
 }  // namespace
 
 // Returns {color[H,W,3], depth[H,W], alpha[H,W], proj[N,8] (float64), rect[N,4] int32 (px0, px1, py0, py1, or -1),
-//          tile_offsets[ntiles+1] int32, entries[E] int32, T_final[H,W], last[H,W] int32}.
+//          tile_offsets[ntiles+1] int32, entries[E] int32, T_final[H,W], last[H,W] int32, order[nv] int32,
+//          slope[N,2] float64 (planar-depth slopes, m / px; [0, 2] when planar is false)}.
 std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const torch::Tensor& quats,
                                              const torch::Tensor& scales, const torch::Tensor& opac,
                                              const torch::Tensor& colors, const std::vector<double>& intr,
                                              const std::vector<double>& viewmat, int64_t W, int64_t H,
                                              const std::vector<double>& params, const std::vector<double>& bgv,
-                                             int64_t tile) {
+                                             int64_t tile, bool planar) {
   check_inputs(means, quats, scales, opac, colors);
   const Settings s = make_settings(intr, viewmat, W, H, params, bgv, tile);
   const int64_t N = means.size(0);
@@ -257,6 +509,8 @@ std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const t
   auto i32 = torch::TensorOptions().dtype(torch::kInt32);
   auto proj = torch::zeros({N, kProj}, torch::TensorOptions().dtype(torch::kFloat64));
   auto rect = torch::full({N, 4}, -1, i32);
+  auto slope = torch::zeros({planar ? N : 0, 2}, torch::TensorOptions().dtype(torch::kFloat64));
+  double* slp = slope.data_ptr<double>();
   const float* mp = means.data_ptr<float>();
   const float* qp = quats.data_ptr<float>();
   const float* sp = scales.data_ptr<float>();
@@ -298,6 +552,10 @@ std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const t
     pr[5] = d.pc[2];
     pr[6] = op[g];
     pr[7] = kk;
+    if (planar) {
+      slp[2 * g] = d.slope[0];
+      slp[2 * g + 1] = d.slope[1];
+    }
     int32_t* rr = rp + 4 * g;
     rr[0] = x0;
     rr[1] = x1;
@@ -370,95 +628,25 @@ std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const t
   float* alp = alpha.data_ptr<float>();
   float* tfp = tfinal.data_ptr<float>();
   int32_t* lp = last.data_ptr<int32_t>();
-  const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
-  const float tmin = static_cast<float>(s.t_min);
-  const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
-  const int P = S * ts;
-
-#pragma omp parallel num_threads(nthreads)
-  {
-    const ogsf::ScopedFlushDenormals ftz;
-    std::vector<float> Tb(P), C0(P), C1(P), C2(P), Db(P);
-    std::vector<int32_t> Lb(P), done(P);
-#pragma omp for schedule(dynamic, 1)
-    for (int t = 0; t < ntiles; ++t) {
-      const int tx0 = (t % ntx) * ts, ty0 = (t / ntx) * ts;
-      const int tw = std::min(ts, s.W - tx0), th = std::min(ts, s.H - ty0);
-      int ndone = 0;
-      for (int p = 0; p < P; ++p) {
-        const bool inside = (p % S) < tw && (p / S) < th;
-        Tb[p] = 1.f;
-        C0[p] = C1[p] = C2[p] = Db[p] = 0.f;
-        Lb[p] = 0;
-        done[p] = inside ? 0 : 1;
-        ndone += inside ? 0 : 1;
-      }
-      const int e0 = off[t], e1 = off[t + 1];
-      for (int e = e0; e < e1 && ndone < P; ++e) {
-        const Packed& q = pk[ep[e]];
-        const float ul = static_cast<float>(q.u - tx0), vl = static_cast<float>(q.v - ty0);
-        const float A = q.A, B = q.B, Cc = q.C, z = q.z, o = q.o, kk = q.kk;
-        const float c0 = q.c0, c1 = q.c1, c2 = q.c2;
-        const int32_t li = e - e0 + 1;
-        const int r0 = std::max(q.y0 - ty0, 0), r1 = std::min(q.y1 - ty0, th - 1);
-        int j0, j1;
-        col_range(q, tx0, S, j0, j1);
-        for (int r = r0; r <= r1; ++r) {
-          const float dy = (static_cast<float>(r) + 0.5f) - vl;
-          for (int jb = j0; jb <= j1; jb += 8) {
-            const int b = r * S + jb;
-            float* __restrict T = Tb.data() + b;
-            float* __restrict q0 = C0.data() + b;
-            float* __restrict q1 = C1.data() + b;
-            float* __restrict q2 = C2.data() + b;
-            float* __restrict qd = Db.data() + b;
-            int32_t* __restrict L = Lb.data() + b;
-            int32_t* __restrict dn = done.data() + b;
-            const float x0 = static_cast<float>(jb) + 0.5f - ul;
-#pragma GCC ivdep
-            for (int k = 0; k < 8; ++k) {
-              const float dx = x0 + static_cast<float>(k);
-              const float power = ogsf::power_of(A, B, Cc, dx, dy);
-              const float a = std::min(aclamp, o * ogsf::exp_neg(-power));
-              const bool ok0 = (2.f * power <= kk) & (a >= amin) & (dn[k] == 0);
-              const float tt = T[k] * (1.f - a);
-              const bool stop = ok0 & (tt <= tmin);
-              const bool ok = ok0 & !stop;
-              const float w = ok ? a * T[k] : 0.f;
-              q0[k] += w * c0;
-              q1[k] += w * c1;
-              q2[k] += w * c2;
-              qd[k] += w * z;
-              T[k] = ok ? tt : T[k];
-              L[k] = ok ? li : L[k];
-              dn[k] = stop ? 1 : dn[k];
-            }
-          }
-        }
-        if (((e - e0) & 15) == 15) {
-          ndone = 0;
-          for (int p = 0; p < P; ++p) ndone += done[p];
-        }
-      }
-      for (int r = 0; r < th; ++r)
-        for (int j = 0; j < tw; ++j) {
-          const int p = r * S + j;
-          const int64_t pix = static_cast<int64_t>(ty0 + r) * s.W + (tx0 + j);
-          colp[3 * pix] = C0[p] + Tb[p] * static_cast<float>(s.bg[0]);
-          colp[3 * pix + 1] = C1[p] + Tb[p] * static_cast<float>(s.bg[1]);
-          colp[3 * pix + 2] = C2[p] + Tb[p] * static_cast<float>(s.bg[2]);
-          dep[pix] = Db[p];
-          alp[pix] = 1.f - Tb[p];
-          tfp[pix] = Tb[p];
-          lp[pix] = Lb[p];
-        }
+  std::vector<float> psl;  // planar slopes in depth order (float32, as the kernel uses them)
+  if (planar) {
+    psl.resize(static_cast<size_t>(2 * nv));
+    for (int64_t i = 0; i < nv; ++i) {
+      psl[2 * i] = static_cast<float>(slp[2 * order[i]]);
+      psl[2 * i + 1] = static_cast<float>(slp[2 * order[i] + 1]);
     }
   }
+  if (planar) {
+    raster_forward_tiles<true>(s, pk, psl.data(), off, ep, ntx, ntiles, nthreads, colp, dep, alp, tfp, lp);
+  } else {
+    raster_forward_tiles<false>(s, pk, nullptr, off, ep, ntx, ntiles, nthreads, colp, dep, alp, tfp, lp);
+  }
   lap("raster");
-  return {color, depth, alpha, proj, rect, tile_offsets, entries, tfinal, last, order_t};
+  return {color, depth, alpha, proj, rect, tile_offsets, entries, tfinal, last, order_t, slope};
 }
 
-// Returns {d_means[N,3], d_quats[N,4], d_scales[N,3], d_opacities[N], d_colors[N,3]} (float32).
+// Returns {d_means[N,3], d_quats[N,4], d_scales[N,3], d_opacities[N], d_colors[N,3]} (float32). planar / slope:
+// the depth mode and the forward's slope output.
 std::vector<torch::Tensor> rasterize_backward(
     const torch::Tensor& g_color, const torch::Tensor& g_depth, const torch::Tensor& g_alpha,
     const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales, const torch::Tensor& opac,
@@ -466,7 +654,7 @@ std::vector<torch::Tensor> rasterize_backward(
     int64_t H, const std::vector<double>& params, const std::vector<double>& bgv, int64_t tile,
     const torch::Tensor& proj, const torch::Tensor& rect, const torch::Tensor& tile_offsets,
     const torch::Tensor& entries, const torch::Tensor& tfinal, const torch::Tensor& last,
-    const torch::Tensor& order) {
+    const torch::Tensor& order, bool planar, const torch::Tensor& slope) {
   check_inputs(means, quats, scales, opac, colors);
   const Settings s = make_settings(intr, viewmat, W, H, params, bgv, tile);
   const int64_t N = means.size(0);
@@ -484,7 +672,10 @@ std::vector<torch::Tensor> rasterize_backward(
   const int ts = s.tile;
   const int ntx = (s.W + ts - 1) / ts, nty = (s.H + ts - 1) / ts, ntiles = ntx * nty;
   const int64_t E = entries.size(0);
-  std::vector<float> eg(static_cast<size_t>(E) * kGrad, 0.f);
+  const int kG = planar ? kGradPlanar : kGrad;
+  TORCH_CHECK(!planar || (slope.size(0) == N && slope.scalar_type() == torch::kFloat64 && slope.is_contiguous()),
+              "rasterize_backward: planar mode needs the forward's [N, 2] float64 slopes");
+  std::vector<float> eg(static_cast<size_t>(E) * kG, 0.f);
   const bool timing = std::getenv("OGSF_RASTER_TIMING") != nullptr;
   auto t_start = std::chrono::steady_clock::now();
   auto lap = [&](const char* what) {
@@ -495,9 +686,6 @@ std::vector<torch::Tensor> rasterize_backward(
     t_start = now;
   };
   const std::vector<Packed> pk = pack(pp, rp, cp, order.data_ptr<int32_t>(), order.size(0), nthreads);
-  const float aclamp = static_cast<float>(s.alpha_clamp), amin = static_cast<float>(s.min_alpha);
-  const int S = (ts + 7) & ~7;  // row stride of the per-tile pixel buffers
-  const int P = S * ts;
   // Per-entry gradients are stored grouped by Gaussian (slot = the entry's tile within the Gaussian's tile box, in
   // row-major order), so the per-Gaussian sums below are contiguous, parallel and independent of the thread count.
   const int64_t nv = order.size(0);
@@ -507,139 +695,35 @@ std::vector<torch::Tensor> rasterize_backward(
     slot_off[i + 1] = slot_off[i] + static_cast<int64_t>(q.x1 / ts - q.x0 / ts + 1) * (q.y1 / ts - q.y0 / ts + 1);
   }
   TORCH_CHECK(slot_off[nv] == E, "rasterize_backward: entry count does not match the tile boxes");
+  std::vector<float> psl;  // planar slopes in depth order (same float32 values as the forward used)
+  if (planar) {
+    const double* slp = slope.data_ptr<double>();
+    const int32_t* ordp = order.data_ptr<int32_t>();
+    psl.resize(static_cast<size_t>(2 * nv));
+    for (int64_t i = 0; i < nv; ++i) {
+      psl[2 * i] = static_cast<float>(slp[2 * ordp[i]]);
+      psl[2 * i + 1] = static_cast<float>(slp[2 * ordp[i] + 1]);
+    }
+  }
   lap("pack");
 
-#pragma omp parallel num_threads(nthreads)
-  {
-    const ogsf::ScopedFlushDenormals ftz;
-    std::vector<float> Tb(P), R0(P), R1(P), R2(P), RD(P), RA(P), G0(P), G1(P), G2(P), GD(P), GA(P);
-    std::vector<int32_t> Lb(P);
-#pragma omp for schedule(dynamic, 1)
-    for (int t = 0; t < ntiles; ++t) {
-      const int tx0 = (t % ntx) * ts, ty0 = (t / ntx) * ts;
-      const int tw = std::min(ts, s.W - tx0), th = std::min(ts, s.H - ty0);
-      const int e0 = off[t], e1 = off[t + 1];
-      if (e1 == e0) continue;
-      int maxlast = 0;
-      for (int p = 0; p < P; ++p) {
-        const int r = p / S, j = p % S;
-        const bool inside = j < tw && r < th;
-        const int64_t pix = inside ? static_cast<int64_t>(ty0 + r) * s.W + (tx0 + j) : 0;
-        Tb[p] = inside ? tfp[pix] : 1.f;
-        Lb[p] = inside ? lp[pix] : 0;
-        R0[p] = static_cast<float>(s.bg[0]);
-        R1[p] = static_cast<float>(s.bg[1]);
-        R2[p] = static_cast<float>(s.bg[2]);
-        RD[p] = RA[p] = 0.f;
-        G0[p] = inside ? gcp[3 * pix] : 0.f;
-        G1[p] = inside ? gcp[3 * pix + 1] : 0.f;
-        G2[p] = inside ? gcp[3 * pix + 2] : 0.f;
-        GD[p] = inside ? gdp[pix] : 0.f;
-        GA[p] = inside ? gap[pix] : 0.f;
-        maxlast = std::max(maxlast, Lb[p]);
-      }
-      for (int li = maxlast - 1; li >= 0; --li) {
-        const int e = e0 + li;
-        const Packed& q = pk[ep[e]];
-        const float ul = static_cast<float>(q.u - tx0), vl = static_cast<float>(q.v - ty0);
-        const float A = q.A, B = q.B, Cc = q.C, z = q.z, o = q.o, kk = q.kk;
-        const float c0 = q.c0, c1 = q.c1, c2 = q.c2;
-        const int r0 = std::max(q.y0 - ty0, 0), r1 = std::min(q.y1 - ty0, th - 1);
-        int j0, j1;
-        col_range(q, tx0, S, j0, j1);
-        alignas(32) float acc[kGrad][8] = {};
-        for (int r = r0; r <= r1; ++r) {
-          const float dy = (static_cast<float>(r) + 0.5f) - vl;
-          for (int jb = j0; jb <= j1; jb += 8) {
-            const int b = r * S + jb;
-            float* __restrict Tp = Tb.data() + b;
-            float* __restrict r0p = R0.data() + b;
-            float* __restrict r1p = R1.data() + b;
-            float* __restrict r2p = R2.data() + b;
-            float* __restrict rdp = RD.data() + b;
-            float* __restrict rap = RA.data() + b;
-            const float* __restrict g0p = G0.data() + b;
-            const float* __restrict g1p = G1.data() + b;
-            const float* __restrict g2p = G2.data() + b;
-            const float* __restrict gdp2 = GD.data() + b;
-            const float* __restrict gap2 = GA.data() + b;
-            const int32_t* __restrict L = Lb.data() + b;
-            const float x0 = static_cast<float>(jb) + 0.5f - ul;
-#pragma GCC ivdep
-            for (int k = 0; k < 8; ++k) {
-              const float dx = x0 + static_cast<float>(k);
-              const float power = ogsf::power_of(A, B, Cc, dx, dy);
-              const float G = ogsf::exp_neg(-power);
-              const float oG = o * G;
-              const float a = std::min(aclamp, oG);
-              const bool ok = (li < L[k]) & (2.f * power <= kk) & (a >= amin);
-              const float Ti = ok ? Tp[k] / (1.f - a) : Tp[k];
-              const float w = ok ? a * Ti : 0.f;
-              acc[6][k] += w * g0p[k];
-              acc[7][k] += w * g1p[k];
-              acc[8][k] += w * g2p[k];
-              acc[9][k] += w * gdp2[k];
-              const float dLda = Ti * (g0p[k] * (c0 - r0p[k]) + g1p[k] * (c1 - r1p[k]) + g2p[k] * (c2 - r2p[k]) +
-                                       gdp2[k] * (z - rdp[k]) + gap2[k] * (1.f - rap[k]));
-              const float na = 1.f - a;
-              r0p[k] = ok ? a * c0 + na * r0p[k] : r0p[k];
-              r1p[k] = ok ? a * c1 + na * r1p[k] : r1p[k];
-              r2p[k] = ok ? a * c2 + na * r2p[k] : r2p[k];
-              rdp[k] = ok ? a * z + na * rdp[k] : rdp[k];
-              rap[k] = ok ? a + na * rap[k] : rap[k];
-              Tp[k] = Ti;
-              const bool nc = ok & (oG <= aclamp);
-              const float gpow = nc ? -dLda * a : 0.f;
-              acc[5][k] += nc ? dLda * G : 0.f;
-              acc[0][k] -= gpow * (A * dx + B * dy);
-              acc[1][k] -= gpow * (B * dx + Cc * dy);
-              acc[2][k] += gpow * 0.5f * dx * dx;
-              acc[3][k] += gpow * dx * dy;
-              acc[4][k] += gpow * 0.5f * dy * dy;
-            }
-          }
-        }
-        float su = 0, sv = 0, sA = 0, sB = 0, sC = 0, so = 0, s0 = 0, s1 = 0, s2 = 0, sz = 0;
-        for (int k = 0; k < 8; ++k) {
-          su += acc[0][k];
-          sv += acc[1][k];
-          sA += acc[2][k];
-          sB += acc[3][k];
-          sC += acc[4][k];
-          so += acc[5][k];
-          s0 += acc[6][k];
-          s1 += acc[7][k];
-          s2 += acc[8][k];
-          sz += acc[9][k];
-        }
-        const Packed& qe = pk[ep[e]];
-        const int tile_x = t % ntx, tile_y = t / ntx;
-        const int64_t slot = slot_off[ep[e]] + static_cast<int64_t>(tile_y - qe.y0 / ts) * (qe.x1 / ts - qe.x0 / ts + 1) +
-                             (tile_x - qe.x0 / ts);
-        float* out = eg.data() + static_cast<size_t>(slot) * kGrad;
-        out[0] = su;
-        out[1] = sv;
-        out[2] = sA;
-        out[3] = sB;
-        out[4] = sC;
-        out[5] = so;
-        out[6] = s0;
-        out[7] = s1;
-        out[8] = s2;
-        out[9] = sz;
-      }
-    }
+  if (planar) {
+    raster_backward_tiles<true>(s, pk, psl.data(), off, ep, ntx, ntiles, nthreads, tfp, lp, gcp, gdp, gap, slot_off,
+                                eg.data());
+  } else {
+    raster_backward_tiles<false>(s, pk, nullptr, off, ep, ntx, ntiles, nthreads, tfp, lp, gcp, gdp, gap, slot_off,
+                                 eg.data());
   }
 
   lap("tiles");
   // Per-Gaussian sums of the entries (contiguous slots, fixed order: deterministic).
-  std::vector<double> gg(static_cast<size_t>(N) * kGrad, 0.0);
+  std::vector<double> gg(static_cast<size_t>(N) * kG, 0.0);
 #pragma omp parallel for schedule(static) num_threads(nthreads)
   for (int64_t i = 0; i < nv; ++i) {
-    double* dst = gg.data() + static_cast<size_t>(pk[i].gid) * kGrad;
+    double* dst = gg.data() + static_cast<size_t>(pk[i].gid) * kG;
     for (int64_t sl = slot_off[i]; sl < slot_off[i + 1]; ++sl) {
-      const float* src = eg.data() + static_cast<size_t>(sl) * kGrad;
-      for (int k = 0; k < kGrad; ++k) dst[k] += src[k];
+      const float* src = eg.data() + static_cast<size_t>(sl) * kG;
+      for (int k = 0; k < kG; ++k) dst[k] += src[k];
     }
   }
 
@@ -661,7 +745,9 @@ std::vector<torch::Tensor> rasterize_backward(
 #pragma omp parallel for schedule(static) num_threads(nthreads)
   for (int64_t g = 0; g < N; ++g) {
     if (rp[4 * g] < 0) continue;
-    const double* gr = gg.data() + static_cast<size_t>(g) * kGrad;
+    const double* gsum = gg.data() + static_cast<size_t>(g) * kG;
+    double gr[kGradPlanar];
+    for (int k = 0; k < kG; ++k) gr[k] = gsum[k];
     dop[g] = static_cast<float>(gr[5]);
     dc[3 * g] = static_cast<float>(gr[6]);
     dc[3 * g + 1] = static_cast<float>(gr[7]);
@@ -671,6 +757,19 @@ std::vector<torch::Tensor> rasterize_backward(
     if (!project_one(s, mp + 3 * g, qp + 4 * g, sp + 3 * g, op[g], d, u, v, kk)) continue;
     const double x = d.pc[0], y = d.pc[1], z = d.pc[2];
     const double fx = s.fx, fy = s.fy;
+    // Planar depth D += w (z + s . (p - mu2d)), s = Q bz: d/dmu2d = -s dL/dz-sum; dL/ds -> conic (dQ = gs bz^T,
+    // added to the conic gradients) and bz (dbz = Q gs), bz = Tm Sig w3 with w3 = W[2, :]^T.
+    double gbz[2] = {0.0, 0.0};
+    if (planar) {
+      const double gsx = gr[10], gsy = gr[11];
+      gr[0] -= d.slope[0] * gr[9];
+      gr[1] -= d.slope[1] * gr[9];
+      gr[2] += gsx * d.bz[0];
+      gr[3] += gsx * d.bz[1] + gsy * d.bz[0];
+      gr[4] += gsy * d.bz[1];
+      gbz[0] = d.conic[0] * gsx + d.conic[1] * gsy;
+      gbz[1] = d.conic[1] * gsx + d.conic[2] * gsy;
+    }
     double gpc[3] = {gr[0] * fx / z, gr[1] * fy / z, -gr[0] * fx * x / (z * z) - gr[1] * fy * y / (z * z) + gr[9]};
     // conic -> 2D covariance: dL/dcov = -Q G Q, G = [[gA, gB/2], [gB/2, gC]].
     const double QA = d.conic[0], QB = d.conic[1], QC = d.conic[2];
@@ -694,6 +793,18 @@ std::vector<torch::Tensor> rasterize_backward(
       for (int j = 0; j < 3; ++j)
         gT[3 * i + j] =
             2.0 * (GsT[3 * i] * d.Sig[j] + GsT[3 * i + 1] * d.Sig[3 + j] + GsT[3 * i + 2] * d.Sig[6 + j]);
+    if (planar) {
+      const double w3[3] = {Tw[8], Tw[9], Tw[10]};
+      double Sw[3], vT[3];  // Sig w3, Tm^T gbz
+      for (int j = 0; j < 3; ++j) {
+        Sw[j] = d.Sig[3 * j] * w3[0] + d.Sig[3 * j + 1] * w3[1] + d.Sig[3 * j + 2] * w3[2];
+        vT[j] = d.Tm[j] * gbz[0] + d.Tm[3 + j] * gbz[1];
+      }
+      for (int i = 0; i < 2; ++i)
+        for (int j = 0; j < 3; ++j) gT[3 * i + j] += gbz[i] * Sw[j];
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) gSig[3 * i + j] += 0.5 * (vT[i] * w3[j] + w3[i] * vT[j]);
+    }
     // dL/dJ = dL/dT W^T (W = rotation part of T_cw)
     double gJ[6];
     for (int i = 0; i < 2; ++i)

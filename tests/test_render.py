@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -54,9 +55,13 @@ def weighted_loss(color, depth, alpha, w) -> torch.Tensor:
 
 
 def check_against_reference(backend: str, params: list[torch.Tensor], cam: Camera,
-                            settings: RasterSettings | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
-    """Forward max abs error <= 1e-5 and per-parameter gradient relative error <= 1e-4. Returns the reference."""
+                            settings: RasterSettings | None = None,
+                            depth_only: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
+    """Forward max abs error <= 1e-5 and per-parameter gradient relative error <= 1e-4 (loss: random weights on
+    colour, depth and alpha, or on depth alone). Returns the reference."""
     w = loss_weights(cam.width, cam.height)
+    if depth_only:
+        w = (torch.zeros_like(w[0]), w[1], torch.zeros_like(w[2]))
     ref_in = [p.clone().double().requires_grad_() for p in params]
     ref = render_reference(*ref_in, cam, settings)
     ref_grads = torch.autograd.grad(weighted_loss(ref["color"], ref["depth"], ref["alpha"], w), ref_in,
@@ -179,14 +184,15 @@ def test_empty_and_all_culled(backend: str) -> None:
 
 
 @pytest.mark.skipif("cpp" not in CPU_BACKENDS, reason="C++ extension does not build here")
-def test_cpp_matches_torch_mid_size() -> None:
+@pytest.mark.parametrize("depth_mode", ["center", "planar"])
+def test_cpp_matches_torch_mid_size(depth_mode: str) -> None:
     params = random_scene(5000, seed=21, depth=3.0, spread=1.2, scale=(0.01, 0.05), opacity=(0.1, 0.99))
     cam = make_camera(64, 48)
     w = loss_weights(64, 48)
     outs, grads = {}, {}
     for b in ("cpp", "torch"):
         ps = [p.clone().requires_grad_() for p in params]
-        out = render(*ps, cam, backend=b)
+        out = render(*ps, cam, RasterSettings(depth_mode=depth_mode), backend=b)
         grads[b] = torch.autograd.grad(weighted_loss(out.color, out.depth, out.alpha, w), ps)
         outs[b] = out
     for name in ("color", "depth", "alpha"):
@@ -265,3 +271,121 @@ def test_jacobian_clamp_near_the_camera_plane(backend: str) -> None:
     # without the clamp these would cover the image: with it the image is dominated by the far scene
     only_off = render(*[p[:n] for p in params], cam, backend=backend)
     assert float(only_off.alpha.mean()) < 0.5
+
+
+PLANAR = RasterSettings(depth_mode="planar")
+
+
+def test_depth_mode_is_validated() -> None:
+    assert RasterSettings().depth_mode == "center"
+    with pytest.raises(ValueError, match="depth_mode"):
+        RasterSettings(depth_mode="median")
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+@pytest.mark.parametrize("case", ["random", "rotated", "saturated", "clamped_jacobian", "settings"])
+def test_planar_depth_matches_reference(backend: str, case: str) -> None:
+    """Planar per-pixel depth z + s . (p - mu2d): forward and every gradient against the float64 reference, on scenes
+    that exercise a rotated camera (W != I), t_min stops + the alpha clamp, the clamped Jacobian and non-default
+    settings; the depth images must differ from centre depth (the slope term is really exercised)."""
+    st = dataclasses.replace(PLANAR, background=(0.2, 0.5, 0.1))
+    if case == "random":
+        cam, params = make_camera(17, 13), random_scene(70, seed=31)
+    elif case == "rotated":
+        a, b = 0.35, -0.2
+        Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+        Rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+        T_wc = np.eye(4)
+        T_wc[:3, :3] = Ry @ Rx
+        T_wc[:3, 3] = np.array([0.3, -0.1, 0.2])
+        cam = camera_from(np.array([[18.0, 0, 11.0], [0, 18.0, 8.0], [0, 0, 1]]), T_wc, 22, 16)
+        params = random_scene(60, seed=13, scale=(0.02, 0.12))
+    elif case == "saturated":
+        cam = make_camera(20, 16)
+        params = saturated_scene(cam)
+    elif case == "clamped_jacobian":
+        cam = make_camera(24, 18)
+        g = torch.Generator().manual_seed(8)
+        n = 10
+        z = 0.05 + 0.1 * torch.rand(n, generator=g)
+        xz = torch.where(torch.rand(n, generator=g) > 0.5, 1.0, -1.0) * (1.5 + 2 * torch.rand(n, generator=g))
+        far = random_scene(30, seed=9)
+        yz = (torch.rand(n, generator=g) - 0.5) * 4
+        near = [torch.stack([xz * z, yz * z, z], -1), torch.randn(n, 4, generator=g), torch.full((n, 3), 0.03),
+                torch.full((n,), 0.9), torch.rand(n, 3, generator=g)]  # fmt: skip
+        params = [torch.cat([a, b]) for a, b in zip(near, far)]
+    else:
+        st = RasterSettings(eps2d=0.1, extent_sigma=2.0, min_alpha=0.02, t_min=1e-3, alpha_clamp=0.9, near=1.5,
+                            background=(1.0, 0.0, 0.5), tile_size=8, depth_mode="planar")  # fmt: skip
+        cam, params = make_camera(19, 15), random_scene(60, seed=11, spread=0.4)
+    ref = check_against_reference(backend, params, cam, st)
+    check_against_reference(backend, params, cam, st, depth_only=True)  # gradients of the depth term alone
+    centre = render_reference(*params, cam, dataclasses.replace(st, depth_mode="center"))
+    assert float(ref["alpha"].detach().max()) > 0.1
+    assert torch.equal(ref["alpha"].detach(), centre["alpha"]) and torch.equal(ref["color"].detach(), centre["color"])
+    assert float((ref["depth"].detach() - centre["depth"]).abs().max()) > 1e-3, "slope term must change the depth"
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_depth_mode_changes_only_the_depth(backend: str) -> None:
+    """Colour and alpha (and their gradients) are bit-for-bit the same in both modes; an explicit "center" is the
+    default, bit for bit."""
+    params = random_scene(200, seed=17, scale=(0.02, 0.1))
+    cam = make_camera(40, 30)
+    res = {}
+    for name, st in (("default", RasterSettings()), ("center", RasterSettings(depth_mode="center")),
+                     ("planar", PLANAR)):  # fmt: skip
+        ps = [p.clone().requires_grad_() for p in params]
+        out = render(*ps, cam, st, backend=backend)
+        grads = torch.autograd.grad(out.color.sum() + out.alpha.sum(), ps)
+        res[name] = (out, grads)
+    for name in ("center", "planar"):
+        out, grads = res[name]
+        assert torch.equal(out.color, res["default"][0].color) and torch.equal(out.alpha, res["default"][0].alpha)
+        assert all(torch.equal(g, g0) for g, g0 in zip(grads, res["default"][1]))
+    assert torch.equal(res["center"][0].depth, res["default"][0].depth)
+    assert not torch.equal(res["planar"][0].depth, res["default"][0].depth)
+
+
+def tilted_plane_scene() -> tuple[list[torch.Tensor], Camera, float, float]:
+    """Flat Gaussians (in-plane std 3.9 cm ~ 2.3 px, normal std 1 mm, 3 cm jittered grid, opacity 0.8) on the plane
+    z = z0 + slope * y in the camera frame (a floor seen at 50 degrees incidence), covering the whole view of a
+    48 x 36 camera with f = 120 px. Returns params, camera, z0, slope."""
+    z0, slope, spacing = 2.0, 1.2, 0.03
+    cam = make_camera(48, 36, f_scale=2.5)
+    f = float(cam.K[0, 0])
+    rx, ry = 24 / f, 18 / f
+    zmax = z0 / (1 - slope * ry)
+    ys = torch.arange(-ry * z0 / (1 + slope * ry) - 3 * spacing, ry * zmax + 3 * spacing, spacing)
+    xs = torch.arange(-rx * zmax - 3 * spacing, rx * zmax + 3 * spacing, spacing)
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    g = torch.Generator().manual_seed(2)
+    xx = xx + 0.2 * spacing * torch.randn(xx.shape, generator=g)
+    yy = yy + 0.2 * spacing * torch.randn(yy.shape, generator=g)
+    means = torch.stack([xx.reshape(-1), yy.reshape(-1), z0 + slope * yy.reshape(-1)], -1)
+    n = means.shape[0]
+    th = math.atan(slope)  # rotation about x that takes e_z to the plane normal (0, -sin th, cos th)
+    quats = torch.tensor([math.cos(th / 2), math.sin(th / 2), 0.0, 0.0]).expand(n, 4).clone()
+    scales = torch.tensor([1.3 * spacing, 1.3 * spacing, 1e-3]).expand(n, 3).clone()
+    return [means, quats, scales, torch.full((n,), 0.8), torch.rand(n, 3, generator=g)], cam, z0, slope
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_planar_depth_on_a_tilted_plane(backend: str) -> None:
+    """Alpha-normalised depth of a slanted surface: planar depth follows the true plane per pixel (what remains is
+    the linearisation: perspective curvature and the eps2d dilation); centre depth is biased towards the nearer
+    Gaussians (front-to-back blending)."""
+    params, cam, z0, slope = tilted_plane_scene()
+    fy, cy = float(cam.K[1, 1]), float(cam.K[1, 2])
+    ry = (torch.arange(cam.height, dtype=torch.float64) + 0.5 - cy) / fy
+    true = (z0 / (1 - slope * ry))[:, None].expand(cam.height, cam.width)  # ray z where it meets the plane
+    mean_err, max_err = {}, {}
+    for mode in ("center", "planar"):
+        with torch.no_grad():
+            out = render(*params, cam, RasterSettings(depth_mode=mode), backend=backend)
+        assert float(out.alpha.min()) > 0.99, "the plane must cover every pixel"
+        err = (out.depth.double() / out.alpha.double() - true).abs()
+        mean_err[mode], max_err[mode] = float(err.mean()), float(err.max())
+    assert mean_err["center"] > 0.03, mean_err  # the bias this mode exists to remove (~4 cm)
+    assert mean_err["planar"] < 0.01 and max_err["planar"] < 0.02, (mean_err, max_err)
+    assert mean_err["planar"] < 0.25 * mean_err["center"], mean_err

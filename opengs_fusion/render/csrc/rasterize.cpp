@@ -88,8 +88,8 @@ struct ProjDetail {
   double Tm[6];  // J W, 2x3
   double cov[3];  // 2D covariance a, b, c (with eps2d)
   double conic[3];
-  double bz[2];     // (J W) Sigma W[2, :]^T: covariance of the projected pixel coordinates with camera z
-  double slope[2];  // planar-depth slope conic * bz, metres / px
+  double bz[2];     // planar mode only (planar_slope): (J W) Sigma W[2, :]^T, covariance of pixel coords with z
+  double slope[2];  // planar mode only: slope conic * bz, metres / px
 };
 
 // Clamp x/z, y/z to the frustum widened by 30 % of the half-FOV (as gsplat). Returns bit 1 / bit 2 when x / y clip.
@@ -151,15 +151,22 @@ inline bool project_one(const Settings& s, const float* m, const float* q, const
   d.conic[0] = c / det;
   d.conic[1] = -b / det;
   d.conic[2] = a / det;
-  d.bz[0] = TS[0] * T[8] + TS[1] * T[9] + TS[2] * T[10];
-  d.bz[1] = TS[3] * T[8] + TS[4] * T[9] + TS[5] * T[10];
-  d.slope[0] = d.conic[0] * d.bz[0] + d.conic[1] * d.bz[1];
-  d.slope[1] = d.conic[1] * d.bz[0] + d.conic[2] * d.bz[1];
   u = s.fx * x / z + s.cx;
   v = s.fy * y / z + s.cy;
   const double k = std::min(s.extent_sigma, std::sqrt(std::max(0.0, 2.0 * std::log(o / s.min_alpha))));
   kk = k * k;
   return std::isfinite(u) && std::isfinite(v) && std::isfinite(d.conic[0]) && std::isfinite(d.conic[2]);
+}
+
+// Planar depth slope of a projected Gaussian (after project_one): bz = (J W) Sigma W[2, :]^T, slope = conic bz.
+inline void planar_slope(const Settings& s, ProjDetail& d) {
+  const auto& T = s.Tcw;
+  double Sw[3];  // Sigma W[2, :]^T
+  for (int j = 0; j < 3; ++j) Sw[j] = d.Sig[3 * j] * T[8] + d.Sig[3 * j + 1] * T[9] + d.Sig[3 * j + 2] * T[10];
+  d.bz[0] = d.Tm[0] * Sw[0] + d.Tm[1] * Sw[1] + d.Tm[2] * Sw[2];
+  d.bz[1] = d.Tm[3] * Sw[0] + d.Tm[4] * Sw[1] + d.Tm[5] * Sw[2];
+  d.slope[0] = d.conic[0] * d.bz[0] + d.conic[1] * d.bz[1];
+  d.slope[1] = d.conic[1] * d.bz[0] + d.conic[2] * d.bz[1];
 }
 
 inline uint64_t double_key(double z) {
@@ -490,6 +497,21 @@ void raster_backward_tiles(const Settings& s, const std::vector<Packed>& pk, con
   }
 }
 
+// Per-Gaussian sums of the per-entry gradients (contiguous slots, fixed order: deterministic).
+template <int kG>
+void reduce_entries(const std::vector<Packed>& pk, const std::vector<int64_t>& slot_off, const float* eg, double* gg,
+                    int nthreads) {
+  const int64_t nv = static_cast<int64_t>(pk.size());
+#pragma omp parallel for schedule(static) num_threads(nthreads)
+  for (int64_t i = 0; i < nv; ++i) {
+    double* dst = gg + static_cast<size_t>(pk[i].gid) * kG;
+    for (int64_t sl = slot_off[i]; sl < slot_off[i + 1]; ++sl) {
+      const float* src = eg + static_cast<size_t>(sl) * kG;
+      for (int k = 0; k < kG; ++k) dst[k] += src[k];
+    }
+  }
+}
+
 }  // namespace
 
 // Returns {color[H,W,3], depth[H,W], alpha[H,W], proj[N,8] (float64), rect[N,4] int32 (px0, px1, py0, py1, or -1),
@@ -553,6 +575,7 @@ std::vector<torch::Tensor> rasterize_forward(const torch::Tensor& means, const t
     pr[6] = op[g];
     pr[7] = kk;
     if (planar) {
+      planar_slope(s, d);
       slp[2 * g] = d.slope[0];
       slp[2 * g + 1] = d.slope[1];
     }
@@ -718,13 +741,10 @@ std::vector<torch::Tensor> rasterize_backward(
   lap("tiles");
   // Per-Gaussian sums of the entries (contiguous slots, fixed order: deterministic).
   std::vector<double> gg(static_cast<size_t>(N) * kG, 0.0);
-#pragma omp parallel for schedule(static) num_threads(nthreads)
-  for (int64_t i = 0; i < nv; ++i) {
-    double* dst = gg.data() + static_cast<size_t>(pk[i].gid) * kG;
-    for (int64_t sl = slot_off[i]; sl < slot_off[i + 1]; ++sl) {
-      const float* src = eg.data() + static_cast<size_t>(sl) * kG;
-      for (int k = 0; k < kG; ++k) dst[k] += src[k];
-    }
+  if (planar) {
+    reduce_entries<kGradPlanar>(pk, slot_off, eg.data(), gg.data(), nthreads);
+  } else {
+    reduce_entries<kGrad>(pk, slot_off, eg.data(), gg.data(), nthreads);
   }
 
   lap("reduce");
@@ -746,8 +766,8 @@ std::vector<torch::Tensor> rasterize_backward(
   for (int64_t g = 0; g < N; ++g) {
     if (rp[4 * g] < 0) continue;
     const double* gsum = gg.data() + static_cast<size_t>(g) * kG;
-    double gr[kGradPlanar];
-    for (int k = 0; k < kG; ++k) gr[k] = gsum[k];
+    double gr[kGradPlanar] = {};
+    std::copy(gsum, gsum + (planar ? kGradPlanar : kGrad), gr);
     dop[g] = static_cast<float>(gr[5]);
     dc[3 * g] = static_cast<float>(gr[6]);
     dc[3 * g + 1] = static_cast<float>(gr[7]);
@@ -761,6 +781,7 @@ std::vector<torch::Tensor> rasterize_backward(
     // added to the conic gradients) and bz (dbz = Q gs), bz = Tm Sig w3 with w3 = W[2, :]^T.
     double gbz[2] = {0.0, 0.0};
     if (planar) {
+      planar_slope(s, d);
       const double gsx = gr[10], gsy = gr[11];
       gr[0] -= d.slope[0] * gr[9];
       gr[1] -= d.slope[1] * gr[9];

@@ -389,3 +389,25 @@ def test_planar_depth_on_a_tilted_plane(backend: str) -> None:
     assert mean_err["center"] > 0.03, mean_err  # the bias this mode exists to remove (~4 cm)
     assert mean_err["planar"] < 0.01 and max_err["planar"] < 0.02, (mean_err, max_err)
     assert mean_err["planar"] < 0.25 * mean_err["center"], mean_err
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_planar_depth_as_feature_channels(backend: str) -> None:
+    """The gsplat backend's planar decomposition (per-Gaussian channels a, s_x, s_y blended like colours, then
+    A + Gx (px - W/2) + Gy (py - H/2)) reproduces planar depth and its gradients; here the blending is done by a CPU
+    backend's colour path (background 0) instead of gsplat's."""
+    params = random_scene(80, seed=23, scale=(0.02, 0.12))
+    cam = make_camera(21, 15)
+    wd = loss_weights(cam.width, cam.height)[1].float()
+    ps = [p.clone().requires_grad_() for p in params]
+    direct = render(*ps, cam, PLANAR, backend=backend)
+    g_direct = torch.autograd.grad((direct.depth * wd).sum(), ps[:4])
+    qs = [p.clone().requires_grad_() for p in params]
+    feats = gsplat_backend.planar_depth_features(*qs[:4], cam, PLANAR)
+    chan = render(*qs[:4], feats, cam, PLANAR, backend=backend)
+    depth = gsplat_backend.planar_depth_from_channels(chan.color, cam)
+    assert_close_reference(depth, direct.depth, 1e-5, "planar depth from channels")
+    assert float(direct.alpha.detach().max()) > 0.5
+    g_chan = torch.autograd.grad((depth * wd).sum(), qs[:4])
+    for name, a, b in zip(PARAM_NAMES, g_chan, g_direct):
+        assert relative_error(a, b) <= 1e-4, name

@@ -4,8 +4,10 @@ Builds the benchmark room scene (default 100k Gaussians, 640x480), renders it wi
 ``backend="cpp"`` on the CPU, and prints ONE JSON line: max / mean abs difference of colour, depth and alpha,
 cosine similarity of every parameter gradient (loss = sum of colour + 0.1 depth + alpha), and the median
 forward / forward+backward times of each backend. Differences are expected to be small but non-zero (see
-``opengs_fusion/render/gsplat_backend.py``: gsplat's extent test, FoV clamp of J); exits 2 with a JSON
-``{"error": ...}`` line when CUDA or gsplat is missing.
+``opengs_fusion/render/gsplat_backend.py``: gsplat's extent test); exits 2 with a JSON ``{"error": ...}`` line
+when CUDA or gsplat is missing. The same figures for ``RasterSettings(depth_mode="planar")`` (gsplat: extra feature
+channels) carry a ``planar_`` prefix, plus ``planar_vs_center_max_abs_depth_{gsplat,cpp}`` (how much the mode
+changes the depth: must be far above the planar gsplat-vs-cpp depth difference).
 
 Usage: python benchmarks/device_check_gsplat.py [--n 100000] [--width 640] [--height 480] [--repeats 5]
 """
@@ -27,22 +29,25 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rasterizer import camera, room_scene  # noqa: E402
 
-from opengs_fusion.render import render  # noqa: E402
+from opengs_fusion.render import RasterSettings, render  # noqa: E402
 from opengs_fusion.render.gsplat_backend import is_available as gsplat_available  # noqa: E402
 
 NAMES = ("means", "quats", "scales", "opacities", "colors")
 
 
-def run(params: list[torch.Tensor], cam, backend: str, repeats: int, sync) -> tuple[dict, list[torch.Tensor], dict]:
+def run(params: list[torch.Tensor], cam, backend: str, repeats: int, sync,
+        settings: RasterSettings | None = None) -> tuple[dict, list[torch.Tensor], dict]:  # fmt: skip
+    settings = settings or RasterSettings()
+
     def fwd_bwd() -> tuple[object, list[torch.Tensor]]:
         ps = [p.clone().requires_grad_() for p in params]
-        out = render(*ps, cam, backend=backend)
+        out = render(*ps, cam, settings, backend=backend)
         (out.color.sum() + 0.1 * out.depth.sum() + out.alpha.sum()).backward()
         return out, [p.grad if p.grad is not None else torch.zeros_like(p) for p in ps]
 
     def fwd() -> None:
         with torch.no_grad():
-            render(*params, cam, backend=backend)
+            render(*params, cam, settings, backend=backend)
 
     times = {}
     for name, fn in (("fwd_ms", fwd), ("fwd_bwd_ms", fwd_bwd)):
@@ -78,8 +83,6 @@ def main() -> int:
     params, _ = room_scene(args.n)
     cam = camera(args.width, args.height)
     cuda_params = [p.cuda() for p in params]
-    t_g, g_g, im_g = run(cuda_params, cam, "gsplat", args.repeats, torch.cuda.synchronize)
-    t_c, g_c, im_c = run(params, cam, "cpp", args.repeats, lambda: None)
     res: dict[str, object] = {
         "n": args.n,
         "width": args.width,
@@ -88,19 +91,27 @@ def main() -> int:
         "gpu": torch.cuda.get_device_name(0),
         "cpu_threads": torch.get_num_threads(),
     }
-    for k in ("color", "depth", "alpha"):
-        d = (im_g[k] - im_c[k]).abs()
-        res[f"max_abs_diff_{k}"] = float(d.max())
-        res[f"mean_abs_diff_{k}"] = float(d.mean())
-    for name, a, b in zip(NAMES, g_g, g_c):
-        a, b = a.double().reshape(-1), b.double().reshape(-1)
-        den = float(a.norm() * b.norm())
-        res[f"grad_cosine_{name}"] = float(a @ b) / den if den > 0 else None
-        res[f"grad_rel_norm_{name}"] = float(a.norm() / b.norm()) if float(b.norm()) > 0 else None
-    for k, v in t_g.items():
-        res[f"gsplat_{k}"] = v
-    for k, v in t_c.items():
-        res[f"cpp_{k}"] = v
+    depths = {}
+    for mode, pre in (("center", ""), ("planar", "planar_")):
+        st = RasterSettings(depth_mode=mode)
+        t_g, g_g, im_g = run(cuda_params, cam, "gsplat", args.repeats, torch.cuda.synchronize, st)
+        t_c, g_c, im_c = run(params, cam, "cpp", args.repeats, lambda: None, st)
+        depths[mode] = (im_g["depth"], im_c["depth"])
+        for k in ("color", "depth", "alpha"):
+            d = (im_g[k] - im_c[k]).abs()
+            res[f"{pre}max_abs_diff_{k}"] = float(d.max())
+            res[f"{pre}mean_abs_diff_{k}"] = float(d.mean())
+        for name, a, b in zip(NAMES, g_g, g_c):
+            a, b = a.double().reshape(-1), b.double().reshape(-1)
+            den = float(a.norm() * b.norm())
+            res[f"{pre}grad_cosine_{name}"] = float(a @ b) / den if den > 0 else None
+            res[f"{pre}grad_rel_norm_{name}"] = float(a.norm() / b.norm()) if float(b.norm()) > 0 else None
+        for k, v in t_g.items():
+            res[f"{pre}gsplat_{k}"] = v
+        for k, v in t_c.items():
+            res[f"{pre}cpp_{k}"] = v
+    for i, b in enumerate(("gsplat", "cpp")):
+        res[f"planar_vs_center_max_abs_depth_{b}"] = float((depths["planar"][i] - depths["center"][i]).abs().max())
     print(json.dumps(res))
     return 0
 

@@ -7,6 +7,8 @@ time of the same calls (summed over threads), a figure less sensitive to other l
 Peak memory: peak RSS delta (psutil, sampled by a background thread every 2 ms) over the first forward+backward of
 each backend (later calls reuse freed memory, so sizes after the first can read ~0).
 Torch runs once (after one warm-up) at 300k Gaussians.
+``cpp_planar_*`` keys: the C++ kernel with ``RasterSettings(depth_mode="planar")`` (per-pixel planar depth), same
+scene and protocol (no peak-memory figure).
 The last printed line is one JSON object.
 
 Usage: .venv/bin/python benchmarks/bench_rasterizer.py [--repeats 3] [--quick]
@@ -82,8 +84,9 @@ class PeakRSS:
         self.mb = (self.peak - self.base) / 2**20
 
 
-def time_backend(params: list[torch.Tensor], cam: Camera, backend: str, repeats: int) -> dict[str, float]:
-    st = RasterSettings()
+def time_backend(params: list[torch.Tensor], cam: Camera, backend: str, repeats: int,
+                 settings: RasterSettings | None = None) -> dict[str, float]:  # fmt: skip
+    st = settings or RasterSettings()
 
     def fwd() -> None:
         with torch.no_grad():
@@ -132,6 +135,11 @@ def main() -> None:
         summary[f"cpp_peak_rss_mb_{tag}"] = round(rc["peak_rss_mb"], 1)
         summary[f"cpp_fwd_bwd_cpu_ms_{tag}"] = round(rc["fwd_bwd_cpu_ms"], 2)
         print(f"cpp   {tag}: {rc}", flush=True)
+        rp = time_backend(params, cam, "cpp", args.repeats, RasterSettings(depth_mode="planar"))
+        summary[f"cpp_planar_fwd_ms_{tag}"] = round(rp["fwd_ms"], 2)
+        summary[f"cpp_planar_fwd_bwd_ms_{tag}"] = round(rp["fwd_bwd_ms"], 2)
+        summary[f"cpp_planar_fwd_bwd_cpu_ms_{tag}"] = round(rp["fwd_bwd_cpu_ms"], 2)
+        print(f"cpp planar {tag}: {rp}", flush=True)
         if n >= 300_000 and w >= 640:
             summary[f"torch_skipped_{tag}"] = "skipped: exceeds the ~60 s budget of this benchmark"
             continue

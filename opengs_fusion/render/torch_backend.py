@@ -9,6 +9,9 @@ one chunk's temporaries (~16 float32 arrays of ``_CHUNK_ELEMS``) plus per-entry 
 Front-to-back compositing is expressed without a per-Gaussian loop: with T_incl = cumprod(1 - a) along the depth
 list, the contributions kept are exactly those with T_incl > t_min (transmittance is monotone, so the first one that
 would cross t_min and all later ones are dropped), and the weight of a kept one is a * T_excl.
+
+``RasterSettings.depth_mode="planar"``: the blended depth of an entry is z + s . (p - mu2d) with the per-Gaussian
+slope s computed in ``project`` (float64, differentiable) and applied per pixel in the chunk (float32).
 """
 
 from __future__ import annotations
@@ -253,11 +256,12 @@ def render_torch(
         ul = (proj.u[gi] - tile_x0[tb][:, None]).to(f32)
         vl = (proj.v[gi] - tile_y0[tb][:, None]).to(f32)
         args = (ul, vl, conic32[gi], opac32[gi], col32[gi], z32[gi], kk32[gi], valid, pix)
-        consts = (settings.alpha_clamp, settings.min_alpha, settings.t_min, None if slope32 is None else slope32[gi])
+        consts = (settings.alpha_clamp, settings.min_alpha, settings.t_min)
+        slope_gi = None if slope32 is None else slope32[gi]
         if torch.is_grad_enabled():
-            res = checkpoint(_composite_chunk, *args, *consts, use_reentrant=False)
+            res = checkpoint(_composite_chunk, *args, *consts, slope_gi, use_reentrant=False)
         else:
-            res = _composite_chunk(*args, *consts)
+            res = _composite_chunk(*args, *consts, slope_gi)
         results.append(res)
         idx_done.append(tb)
         i = j

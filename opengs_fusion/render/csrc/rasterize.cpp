@@ -5,7 +5,9 @@
 //      opacity-aware extent k, exact pixel bounding box of the k-sigma ellipse;
 //   2. stable LSD radix sort of the visible Gaussians by camera z, then per-tile lists in depth order;
 //   3. rasterise (OpenMP over tiles, SIMD over the pixels of a tile row) front to back, saving the final
-//      transmittance and the last contributor of every pixel;
+//      transmittance and the last contributor of every pixel; the blended depth is the centre z, or in planar mode
+//      (RasterSettings.depth_mode) z + s . (p - mu2d) with the per-Gaussian slope s = conic (J W) Sigma W[2, :]^T,
+//      selected by a template flag outside the tile loops so the centre-depth loops are unchanged;
 //   4. backward: per tile, walk each pixel's list back to front (3DGS scheme), reduce the per-entry 2D gradients
 //      over the tile's pixels, then scatter per Gaussian and back-propagate through the projection (double).
 #include <torch/extension.h>
@@ -765,9 +767,7 @@ std::vector<torch::Tensor> rasterize_backward(
 #pragma omp parallel for schedule(static) num_threads(nthreads)
   for (int64_t g = 0; g < N; ++g) {
     if (rp[4 * g] < 0) continue;
-    const double* gsum = gg.data() + static_cast<size_t>(g) * kG;
-    double gr[kGradPlanar] = {};
-    std::copy(gsum, gsum + (planar ? kGradPlanar : kGrad), gr);
+    const double* gr = gg.data() + static_cast<size_t>(g) * kG;
     dop[g] = static_cast<float>(gr[5]);
     dc[3 * g] = static_cast<float>(gr[6]);
     dc[3 * g + 1] = static_cast<float>(gr[7]);
@@ -780,16 +780,19 @@ std::vector<torch::Tensor> rasterize_backward(
     // Planar depth D += w (z + s . (p - mu2d)), s = Q bz: d/dmu2d = -s dL/dz-sum; dL/ds -> conic (dQ = gs bz^T,
     // added to the conic gradients) and bz (dbz = Q gs), bz = Tm Sig w3 with w3 = W[2, :]^T.
     double gbz[2] = {0.0, 0.0};
+    double grp[kGradPlanar];  // planar: the entry sums with the slope's chain added (centre: gr used as is)
     if (planar) {
       planar_slope(s, d);
+      std::copy(gr, gr + kGradPlanar, grp);
       const double gsx = gr[10], gsy = gr[11];
-      gr[0] -= d.slope[0] * gr[9];
-      gr[1] -= d.slope[1] * gr[9];
-      gr[2] += gsx * d.bz[0];
-      gr[3] += gsx * d.bz[1] + gsy * d.bz[0];
-      gr[4] += gsy * d.bz[1];
+      grp[0] -= d.slope[0] * gr[9];
+      grp[1] -= d.slope[1] * gr[9];
+      grp[2] += gsx * d.bz[0];
+      grp[3] += gsx * d.bz[1] + gsy * d.bz[0];
+      grp[4] += gsy * d.bz[1];
       gbz[0] = d.conic[0] * gsx + d.conic[1] * gsy;
       gbz[1] = d.conic[1] * gsx + d.conic[2] * gsy;
+      gr = grp;
     }
     double gpc[3] = {gr[0] * fx / z, gr[1] * fy / z, -gr[0] * fx * x / (z * z) - gr[1] * fy * y / (z * z) + gr[9]};
     // conic -> 2D covariance: dL/dcov = -Q G Q, G = [[gA, gB/2], [gB/2, gC]].

@@ -131,7 +131,12 @@ def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> No
     own = np.array([sims[k, CLASSES.index(names[i])] for k, i in enumerate(inst)])
     assert np.all((own > 0.35) & (own < 0.97))
     others = (sims.sum(axis=1) - own) / (len(CLASSES) - 1)
-    assert np.all(own > others + 0.1)
+    # small objects take on their surroundings (the bin on the floor: own 0.66 vs 0.59 for the other classes on
+    # average), large ones keep a clear margin and rank their own class first
+    assert np.all(own > others + 0.05)
+    large = [k for k, i in enumerate(inst) if names[i] in ("wall", "floor", "sofa")]
+    assert np.all(own[large] > others[large] + 0.2)
+    assert all(CLASSES[int(np.argmax(sims[k]))] == names[inst[k]] for k in large)
 
 
 def test_oracle_deterministic_per_seed_and_view(minilm: MiniLMTextEncoder) -> None:
@@ -173,6 +178,12 @@ def test_oracle_class_spread_and_config_checks(minilm: MiniLMTextEncoder) -> Non
     assert max(spreads) - min(spreads) > 0.3  # class-dependent ambiguity
     other, w = ex.class_confuser(NAMES.index("stool"))
     assert 0 <= w <= ex.config.confusion and NAMES[other] != "stool"
+    # stratified draws: the r-th smallest confusion weight of the room lies in the r-th of n equal strata
+    n = len(NAMES) - 1
+    weights = np.sort([ex.class_confuser(c)[1] for c in range(1, len(NAMES))]) / ex.config.confusion
+    assert np.all((weights >= np.arange(n) / n) & (weights < (np.arange(n) + 1) / n))
+    plain = oracle(minilm, stratified=False)
+    assert plain.class_confuser(3) != ex.class_confuser(3) and plain.class_confuser(3) == plain.class_confuser(3)
     with pytest.raises(ValueError, match="instance_mask"):
         ex.extract(dataclasses.replace(room_frame(), instance_mask=None))
     bad = room_frame()

@@ -101,15 +101,17 @@ class OracleConfig:
             Default 0.5.
         truncation_penalty: confidence penalty for regions touching the image border. Default 0.2.
         min_confidence: lower clip of the confidence (confidences stay in (0, 1]). Default 0.05.
+        stratified: draw the per-class atypicality and confusion weights by stratified sampling over the classes
+            of the room (see :meth:`OracleExtractor._class_quantile`) rather than independently. Default True.
     """
 
     seed: int = 0
     prompt: str = DEFAULT_PROMPT
     atypicality: float = 0.4
     class_spread: float = 0.6
-    instance_spread: float = 0.5
+    instance_spread: float = 0.8
     confusion: float = 0.6
-    context_mix: float = 0.3
+    context_mix: float = 0.4
     context_jitter: float = 0.5
     adjacency_px: int = 2
     view_noise: float = 0.15
@@ -118,6 +120,7 @@ class OracleConfig:
     small_penalty: float = 0.5
     truncation_penalty: float = 0.2
     min_confidence: float = 0.05
+    stratified: bool = True
 
     def __post_init__(self) -> None:
         for name in ("atypicality", "instance_spread", "confusion", "context_mix", "context_jitter", "view_noise",
@@ -249,11 +252,26 @@ class OracleExtractor:
             self._class_emb = self._text.encode_text([n if n else "nothing" for n in self.class_names])
         return self._class_emb
 
+    def _class_quantile(self, class_id: int, stream: int) -> float:
+        """A per-class draw in [0, 1) (deterministic per ``(seed, class_id, stream)``).
+
+        With ``config.stratified`` the classes of one seed share one random permutation of the strata
+        ``[r / C, (r + 1) / C)`` (C = number of classes) and each class draws uniformly inside its stratum, so every
+        room gets the whole range (some clean classes, some strongly confused ones) instead of whatever C
+        independent draws give; without it the draw is plain uniform.
+        """
+        rng = np.random.default_rng([self.config.seed, _TAG_CLASS, int(class_id), stream])
+        u = float(rng.uniform())
+        if not self.config.stratified:
+            return u
+        n = max(len(self.class_names) - 1, 1)
+        rank = np.random.default_rng([self.config.seed, _TAG_CLASS, 0, stream]).permutation(n)
+        return float((rank[(int(class_id) - 1) % n] + u) / n)
+
     def class_atypicality(self, class_id: int) -> float:
         """Offset norm multiplier of a class (deterministic per ``(seed, class_id)``)."""
         s = self.config.class_spread
-        rng = np.random.default_rng([self.config.seed, _TAG_CLASS, int(class_id)])
-        return float(self.config.atypicality * rng.uniform(1.0 - s, 1.0 + s))
+        return float(self.config.atypicality * (1.0 - s + 2.0 * s * self._class_quantile(class_id, 0)))
 
     def class_confuser(self, class_id: int) -> tuple[int, float]:
         """(nearest other class id by class-name embedding, mixing weight in [0, confusion]) of a class."""
@@ -261,8 +279,7 @@ class OracleExtractor:
         sims = emb[1:] @ emb[class_id]
         sims[class_id - 1] = -np.inf
         other = int(np.argmax(sims)) + 1 if len(sims) > 1 else class_id
-        rng = np.random.default_rng([self.config.seed, _TAG_CLASS, int(class_id), 1])
-        return other, float(rng.uniform(0.0, self.config.confusion))
+        return other, float(self.config.confusion * self._class_quantile(class_id, 1))
 
     def instance_embedding(self, instance_id: int, class_id: int) -> np.ndarray:
         """float32 [D] unit embedding of an instance: class embedding + its fixed atypicality offset (cached)."""

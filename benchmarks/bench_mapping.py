@@ -32,6 +32,7 @@ from opengs_fusion.datasets.base import SourceOptions  # noqa: E402
 from opengs_fusion.eval.metrics import evaluate_views  # noqa: E402
 from opengs_fusion.eval.resources import peak_rss_mb  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
+from opengs_fusion.render.api import RasterSettings  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SEVEN = REPO.parent / "shared" / "data" / "7scenes_redkitchen"
@@ -44,7 +45,8 @@ def run(frames, config: MapperConfig, refine: int = 0) -> dict:
         mapper.step(f)
     elapsed = time.perf_counter() - t0
     views = [(k.rgb, k.depth, k.K, k.T_wc) for k in mapper.map.keyframes]
-    m = evaluate_views(mapper.map, views)
+    settings = RasterSettings(depth_mode=config.depth_mode)  # score the depth the map was trained for
+    m = evaluate_views(mapper.map, views, settings=settings)
     out = {
         "fps": round(len(frames) / elapsed, 2),
         "psnr": round(m.psnr, 2),
@@ -61,7 +63,7 @@ def run(frames, config: MapperConfig, refine: int = 0) -> dict:
     if refine:
         t1 = time.perf_counter()
         mapper.refine(refine)
-        r = evaluate_views(mapper.map, views)
+        r = evaluate_views(mapper.map, views, settings=settings)
         out["refined"] = {"iterations": refine, "seconds": round(time.perf_counter() - t1, 1),
                           "psnr": round(r.psnr, 2), "ssim": round(r.ssim, 4), "depth_l1_cm": round(r.depth_l1_cm, 2),
                           "depth_l1_cm_normalized": round(r.depth_l1_cm_normalized, 2)}

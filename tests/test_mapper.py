@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -45,3 +47,40 @@ def test_a_diverged_gaussian_is_pruned_and_mapping_goes_on():
     assert len(g) > n - 2
     assert torch.isfinite(g.params["means"]).all() and torch.isfinite(g.params["opacity_logits"]).all()
     assert bad_id not in set(g.ids.tolist())
+
+
+def test_random_background_makes_surfaces_opaque():
+    """Training over random backgrounds leaves no room for half-transparent dark surfaces: the accumulated alpha on
+    the training views rises, so eq. (2) depth loses less to missing opacity."""
+    src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
+    frames = [src.frame(i) for i in range(20)]
+    views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
+    base = MapperConfig(keyframe_every=4, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
+                        iters_new=8, iters_window=8)  # fmt: skip
+    alpha = {}
+    for flag in (False, True):
+        mapper = Mapper(dataclasses.replace(base, random_background=flag))
+        for f in frames:
+            mapper.step(f)
+        alpha[flag] = evaluate_views(mapper.map, views).alpha_mean
+    assert alpha[True] > alpha[False] + 0.002, alpha
+
+
+def test_planar_depth_mode_fits_slanted_surfaces_better():
+    """Trained and scored with per-pixel (planar) splat depth, the map's depth is closer to the sensor's than with
+    the centre depth of each Gaussian, at no cost in colour."""
+    from opengs_fusion.render.api import RasterSettings
+
+    src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
+    frames = [src.frame(i) for i in range(20)]
+    views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
+    base = MapperConfig(keyframe_every=4, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
+                        iters_new=8, iters_window=8)  # fmt: skip
+    m = {}
+    for mode in ("center", "planar"):
+        mapper = Mapper(dataclasses.replace(base, depth_mode=mode))
+        for f in frames:
+            mapper.step(f)
+        m[mode] = evaluate_views(mapper.map, views, settings=RasterSettings(depth_mode=mode))
+    assert m["planar"].depth_l1_cm_normalized < 0.8 * m["center"].depth_l1_cm_normalized, m
+    assert m["planar"].psnr > m["center"].psnr - 0.3, m

@@ -10,6 +10,7 @@ import torch
 
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.mapping.losses import ssim as ssim_torch
+from opengs_fusion.render.api import RasterSettings
 
 log = logging.getLogger(__name__)
 
@@ -55,12 +56,15 @@ class ViewMetrics:
 
 
 def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-                   backend: str = "auto") -> ViewMetrics:
+                   backend: str = "auto", settings: RasterSettings | None = None) -> ViewMetrics:
     """Render the map at each view and compare.
 
     Args:
         hmap: the map.
         views: list of (rgb uint8 [H,W,3], depth float32 [H,W] metres, K [3,3], T_wc [4,4]).
+        backend: rasteriser backend.
+        settings: rasteriser settings (None = defaults; pass the mapper's ``depth_mode`` to score the depth the
+            map was trained for).
     Returns:
         :class:`ViewMetrics` averaged over views; PSNR and SSIM on pixels with depth > 0 (PSNR) / whole image
         with invalid pixels zeroed in both (SSIM).
@@ -74,7 +78,7 @@ def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np
         H, W = depth.shape
         with torch.no_grad():
             out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"],
-                         camera_from(K, T_wc, W, H), backend=backend)
+                         camera_from(K, T_wc, W, H), settings, backend=backend)
         pred = out.color.cpu().numpy().clip(0, 1)
         gt = rgb.astype(np.float32) / 255.0
         m = depth > 0

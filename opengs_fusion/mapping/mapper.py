@@ -76,6 +76,17 @@ class MapperConfig:
             block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper but
             cost 1.4 dB on the synthetic room: the coarse targets cannot teach the fine texture).
         adam: learning rates (GS-ICP's).
+        random_background: render each optimisation iteration over a random uniform background colour
+            (a training-only device of NeRF / 3DGS pipelines; assumption: off). With a fixed black background a dark
+            surface can be matched by a half-transparent one, and the missing opacity then shows as missing depth
+            in eq. (2). Measured on the synthetic room: mean alpha 0.987 -> 0.997 and depth L1 7.4 -> 6.0 cm, but
+            PSNR 32.15 -> 31.85 dB and the alpha-normalised depth error 4.8 -> 5.5 cm, hence off.
+        depth_mode: rendered depth used by the depth loss (``RasterSettings.depth_mode``): "center" = each
+            Gaussian contributes the camera z of its mean (paper eq. 2 as 3DGS-SLAM systems implement it);
+            "planar" = its depth at the pixel (the ray-space conditional mean, exact for flat splats on slanted
+            surfaces). Assumption: "planar". Measured on the synthetic room (300 frames, 320x240): depth L1
+            7.42 -> 4.70 cm (alpha-normalised 4.82 -> 2.26 cm) at the same PSNR (32.15 dB), for about 8 % more
+            rasteriser time. With ``random_background`` on top: 2.82 cm, but 31.86 dB.
         loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
         render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
         semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
@@ -109,6 +120,8 @@ class MapperConfig:
     window_size: int | None = None
     window_scale: int = 1
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
+    random_background: bool = False
+    depth_mode: str = "planar"
     loss_l1: float = 0.8
     loss_ssim: float = 0.2
     loss_depth: float = 0.1
@@ -303,6 +316,7 @@ class Mapper:
             keyframe_indices: keyframe of each iteration.
             scales: per iteration, render at 1 / scale of the keyframe resolution (None = all full resolution).
         """
+        from opengs_fusion.render.api import RasterSettings
         from opengs_fusion.render.rasterize import render
 
         c = self.config
@@ -315,7 +329,10 @@ class Mapper:
                     return loss_v
                 m.gaussians.leaf_params()
                 a = m.gaussians.activated()
-                out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam,
+                settings = RasterSettings(depth_mode=c.depth_mode)
+                if c.random_background:
+                    settings = dataclasses.replace(settings, background=tuple(float(x) for x in self.rng.random(3)))
+                out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam, settings,
                              backend=c.render_backend)
                 loss = mapping_loss(out.color, out.depth, gt_c.to(out.color.device), gt_d.to(out.color.device),
                                     c.loss_l1, c.loss_ssim, c.loss_depth, c.depth_div)

@@ -54,28 +54,25 @@ class OracleConfig:
     Defaults measured on the real 3D map (benchmarks/bench_semantics.py protocol: 300-frame 320x240 synthetic
     rooms, the Mapper's own semantic fusion of every gated keyframe point, GT labels transferred to semantic voxels
     by majority within one voxel, one class-name query per class with >= 20 labelled voxels, per-query min-max,
-    thresholds 0..1 step 0.01). mIoU of the best single global threshold vs each class's own best threshold,
-    seeds 0 / 1 / 2 / 3:
+    thresholds 0..1 step 0.01). Gap = mIoU with each class's own best threshold minus mIoU of the best single
+    global threshold, rooms (seeds) 0 / 1 / 2:
 
-    - previous defaults (atypicality 0.6, confusion 0.6, context_mix 0.3, view_noise 0.25): global best
-      60.0 / 60.6 / 72.4 / 75.8, per-class best 69.5 / 69.8 / 75.9 / 82.5, gap 9.5 / 9.2 / 3.4 / 6.7 (mean 7.2).
-    - these defaults (atypicality 0.4, confusion 0.9, context_mix 0.3, view_noise 0.15): global best
-      54.8 / 49.0 / 61.5 / 67.3, per-class best 68.4 / 63.6 / 68.8 / 75.4, gap 13.7 / 14.6 / 7.4 / 8.1 (mean 10.9).
-    - context_mix 0.5 on top of these: gap 20.8 / 16.2 / 6.5 / 8.5 (mean 13.0), but then small regions next to
-      large ones (a bin on the floor) are no longer closer to their own class text than to the others by 0.1
-      (tests/test_semantics.py), so it is not the default.
+    - atypicality 0.4, class_spread 0.6, instance_spread 0.5, confusion 0.6, context_mix 0.3, independent
+      per-class draws (the previous defaults): gap 8.8 / 9.8 / 3.6 (mean 7.4). Room 2 drew weak confusers for
+      most classes and was nearly separable by one threshold.
+    - the same with stratified per-class draws (``stratified``): 10.3 / 8.7 / 4.5 (mean 7.8).
+    - stratified, plus: confusion 0.8 -> mean 10.5 (but then the sofa is closer to "chair" than to "sofa", and
+      the segmentation benchmark's adaptive gain over the fixed threshold fell to 9.2 points); class_spread 0.9
+      -> 7.3; instance_spread 0.8 -> 9.1; context_mix 0.4 -> 9.8; 0.45 -> 11.7; 0.5 -> 12.9 (a bin on the floor
+      then ranks "floor" first in most views).
+    - these defaults (stratified, context_mix 0.4, instance_spread 0.8): 13.6 / 10.6 / 6.3 (mean 10.2); on the
+      segmentation benchmark (3 rooms) fixed 0.6 gives 29.4 mIoU, adaptive with the offline judge 42.0 and with
+      the oracle judge 51.7.
 
-    Class confusion and context mixing are what make the per-class best thresholds differ; larger atypicality or
-    instance spread lowers every class's IoU without widening the gap. The gap depends on the room: seeds 2 and 3
-    draw weak confusers for most classes; with every setting that keeps the test above, seed 2 stays below 10
-    points (best 7.4) and seed 3 reaches 10.8 only with confusion 0.8 (where seed 0 drops to 7.5).
-    The 2D proxy used for the previous defaults (gap 7-11 points) overestimated the 3D gap.
-    Raise ``confusion`` or ``context_mix`` for a larger gap.
-
-    Default confusion is 0.6, not 0.9: at 0.9 the class pulled towards "chair" (e.g. sofa) outscores atypical chairs
-    so far that the adaptive query "chair" on the seed-0 room found 0 of 4 chairs (2 of 4 at 0.6, 160x120, 150
-    frames, offline judge). The demo's headline query matters more than the headroom figure, which is therefore
-    below the 10-point target on most rooms at this default (see benchmarks/bench_semantics.py).
+    Context mixing (crops see their surroundings) and class confusion are what make the per-class best
+    thresholds differ; the instance spread widens each class's own distribution, so that classes without a
+    confuser want a lower threshold than classes with one. Large, salient regions keep their own class first
+    (tests/test_semantics.py); small ones next to large ones may not, as with CLIP crops.
 
     Attributes:
         seed: master seed; instance offsets use ``(seed, instance_id)``, class spread ``(seed, class_id)`` and the
@@ -84,11 +81,12 @@ class OracleConfig:
             ``"a photo of a {}"``.
         atypicality: base norm ``a`` of the per-instance offset relative to the unit class embedding (cosine to the
             own class text = 1 / sqrt(1 + a^2)). Default 0.4 (measured, see above).
-        class_spread: per-class multiplier on ``atypicality`` drawn uniformly in ``[1 - s, 1 + s]``. Default 0.6.
-        instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]``. Default 0.5.
-        confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn uniformly in
+        class_spread: per-class multiplier on ``atypicality`` drawn in ``[1 - s, 1 + s]``. Default 0.6.
+        instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]`` (clipped at 0). Default 0.8
+            (measured, see above).
+        confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn in
             ``[0, confusion]`` per class). Default 0.6 (see above).
-        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.3
+        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.4
             (measured, see above).
         context_jitter: per-view, per-region relative jitter of ``context_mix`` (uniform in ``[1 - j, 1 + j]``).
             Default 0.5.

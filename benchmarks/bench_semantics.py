@@ -14,7 +14,7 @@ Figures (one JSON line last):
   class-name query per class with >= 20 labelled voxels): ``miou_global_best``, ``miou_per_class_best`` (percent),
   target per-class >= global + 10 at the default OracleConfig.
 
-Usage: ``python benchmarks/bench_semantics.py [--frames 300] [--seeds 0] [--iters-new N --iters-window M]``.
+Usage: ``python benchmarks/bench_semantics.py [--frames 300] [--seeds 0,1,2] [--iters-new N --iters-window M]``.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def bytes_d512(n: int = 100_000) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--seeds", default="0", help="comma-separated room seeds for the headroom figure")
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated room seeds for the headroom figure (mean)")
     ap.add_argument("--iters-new", type=int, default=None)
     ap.add_argument("--iters-window", type=int, default=None)
     args = ap.parse_args()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
@@ -49,9 +50,10 @@ def test_a_diverged_gaussian_is_pruned_and_mapping_goes_on():
     assert bad_id not in set(g.ids.tolist())
 
 
-def test_random_background_makes_surfaces_opaque():
-    """Training over random backgrounds leaves no room for half-transparent dark surfaces: the accumulated alpha on
-    the training views rises, so eq. (2) depth loses less to missing opacity."""
+@pytest.mark.parametrize("option", [{"random_background": True}, {"loss_alpha": 0.5}])
+def test_opacity_options_make_surfaces_opaque(option: dict) -> None:
+    """Training over random backgrounds (no room for half-transparent dark surfaces) or with the (1 - alpha) term
+    raises the accumulated alpha on the training views, so eq. (2) depth loses less to missing opacity."""
     src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
     frames = [src.frame(i) for i in range(20)]
     views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
@@ -59,7 +61,7 @@ def test_random_background_makes_surfaces_opaque():
                         iters_new=8, iters_window=8)  # fmt: skip
     alpha = {}
     for flag in (False, True):
-        mapper = Mapper(dataclasses.replace(base, random_background=flag))
+        mapper = Mapper(dataclasses.replace(base, **option) if flag else base)
         for f in frames:
             mapper.step(f)
         alpha[flag] = evaluate_views(mapper.map, views).alpha_mean

@@ -88,6 +88,10 @@ class MapperConfig:
             7.42 -> 4.70 cm (alpha-normalised 4.82 -> 2.26 cm) at the same PSNR (32.15 dB), for about 8 % more
             rasteriser time. With ``random_background`` on top: 2.82 cm, but 31.86 dB.
         loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
+        loss_alpha: weight of an extra opacity term, the mean of (1 - alpha) over pixels with depth (not in the
+            paper; assumption: 0 = off). Measured on the synthetic room with planar depth: 0.1 gives mean alpha
+            0.9965 and depth L1 3.04 cm at 32.01 dB (vs 0.9872, 4.70 cm, 32.15 dB). For comparison, raising the
+            paper's depth weight tenfold (``loss_depth`` 1.0) gives 1.92 cm at 31.98 dB.
         render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
         semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
         refine_iterations: iterations of the optional global refinement over all keyframes after the last frame
@@ -126,6 +130,7 @@ class MapperConfig:
     loss_ssim: float = 0.2
     loss_depth: float = 0.1
     depth_div: float = 10.0
+    loss_alpha: float = 0.0
     render_backend: str = "auto"
     semantic_downsample: int | None = None
     refine_iterations: int = 0
@@ -336,6 +341,9 @@ class Mapper:
                              backend=c.render_backend)
                 loss = mapping_loss(out.color, out.depth, gt_c.to(out.color.device), gt_d.to(out.color.device),
                                     c.loss_l1, c.loss_ssim, c.loss_depth, c.depth_div)
+                if c.loss_alpha > 0:
+                    valid = gt_d.to(out.alpha.device) > 0
+                    loss = loss + c.loss_alpha * (1.0 - out.alpha)[valid].mean()
                 if not bool(torch.isfinite(loss)):
                     # never let one bad iteration poison the map: skip the update, the next prune drops bad rows
                     self.skipped_iterations += 1

@@ -250,12 +250,16 @@ def test_low_seeds_found_only_when_the_judge_vouches_and_rejection() -> None:
     _, _, gsim = QueryEngine(FakeTextEncoder()).similarity(snap, "bin")
     n_blob = 125
     assert gsim[n_blob : 2 * n_blob].max() < 0.8 and gsim[n_blob : 2 * n_blob].min() >= 0.6
-    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2))
+    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, seed_floor=0.6))
     events: list[QueryProgress] = []
     res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), cfg).query(snap, "bin", on_progress=events.append)
     found = sorted(int(np.bincount(o.gaussian_index // n_blob).argmax()) for o in res.objects)
     assert found == [0, 1]  # both bins, the atypical one through a low seed
     assert any("below it" in e.message for e in events if e.stage == 1)
+    # low seeds are off by default (the paper's Stage 1 only): one bin
+    plain = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2))
+    res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), plain).query(snap, "bin")
+    assert len(res.objects) == 1 and np.all(res.objects[0].gaussian_index < n_blob)
     # a judge that cannot tell (MLLM) never sees low seeds: the paper's behaviour, one bin
     res = QueryEngine(FakeTextEncoder(), AgreementJudge(None), cfg).query(snap, "bin")
     assert len(res.objects) == 1 and np.all(res.objects[0].gaussian_index < n_blob)

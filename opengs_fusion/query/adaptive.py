@@ -14,10 +14,10 @@ claimed by an earlier (larger) cluster's object is skipped, and objects are kept
 
 Extensions beyond the paper (each a documented config field, "assumption"):
 
-- *Low seeds*: Stage 1 at delta1 misses instances that the language model finds atypical (their similarity stays
-  below delta1 everywhere). DBSCAN components of the Gaussians >= ``seed_floor`` that contain no Stage-1 seed
-  Gaussian become extra clusters (largest first, at most ``max_extra_clusters``); they go through Stages 2-4 like
-  the others but are kept only when the judge vouches for them (``JudgeDecision.agreement`` >=
+- *Low seeds* (off by default): Stage 1 at delta1 misses instances that the language model finds atypical (their
+  similarity stays below delta1 everywhere). DBSCAN components of the Gaussians >= ``seed_floor`` that contain no
+  Stage-1 seed Gaussian become extra clusters (largest first, at most ``max_extra_clusters``); they go through
+  Stages 2-4 like the others but are kept only when the judge vouches for them (``JudgeDecision.agreement`` >=
   ``min_agreement``); a judge that cannot tell (an MLLM: agreement None) never sees them.
 - *Rejection*: a Stage-1 cluster whose median agreement in the last iteration is below ``min_agreement`` (the
   judge found no evidence that it is the queried object, e.g. the sofa for "chair" when the 2D regions say so) is
@@ -76,8 +76,12 @@ class AdaptiveConfig:
             skipped as a duplicate (assumption: 0.5).
         on_judge_error: "raise" (propagate :class:`JudgeError`) or "fallback" (stop calling the judge for this
             query and use ``fallback_threshold``) (assumption: "raise").
-        seed_floor: assumption: 0.6 (not in the paper). Level of the extra "low seed" clusters (components of the
-            Gaussians >= seed_floor without a Stage-1 seed Gaussian); None disables them.
+        seed_floor: level of the extra "low seed" clusters (components of the Gaussians >= seed_floor without a
+            Stage-1 seed Gaussian; not in the paper); None disables them. Assumption: None. Measured on the
+            segmentation benchmark (3 rooms, default oracle ambiguity): 0.6 gave 41.87 mIoU with the offline judge
+            and 51.71 with the oracle judge, None 45.15 and 53.49 (fixed 0.6: 29.35): the judge vouched for too
+            many wrong low clusters (a bed and floor for "chair"). Requiring an agreement of 0.8 for low seeds gave
+            43.09.
         max_extra_clusters: assumption: 8. At most this many low-seed clusters per query (largest first).
         extra_min_gaussians: assumption: 30. Low-seed components smaller than this are ignored.
         min_agreement: assumption: 0.2. Clusters whose judge agreement (median over the views of the last
@@ -115,7 +119,7 @@ class AdaptiveConfig:
     fallback_threshold: float = 0.6
     dedupe_overlap: float = 0.5
     on_judge_error: str = "raise"
-    seed_floor: float | None = 0.6
+    seed_floor: float | None = None
     max_extra_clusters: int = 8
     extra_min_gaussians: int = 30
     min_agreement: float = 0.2

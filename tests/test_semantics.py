@@ -131,8 +131,8 @@ def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> No
     own = np.array([sims[k, CLASSES.index(names[i])] for k, i in enumerate(inst)])
     assert np.all((own > 0.35) & (own < 0.97))
     others = (sims.sum(axis=1) - own) / (len(CLASSES) - 1)
-    # small objects take on their surroundings (the bin on the floor: own 0.66 vs 0.59 for the other classes on
-    # average), large ones keep a clear margin and rank their own class first
+    # small objects take on their surroundings (the bin on the floor is only a little closer to "bin" than to the
+    # other classes on average), large ones keep a clear margin and rank their own class first
     assert np.all(own > others + 0.05)
     large = [k for k, i in enumerate(inst) if names[i] in ("wall", "floor", "sofa")]
     assert np.all(own[large] > others[large] + 0.2)

@@ -65,9 +65,12 @@ class OracleConfig:
       the segmentation benchmark's adaptive gain over the fixed threshold fell to 9.2 points); class_spread 0.9
       -> 7.3; instance_spread 0.8 -> 9.1; context_mix 0.4 -> 9.8; 0.45 -> 11.7; 0.5 -> 12.9 (a bin on the floor
       then ranks "floor" first in most views).
-    - these defaults (stratified, context_mix 0.4, instance_spread 0.8): 13.6 / 10.6 / 6.3 (mean 10.2); on the
-      segmentation benchmark (3 rooms) fixed 0.6 gives 29.4 mIoU, adaptive with the offline judge 42.0 and with
-      the oracle judge 51.7.
+    - stratified, context_mix 0.4, instance_spread 0.8: 13.6 / 10.6 / 6.3 (mean 10.2); segmentation benchmark
+      (3 rooms): fixed 0.6 29.4 mIoU, adaptive with the offline judge 44.6, with the oracle judge 53.5. But the
+      strongest-confused class of room 0 (sofa, weight 0.56) was then closer to "chair" than to "sofa".
+    - these defaults (stratified, confusion 0.5, context_mix 0.45, instance_spread 0.8): 18.7 / 10.9 / 6.4 (mean
+      12.0); confusion <= 0.5 keeps every class closer to its own text than to its confuser. Segmentation
+      benchmark: see benchmarks/bench_segmentation.py and the README.
 
     Context mixing (crops see their surroundings) and class confusion are what make the per-class best
     thresholds differ; the instance spread widens each class's own distribution, so that classes without a
@@ -85,8 +88,8 @@ class OracleConfig:
         instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]`` (clipped at 0). Default 0.8
             (measured, see above).
         confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn in
-            ``[0, confusion]`` per class). Default 0.6 (see above).
-        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.4
+            ``[0, confusion]`` per class). Default 0.5 (see above).
+        context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.45
             (measured, see above).
         context_jitter: per-view, per-region relative jitter of ``context_mix`` (uniform in ``[1 - j, 1 + j]``).
             Default 0.5.
@@ -108,8 +111,8 @@ class OracleConfig:
     atypicality: float = 0.4
     class_spread: float = 0.6
     instance_spread: float = 0.8
-    confusion: float = 0.6
-    context_mix: float = 0.4
+    confusion: float = 0.5
+    context_mix: float = 0.45
     context_jitter: float = 0.5
     adjacency_px: int = 2
     view_noise: float = 0.15

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
-from opengs_fusion.eval.metrics import evaluate_views
+from opengs_fusion.eval.metrics import ViewMetrics, evaluate_views
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.render.api import RasterSettings
 
 
 def test_psnr_rises_monotonically_over_keyframes():
@@ -50,39 +49,31 @@ def test_a_diverged_gaussian_is_pruned_and_mapping_goes_on():
     assert bad_id not in set(g.ids.tolist())
 
 
+def _map_short_run(overrides: dict, settings: RasterSettings | None = None) -> ViewMetrics:
+    """Map 20 frames of the 96x72 synthetic room (a keyframe every 4, 8 + 8 iterations) with ``overrides`` on the
+    MapperConfig; metrics on every 4th frame, rendered with ``settings``."""
+    src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
+    frames = [src.frame(i) for i in range(20)]
+    views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
+    cfg = MapperConfig(keyframe_every=4, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
+                       iters_new=8, iters_window=8, **overrides)  # fmt: skip
+    mapper = Mapper(cfg)
+    for f in frames:
+        mapper.step(f)
+    return evaluate_views(mapper.map, views, settings=settings)
+
+
 @pytest.mark.parametrize("option", [{"random_background": True}, {"loss_alpha": 0.5}])
 def test_opacity_options_make_surfaces_opaque(option: dict) -> None:
     """Training over random backgrounds (no room for half-transparent dark surfaces) or with the (1 - alpha) term
     raises the accumulated alpha on the training views, so eq. (2) depth loses less to missing opacity."""
-    src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
-    frames = [src.frame(i) for i in range(20)]
-    views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
-    base = MapperConfig(keyframe_every=4, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
-                        iters_new=8, iters_window=8)  # fmt: skip
-    alpha = {}
-    for flag in (False, True):
-        mapper = Mapper(dataclasses.replace(base, **option) if flag else base)
-        for f in frames:
-            mapper.step(f)
-        alpha[flag] = evaluate_views(mapper.map, views).alpha_mean
+    alpha = {flag: _map_short_run(option if flag else {}).alpha_mean for flag in (False, True)}
     assert alpha[True] > alpha[False] + 0.002, alpha
 
 
 def test_planar_depth_mode_fits_slanted_surfaces_better():
     """Trained and scored with per-pixel (planar) splat depth, the map's depth is closer to the sensor's than with
     the centre depth of each Gaussian, at no cost in colour."""
-    from opengs_fusion.render.api import RasterSettings
-
-    src = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
-    frames = [src.frame(i) for i in range(20)]
-    views = [(f.rgb, f.depth, f.K, f.T_wc) for f in frames[::4]]
-    base = MapperConfig(keyframe_every=4, keyframe_rotation_deg=360.0, keyframe_translation=100.0,
-                        iters_new=8, iters_window=8)  # fmt: skip
-    m = {}
-    for mode in ("center", "planar"):
-        mapper = Mapper(dataclasses.replace(base, depth_mode=mode))
-        for f in frames:
-            mapper.step(f)
-        m[mode] = evaluate_views(mapper.map, views, settings=RasterSettings(depth_mode=mode))
+    m = {mode: _map_short_run({"depth_mode": mode}, RasterSettings(depth_mode=mode)) for mode in ("center", "planar")}
     assert m["planar"].depth_l1_cm_normalized < 0.8 * m["center"].depth_l1_cm_normalized, m
     assert m["planar"].psnr > m["center"].psnr - 0.3, m

@@ -25,7 +25,7 @@ from opengs_fusion.map.snapshot import KeyframeInfo
 from opengs_fusion.map.tsdf import TSDFConfig
 from opengs_fusion.mapping.densify import backproject, count_in, gicp_covariances, overlap_mask, per_voxel_cap
 from opengs_fusion.mapping.losses import mapping_loss
-from opengs_fusion.render.api import Camera
+from opengs_fusion.render.api import Camera, RasterSettings
 from opengs_fusion.semantics.base import RegionExtractor
 
 log = logging.getLogger(__name__)
@@ -321,12 +321,12 @@ class Mapper:
             keyframe_indices: keyframe of each iteration.
             scales: per iteration, render at 1 / scale of the keyframe resolution (None = all full resolution).
         """
-        from opengs_fusion.render.api import RasterSettings
         from opengs_fusion.render.rasterize import render
 
         c = self.config
         m = self.map
         loss_v = float("nan")
+        base_settings = RasterSettings(depth_mode=c.depth_mode)
         for i, k in enumerate(keyframe_indices):
             cam, gt_c, gt_d = self._target(k, 1 if scales is None else int(scales[i]))
             with m.mutate():
@@ -334,7 +334,7 @@ class Mapper:
                     return loss_v
                 m.gaussians.leaf_params()
                 a = m.gaussians.activated()
-                settings = RasterSettings(depth_mode=c.depth_mode)
+                settings = base_settings
                 if c.random_background:
                     settings = dataclasses.replace(settings, background=tuple(float(x) for x in self.rng.random(3)))
                 out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam, settings,

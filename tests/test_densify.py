@@ -86,3 +86,77 @@ def test_mapper_keyframes_overlap_rejection_and_tsdf_pruning_without_optimisatio
     for i in range(6, 80):
         pruned += mapper.step(_plane_frame(1.95, i)).pruned
     assert pruned > 0.9 * n
+
+
+def _step_depth() -> np.ndarray:
+    """A 1 m x 1 m-ish box at 1.5 m (columns 24-39) in front of a wall at 3 m, 48x64 pixels."""
+    depth = np.full((48, 64), 3.0, np.float32)
+    depth[:, 24:40] = 1.5
+    return depth
+
+
+def test_depth_edges_mark_both_sides_of_a_jump_only():
+    from opengs_fusion.mapping.densify import depth_edges
+
+    e = depth_edges(_step_depth(), 0.05)
+    assert e[:, [23, 24, 39, 40]].all()
+    assert e.sum() == 4 * 48
+    # a slanted plane whose neighbouring pixels differ by 1 cm has no edges; invalid pixels are not edges either
+    slope = np.tile(np.linspace(1.0, 1.63, 64, dtype=np.float32), (48, 1))
+    slope[10, 10] = 0.0
+    assert not depth_edges(slope, 0.05).any()
+
+
+def test_backproject_samples_finer_near_depth_edges():
+    depth = _step_depth()
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    plain = backproject(depth, rgb, K, np.eye(4), step=8)
+    fine = backproject(depth, rgb, K, np.eye(4), step=8, edge_step=2, edge_threshold=0.05)
+    n = len(plain)
+    # the regular grid comes first and is unchanged
+    np.testing.assert_array_equal(fine.points[:n], plain.points)
+    assert np.all(plain.stride == 8)
+    extra_u = fine.u[n:]
+    assert len(fine) > n
+    band = 8 // 2 + 1
+    near = np.minimum(np.abs(extra_u - 23.5), np.abs(extra_u - 39.5)) <= band + 0.5
+    assert near.all()  # extra samples only in the band around the two silhouettes
+    assert np.all(fine.stride[n:] == 2)
+    assert np.all(fine.u[n:] % 2 == 1) and np.all(fine.v[n:] % 2 == 1)  # the fine grid, offset 2 // 2
+    # regular samples inside the band carry the fine stride, the others keep 8
+    inside = np.minimum(np.abs(fine.u[:n] - 23.5), np.abs(fine.u[:n] - 39.5)) <= band + 0.5
+    assert np.all(fine.stride[:n][inside] == 2) and np.all(fine.stride[:n][~inside] == 8)
+    np.testing.assert_allclose(fine.footprint(80.0), fine.z * fine.stride / 80.0)
+
+
+def test_gicp_footprint_radius_keeps_silhouette_gaussians_on_their_surface():
+    """A small box (2 x 2 samples) at 1.5 m in front of a wall at 3 m: its samples' 10 nearest include wall samples,
+    and a plain kNN stretches them across the 1.5 m gap; the footprint radius keeps them flat on the box face."""
+    depth = np.full((48, 64), 3.0, np.float32)
+    depth[16:24, 28:36] = 1.5
+    sp = backproject(depth, np.zeros((48, 64, 3), np.uint8), K, np.eye(4), step=4)
+    view = sp.points / np.linalg.norm(sp.points, axis=1, keepdims=True)
+    fg = sp.z < 2.0
+    assert fg.sum() == 4
+    R0, s0 = gicp_covariances(sp.points, sp.z, k=10, shrink=False)
+    R1, s1 = gicp_covariances(sp.points, sp.z, k=10, shrink=False, footprint=sp.footprint(80.0), radius=2.5,
+                              view_dirs=view)
+
+    def z_extent(R, s):  # std-dev of each Gaussian along world z (the optical axis here)
+        cov = np.einsum("pij,pj,pkj->pik", R, s**2, R)
+        return np.sqrt(cov[:, 2, 2])
+
+    assert z_extent(R0, s0)[fg].max() > 0.1  # bridging Gaussians without the radius
+    assert z_extent(R1, s1)[fg].max() < 0.01
+    assert np.allclose(np.linalg.det(R1), 1.0, atol=1e-5)
+
+
+def test_gicp_isolated_points_become_camera_facing_discs():
+    pts = np.array([[0.0, 0, 2.0], [1.0, 0, 2.0], [0, 1.0, 2.0], [1.0, 1.0, 2.0]])
+    view = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    foot = np.full(4, 0.02)
+    R, s = gicp_covariances(pts, pts[:, 2], k=3, shrink=False, footprint=foot, radius=2.5, view_dirs=view)
+    np.testing.assert_allclose(np.abs(np.einsum("pi,pi->p", R[:, :, 2], view)), 1.0, atol=1e-6)
+    np.testing.assert_allclose(s[:, :2], 0.01, atol=1e-7)
+    assert np.all(s[:, 2] <= 1.01e-3)
+    assert np.allclose(np.linalg.det(R), 1.0, atol=1e-5)

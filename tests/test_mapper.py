@@ -67,8 +67,20 @@ def _map_short_run(overrides: dict, settings: RasterSettings | None = None) -> V
 def test_opacity_options_make_surfaces_opaque(option: dict) -> None:
     """Training over random backgrounds (no room for half-transparent dark surfaces) or with the (1 - alpha) term
     raises the accumulated alpha on the training views, so eq. (2) depth loses less to missing opacity."""
-    alpha = {flag: _map_short_run(option if flag else {}).alpha_mean for flag in (False, True)}
+    paper = {"loss_depth": 0.1}  # at the paper's depth weight, where missing opacity is left unpunished
+    alpha = {flag: _map_short_run({**paper, **option} if flag else paper).alpha_mean for flag in (False, True)}
     assert alpha[True] > alpha[False] + 0.002, alpha
+
+
+def test_depth_weight_and_edge_sampling_lower_the_depth_error():
+    """The defaults (depth weight 5, finer samples along depth edges, footprint-limited G-ICP neighbours) render a
+    depth much closer to the sensor's than the paper's weight with the plain sampling, at no cost in colour."""
+    planar = RasterSettings(depth_mode="planar")
+    plain = _map_short_run({"loss_depth": 0.1, "edge_step": None, "knn_radius": None}, planar)
+    ours = _map_short_run({}, planar)
+    assert ours.depth_l1_cm < 0.6 * plain.depth_l1_cm, (ours, plain)
+    assert ours.alpha_mean > plain.alpha_mean, (ours, plain)
+    assert ours.psnr > plain.psnr - 0.3, (ours, plain)
 
 
 def test_planar_depth_mode_fits_slanted_surfaces_better():

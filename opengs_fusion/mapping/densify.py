@@ -1,7 +1,7 @@
 """Gaussian densification from a keyframe's depth (paper Sec. III-C.2, DESIGN.md step 4).
 
-Pure functions: back-projection of a downsampled depth image, G-ICP-style covariances from the k nearest
-neighbours, and the TSDF / overlap gates.
+Pure functions: back-projection of a downsampled depth image (denser along depth discontinuities), G-ICP-style
+covariances from the k nearest neighbours, and the TSDF / overlap gates.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ class SampledPoints:
         z: float32 [P] camera depth, metres.
         v, u: int64 [P] pixel row / column.
         colors: float32 [P, 3] RGB in [0, 1].
+        stride: float32 [P] sampling stride of each point in pixels (the regular ``step``, or the finer
+            ``edge_step`` near depth discontinuities).
     """
 
     points: np.ndarray
@@ -28,30 +30,76 @@ class SampledPoints:
     v: np.ndarray
     u: np.ndarray
     colors: np.ndarray
+    stride: np.ndarray
 
     def select(self, m: np.ndarray) -> SampledPoints:
-        return SampledPoints(self.points[m], self.z[m], self.v[m], self.u[m], self.colors[m])
+        return SampledPoints(self.points[m], self.z[m], self.v[m], self.u[m], self.colors[m], self.stride[m])
+
+    def footprint(self, fx: float) -> np.ndarray:
+        """float64 [P]: the world-space size (metres) of one sampling cell at each point, z * stride / fx."""
+        return self.z.astype(np.float64) * self.stride / float(fx)
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
 
 
+def depth_edges(depth: np.ndarray, threshold: float) -> np.ndarray:
+    """bool [H, W]: pixels on either side of a depth discontinuity.
+
+    Args:
+        depth: float32 [H, W] metres (0 invalid). threshold: a jump between 4-neighbouring valid pixels larger
+            than this (metres) is a discontinuity. Borders with invalid pixels are not edges (they are not scored).
+    """
+    d = np.asarray(depth, np.float32)
+    v = np.isfinite(d) & (d > 0)
+    dx = v[:, 1:] & v[:, :-1] & (np.abs(d[:, 1:] - d[:, :-1]) > threshold)
+    dy = v[1:] & v[:-1] & (np.abs(d[1:] - d[:-1]) > threshold)
+    e = np.zeros(d.shape, bool)
+    e[:, 1:] |= dx
+    e[:, :-1] |= dx
+    e[1:] |= dy
+    e[:-1] |= dy
+    return e
+
+
 def backproject(
-    depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_wc: np.ndarray, step: int, offset: int | None = None
+    depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_wc: np.ndarray, step: int, offset: int | None = None,
+    edge_step: int | None = None, edge_threshold: float = 0.05, edge_band: int | None = None,
 ) -> SampledPoints:
-    """Back-project every ``step``-th pixel with valid depth.
+    """Back-project every ``step``-th pixel with valid depth, and every ``edge_step``-th near depth edges.
 
     Args:
         depth: float32 [H, W] metres (0 invalid). rgb: uint8 [H, W, 3]. K: [3, 3]. T_wc: [4, 4] camera-to-world.
         step: sampling stride in pixels. offset: first sampled row/column (default step // 2).
+        edge_step: a finer stride used within ``edge_band`` pixels of a depth discontinuity (``depth_edges`` with
+            ``edge_threshold`` metres); None = regular sampling only. The finer samples give the silhouettes
+            smaller Gaussians, which blend foreground and background over fewer pixels.
+        edge_band: half-width of the band in pixels (None = step // 2 + 1, so the band reaches the nearest
+            regular samples).
     Returns:
-        :class:`SampledPoints` for the pixel centres (u + 0.5, v + 0.5).
+        :class:`SampledPoints` for the pixel centres (u + 0.5, v + 0.5): the regular samples first (in row-major
+        order), then the extra edge samples; points inside the band carry ``stride = edge_step``.
     """
     off = step // 2 if offset is None else offset
     H, W = depth.shape
-    vv, uu = np.meshgrid(np.arange(off, H, step), np.arange(off, W, step), indexing="ij")
-    v = vv.ravel()
-    u = uu.ravel()
+    grid = np.zeros((H, W), bool)
+    grid[off::step, off::step] = True
+    stride = np.full((H, W), float(step), np.float32)
+    extra = np.zeros((H, W), bool)
+    if edge_step is not None and edge_step < step:
+        from scipy import ndimage
+
+        band_px = step // 2 + 1 if edge_band is None else int(edge_band)
+        band = ndimage.binary_dilation(depth_edges(depth, edge_threshold), iterations=band_px) if band_px > 0 else \
+            depth_edges(depth, edge_threshold)
+        fine = np.zeros((H, W), bool)
+        fine[edge_step // 2::edge_step, edge_step // 2::edge_step] = True
+        extra = fine & band & ~grid
+        stride[band] = float(edge_step)
+    vv, uu = np.nonzero(grid)
+    ev, eu = np.nonzero(extra)
+    v = np.concatenate([vv, ev])
+    u = np.concatenate([uu, eu])
     z = depth[v, u]
     ok = np.isfinite(z) & (z > 0)
     v, u, z = v[ok], u[ok], z[ok].astype(np.float32)
@@ -59,24 +107,38 @@ def backproject(
     xc = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], 1).astype(np.float64)
     pw = xc @ T_wc[:3, :3].T + T_wc[:3, 3]
     cols = rgb[v, u].astype(np.float32) / 255.0
-    return SampledPoints(points=pw, z=z, v=v.astype(np.int64), u=u.astype(np.int64), colors=cols)
+    return SampledPoints(points=pw, z=z, v=v.astype(np.int64), u=u.astype(np.int64), colors=cols,
+                         stride=stride[v, u])
 
 
 def gicp_covariances(
     points: np.ndarray, z: np.ndarray, k: int = 10, min_scale: float = 1e-3, max_scale: float = 0.25,
     shrink: bool = True,
     factor: float = 1.0,
+    footprint: np.ndarray | None = None,
+    radius: float = 2.5,
+    view_dirs: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """G-ICP-style Gaussian shapes from the k nearest neighbours (GS-ICP SLAM's initialisation).
 
     C = sum_j d_j d_j^T / k over the k neighbours (d_j = neighbour - point); SVD C = U diag(s) U^T; scale = sqrt(s)
     divided by max(2 z^1.5, 1) (GS-ICP's depth-dependent shrink); rotation = U with det fixed to +1.
 
+    With ``footprint``, only neighbours within ``radius`` x footprint of the point count (C is averaged over those):
+    at a silhouette the nearest samples may lie on the surface behind, and a plain kNN then stretches the
+    foreground Gaussian across the depth gap. A point left with fewer than 3 such neighbours becomes a disc facing
+    the camera (``view_dirs``) with std-dev footprint / 2 in the image plane.
+
     Args:
         points: float [P, 3] world metres. z: float [P] camera depth (metres).
         k: neighbours (10). min_scale, max_scale: clamp of the resulting std-devs (metres; assumption).
         shrink: apply the depth-dependent shrink (GS-ICP); without it the std-devs are the neighbour spread.
         factor: multiplies the std-devs after the shrink.
+        footprint: float [P] metres, the size of each point's sampling cell (``SampledPoints.footprint``); None =
+            plain kNN.
+        radius: neighbour radius in footprints (used with ``footprint``).
+        view_dirs: float [P, 3] unit vectors from the camera centre to each point (world frame); required with
+            ``footprint``.
     Returns:
         (rotations float32 [P, 3, 3] local-to-world, scales float32 [P, 3] metres).
     """
@@ -88,17 +150,41 @@ def gicp_covariances(
         R = np.repeat(np.eye(3, dtype=np.float32)[None], P, 0)
         return R, np.full((P, 3), min_scale * 10, np.float32)
     tree = cKDTree(points)
-    _, nn = tree.query(points, k=kk + 1)
+    dist, nn = tree.query(points, k=kk + 1)
     d = points[nn[:, 1:]] - points[:, None, :]  # [P, k, 3]
-    C = np.einsum("pki,pkj->pij", d, d) / kk
+    if footprint is None:
+        C = np.einsum("pki,pkj->pij", d, d) / kk
+        few = np.zeros(P, bool)
+    else:
+        if view_dirs is None:
+            raise ValueError("gicp_covariances: view_dirs is required with footprint")
+        valid = dist[:, 1:] <= radius * np.asarray(footprint, np.float64)[:, None]
+        d = d * valid[..., None]
+        cnt = valid.sum(1)
+        C = np.einsum("pki,pkj->pij", d, d) / np.maximum(cnt, 1)[:, None, None]
+        few = cnt < 3
     U, s, _ = np.linalg.svd(C)
     det = np.linalg.det(U)
     U[:, :, 2] *= np.where(det < 0, -1.0, 1.0)[:, None]
     scale = np.sqrt(np.maximum(s, 0.0))
+    if few.any():
+        U[few] = _facing_frames(np.asarray(view_dirs, np.float64)[few])
+        f = 0.5 * np.asarray(footprint, np.float64)[few]
+        scale[few] = np.stack([f, f, np.zeros_like(f)], 1)
     if shrink:
         scale = scale / np.maximum(2.0 * np.asarray(z, np.float64) ** 1.5, 1.0)[:, None]
     scale = np.clip(scale * factor, min_scale, max_scale)
     return U.astype(np.float32), scale.astype(np.float32)
+
+
+def _facing_frames(n: np.ndarray) -> np.ndarray:
+    """float64 [P, 3, 3] rotations whose third column is the unit vector n [P, 3] (det +1)."""
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    a = np.cross(n, helper)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(n, a)
+    return np.stack([a, b, n], axis=2)
 
 
 def overlap_mask(

@@ -45,6 +45,20 @@ class MapperConfig:
         downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 4, which 320x240 input needs for
             detail: 8 gave 29.0 dB vs 30.2 dB at 4 on the synthetic room).
         knn: neighbours for the G-ICP covariance (10).
+        knn_radius: only neighbours within this many sampling footprints (z x stride / fx) shape a Gaussian
+            (assumption: 2.5; None = plain kNN as GS-ICP, whose far denser clouds rarely reach across a gap). At a
+            silhouette the nearest samples of a sparse grid may lie on the surface behind, and a plain kNN stretches
+            the foreground Gaussian across the depth gap. Measured on the synthetic room: +0.18 dB (32.32 vs
+            32.14), and 6.8 vs 8.6 cm depth L1 before any optimisation.
+        edge_step: sample every ``edge_step``-th pixel (instead of every ``downsample``-th) within a band around
+            depth discontinuities, so that silhouettes get smaller Gaussians (assumption: 2; None = off). A Gaussian
+            blends foreground and background depth over about its own width, and at 320x240 the depth edges
+            carried half of the depth error. Measured on the synthetic room (with the defaults below): depth L1
+            1.82 -> 1.48 cm and PSNR 32.11 -> 32.85 dB for 20 % more Gaussians; a stride of 1 gave 1.46 cm and
+            33.17 dB for 70 % more.
+        edge_threshold: a jump between neighbouring pixels above this is a depth discontinuity (metres;
+            assumption: 0.05 = one voxel).
+        edge_band: half-width of that band in pixels (None = downsample // 2 + 1).
         scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; GS-ICP
             samples far denser, and with our sampling stride the shrunk Gaussians leave 80 % of the pixels
             uncovered: measured on the synthetic room, 60 frames, PSNR 17.6 dB with vs 29.0 dB without).
@@ -62,11 +76,16 @@ class MapperConfig:
             0.02 = 0.4 voxel; None = voxel / 2).
         max_per_voxel: at most M Gaussians per voxel (assumption: 16).
         prune_theta: prune Gaussians in voxels whose TSDF < theta (assumption: -truncation / 2; None = that).
-        prune_min_opacity: prune below this opacity (0.005).
+        prune_min_opacity: prune below this opacity (DESIGN: 0.005; assumption: 0.1). A nearly transparent
+            Gaussian still blocks densification around it (overlap rejection), so the hole it leaves is never
+            refilled. Measured on the synthetic room (depth weight 1.0): 63.7k instead of 75.5k Gaussians, depth L1
+            1.89 -> 1.82 cm, PSNR 32.07 -> 32.11 dB.
         prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
         iters_new: optimisation iterations on the new keyframe (assumption: 10).
-        iters_window: further iterations on random keyframes of the window (assumption: 30; on the synthetic room,
-            36 keyframes, 10 + 30 gave 32.2 dB vs 31.7 dB for 10 + 20).
+        iters_window: further iterations on random keyframes of the window (assumption: 24. On the synthetic room,
+            36 keyframes, with the other defaults: 10 + 24 gave 32.26 dB and 0.93 cm depth L1 vs 32.45 dB and
+            0.92 cm for 10 + 30, in 16 % less time; before ``edge_step`` and the depth weight, 10 + 30 gave 32.2 dB
+            vs 31.7 dB for 10 + 20).
         window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, i.e. random
             past keyframes as MonoGS does. Measured on the synthetic room, 57 keyframes: 32.0 dB with all vs 29.9 dB
             with the last 12, whose older views drift as later iterations reshape shared Gaussians. Uniform draws
@@ -87,9 +106,17 @@ class MapperConfig:
             surfaces). Assumption: "planar". Measured on the synthetic room (300 frames, 320x240): depth L1
             7.42 -> 4.70 cm (alpha-normalised 4.82 -> 2.26 cm) at the same PSNR (32.15 dB), for about 8 % more
             rasteriser time. With ``random_background`` on top: 2.82 cm, but 31.86 dB.
-        loss_l1, loss_ssim, loss_depth, depth_div: GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + 0.1 L1(depth / 10).
+        loss_l1, loss_ssim, loss_depth, depth_div: the GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + w L1(depth / 10).
+            GS-ICP (and so the paper) uses w = 0.1; assumption: w = 5.0, i.e. 0.5 per metre of depth error against
+            1.0 for the colour terms (SplaTAM weighs metric depth 1.0 against colour 0.5). With 0.1 nothing holds
+            the opacity up: the colour loss matches a partly covered surface with brighter colours, the map renders
+            a mean alpha of 0.987, and the depth of eq. (2) then misses (1 - alpha) z. Measured on the synthetic
+            room with the other defaults (10 + 30 iterations): w = 0.1 -> 4.27 cm at 33.01 dB (mean alpha 0.987),
+            1.0 -> 1.48 cm at 32.85 dB, 3.0 -> 1.01 cm at 32.58 dB, 5.0 -> 0.92
+            cm at 32.45 dB (mean alpha 0.9994).
         loss_alpha: weight of an extra opacity term, the mean of (1 - alpha) over pixels with depth (not in the
-            paper; assumption: 0 = off). Measured on the synthetic room with planar depth: 0.1 gives mean alpha
+            paper; assumption: 0 = off). Measured on the synthetic room with planar depth, w = 0.1 and neither
+            ``knn_radius`` nor ``edge_step``: 0.1 gives mean alpha
             0.9965 and depth L1 3.04 cm at 32.01 dB (vs 0.9872, 4.70 cm, 32.15 dB). For comparison, raising the
             paper's depth weight tenfold (``loss_depth`` 1.0) gives 1.92 cm at 31.98 dB.
         render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
@@ -106,6 +133,10 @@ class MapperConfig:
     keyframe_rotation_deg: float = 30.0
     downsample: int = 4
     knn: int = 10
+    knn_radius: float | None = 2.5
+    edge_step: int | None = 2
+    edge_threshold: float = 0.05
+    edge_band: int | None = None
     scale_shrink: bool = False
     scale_factor: float = 1.0
     min_scale: float = 1e-3
@@ -117,10 +148,10 @@ class MapperConfig:
     overlap_radius: float | None = 0.02
     max_per_voxel: int = 16
     prune_theta: float | None = None
-    prune_min_opacity: float = 0.005
+    prune_min_opacity: float = 0.1
     prune_max_scale: float = 0.3
     iters_new: int = 10
-    iters_window: int = 30
+    iters_window: int = 24
     window_size: int | None = None
     window_scale: int = 1
     adam: AdamConfig = dataclasses.field(default_factory=AdamConfig)
@@ -128,7 +159,7 @@ class MapperConfig:
     depth_mode: str = "planar"
     loss_l1: float = 0.8
     loss_ssim: float = 0.2
-    loss_depth: float = 0.1
+    loss_depth: float = 5.0
     depth_div: float = 10.0
     loss_alpha: float = 0.0
     render_backend: str = "auto"
@@ -254,16 +285,19 @@ class Mapper:
         kf_index = m.add_keyframe(kf)
 
         t = time.perf_counter()
-        pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample)
+        pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample, edge_step=c.edge_step,
+                          edge_threshold=c.edge_threshold, edge_band=c.edge_band)
         look = m.tsdf.lookup(pts.points, interpolate=c.tsdf_trilinear)
         gate = np.ones(len(pts), bool)
         if c.tsdf_gating:
             gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
         info.rejected_gate = int((~gate).sum())
-        # Semantic fusion: every gated back-projected point carries its pixel's region embedding (eq. 4).
+        # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
+        # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
         if regions is not None:
-            sp = pts
-            sgate = gate
+            on_grid = _on_grid(pts.v, pts.u, c.downsample)
+            sp = pts.select(on_grid)
+            sgate = gate[on_grid]
             if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
                 sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
                 sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
@@ -276,8 +310,14 @@ class Mapper:
             info.semantic_points = int(ok.sum())
         cand = pts.select(gate)
         # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
+        foot = view = None
+        if c.knn_radius is not None:
+            foot = pts.footprint(frame.K[0, 0])
+            view = pts.points - frame.T_wc[:3, 3]
+            view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
         R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
-                                        factor=c.scale_factor)
+                                        factor=c.scale_factor, footprint=foot,
+                                        radius=c.knn_radius if c.knn_radius is not None else 0.0, view_dirs=view)
         R_c, s_c = R_all[gate], s_all[gate]
         with m.lock:
             existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
@@ -455,6 +495,12 @@ def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: i
     K2[0, 2] = (K2[0, 2] + 0.5) / s - 0.5
     K2[1, 2] = (K2[1, 2] + 0.5) / s - 0.5
     return K2, np.ascontiguousarray(c), np.ascontiguousarray(dm)
+
+
+def _on_grid(v: np.ndarray, u: np.ndarray, step: int) -> np.ndarray:
+    """bool [P]: the pixels (rows v, columns u) of the regular sampling grid of ``backproject`` (offset step // 2)."""
+    off = step // 2
+    return ((v - off) % step == 0) & ((u - off) % step == 0)
 
 
 def _rotmats_to_quats(R: np.ndarray) -> np.ndarray:

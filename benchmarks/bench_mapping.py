@@ -4,7 +4,8 @@ Runs, with the default MapperConfig for each format (no semantics):
 - the synthetic room (300 frames, 320x240);
 - the 7-Scenes RedKitchen sample (../shared/data, 300 real Kinect frames), when present, resized to 320x240 (the
   native 640x480 is supported; the resize keeps the run inside the benchmark's time budget on 2 cores);
-- the TSDF-gating ablation on the synthetic room with Kinect-like depth noise: gating on vs off;
+- the TSDF-gating ablation on the synthetic room with Kinect-like depth noise (axial noise, dropped and flying pixels
+  along edges): gating on vs off, scored on the keyframes and on 30 held-out frames that are not mapped;
 - the optional global refinement (after the last frame), reported separately from the online figures.
 Metrics are computed on the keyframes (training views) with depth > 0, after mapping. LPIPS is skipped (no local
 weights; none can be downloaded here).
@@ -38,7 +39,8 @@ REPO = Path(__file__).resolve().parents[1]
 SEVEN = REPO.parent / "shared" / "data" / "7scenes_redkitchen"
 
 
-def run(frames, config: MapperConfig, refine: int = 0) -> dict:
+def run(frames, config: MapperConfig, refine: int = 0, heldout: list | None = None) -> dict:
+    """Map ``frames`` and score the keyframes (training views); ``heldout`` frames (not mapped) are scored too."""
     mapper = Mapper(config)
     t0 = time.perf_counter()
     for f in frames:
@@ -60,6 +62,9 @@ def run(frames, config: MapperConfig, refine: int = 0) -> dict:
         "seconds": round(elapsed, 1),
         "lpips": m.note,
     }
+    if heldout:
+        h = evaluate_views(mapper.map, [(f.rgb, f.depth, f.K, f.T_wc) for f in heldout], settings=settings)
+        out["heldout"] = {"views": len(heldout), "psnr": round(h.psnr, 2), "depth_l1_cm": round(h.depth_l1_cm, 2)}
     if refine:
         t1 = time.perf_counter()
         mapper.refine(refine)
@@ -94,12 +99,18 @@ def main() -> int:
         res["7scenes"] = f"skipped: {SEVEN} not present"
     if not args.skip_ablation:
         noisy = list(SyntheticSource(SyntheticConfig(num_frames=args.frames, width=320, height=240, depth_noise=True)))
+        # held-out views: every 10th frame, offset 5 (between keyframes), left out of the mapping; floaters from
+        # flying pixels sit on their own pixel's ray in the keyframe that created them, other views show them
+        held = set(range(5, len(noisy), 10))
+        mapped = [f for i, f in enumerate(noisy) if i not in held]
+        heldout = [noisy[i] for i in sorted(held)]
         base = MapperConfig.for_format("synthetic")
-        on = run(noisy, base)
-        off = run(noisy, dataclasses.replace(base, tsdf_gating=False))
-        res["gating"] = {"on": {"psnr": on["psnr"], "gaussians": on["gaussians"], "depth_l1_cm": on["depth_l1_cm"]},
-                         "off": {"psnr": off["psnr"], "gaussians": off["gaussians"], "depth_l1_cm": off["depth_l1_cm"]},
-                         "depth_noise": True}
+        g = {}
+        for name, cfg in (("on", base), ("off", dataclasses.replace(base, tsdf_gating=False))):
+            r = run(mapped, cfg, heldout=heldout)
+            g[name] = {"psnr": r["psnr"], "gaussians": r["gaussians"], "depth_l1_cm": r["depth_l1_cm"],
+                       "heldout_psnr": r["heldout"]["psnr"], "heldout_depth_l1_cm": r["heldout"]["depth_l1_cm"]}
+        res["gating"] = {**g, "depth_noise": True, "heldout_views": len(heldout)}
     res["peak_rss_mb"] = round(peak_rss_mb(), 1)
     res["targets"] = {"synthetic_fps": 5, "synthetic_psnr": 32, "synthetic_depth_l1_cm": 1.0, "7scenes_psnr": 23}
     print(json.dumps(res))

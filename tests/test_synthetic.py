@@ -22,6 +22,7 @@ from opengs_fusion.datasets.synthetic import (
     load_gt,
     write_synthetic,
 )
+from opengs_fusion.datasets.synthetic.noise import depth_edges as noise_edges
 
 SMALL = SyntheticConfig(seed=0, num_frames=300, width=80, height=60)
 
@@ -212,7 +213,7 @@ def test_noise_options_change_only_what_they_should() -> None:
         np.testing.assert_array_equal(c.instance_mask, d.instance_mask)
         np.testing.assert_array_equal(c.T_wc, d.T_wc)
         assert not np.array_equal(c.depth, d.depth)
-        both = (c.depth > 0) & (d.depth > 0)
+        both = (c.depth > 0) & (d.depth > 0) & ~noise_edges(c.depth, c.instance_mask)  # flying pixels aside
         err = d.depth[both] - c.depth[both]
         assert np.abs(err).max() < 0.2 and 0.0005 < err.std() < 0.05
         np.testing.assert_allclose(d.depth * 1000, np.round(d.depth * 1000), atol=1e-3)  # 1 mm steps
@@ -224,6 +225,33 @@ def test_noise_options_change_only_what_they_should() -> None:
         cos = (np.trace(c.T_wc[:3, :3].T @ p.T_wc[:3, :3]) - 1) / 2
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
     assert 0.005 < np.mean(dropped) < 0.12  # a few % dropped at edges (more at 80x60 than at 320x240)
+
+
+def test_flying_pixels_float_between_the_surfaces_of_an_edge() -> None:
+    """With depth noise, about half of the edge pixels that are not dropped report a depth mixed between the near
+    and the far surface around them (within the 3x3 neighbourhood's range); off-edge pixels never do."""
+    opts = SourceOptions(stride=60)
+    clean = _frames(SMALL, opts)
+    noisy = _frames(dataclasses.replace(SMALL, depth_noise=True), opts)
+    flying, kept = 0, 0
+    for c, d in zip(clean, noisy):
+        edge = noise_edges(c.depth, c.instance_mask)
+        z = np.where(c.depth > 0, c.depth, np.nan)
+        pad = np.pad(z, 1, constant_values=np.nan)
+        win = np.stack([pad[i:i + z.shape[0], j:j + z.shape[1]] for i in range(3) for j in range(3)])
+        near, far = np.nanmin(win, 0), np.nanmax(win, 0)
+        live = edge & (d.depth > 0)
+        off = np.abs(d.depth - c.depth) > 0.2
+        assert not (off & ~edge & (d.depth > 0)).any()
+        f = live & off
+        assert np.all(d.depth[f] >= near[f] - 0.01) and np.all(d.depth[f] <= far[f] + 0.01)
+        flying += int(f.sum())
+        kept += int(live.sum())
+    assert flying > 0.1 * kept
+    clean_fly = _frames(dataclasses.replace(SMALL, depth_noise=True, flying_pixel_prob=0.0), opts)
+    for c, d in zip(clean, clean_fly):
+        both = (c.depth > 0) & (d.depth > 0)
+        assert np.abs(d.depth[both] - c.depth[both]).max() < 0.2
 
 
 def test_source_options() -> None:

@@ -21,7 +21,8 @@ class SyntheticConfig:
             D435 colour camera (69)); fy = fx (square pixels), principal point at the image centre.
         depth_noise: add Kinect-like depth noise: Gaussian with sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2 m
             (Nguyen et al. 2012 axial model), pixels on depth edges dropped with probability
-            ``edge_drop_prob``, 1 mm quantisation. Off by default (exact float32 z-depth).
+            ``edge_drop_prob``, flying pixels on the remaining edge pixels with probability ``flying_pixel_prob``,
+            1 mm quantisation. Off by default (exact float32 z-depth).
         pose_noise: perturb the returned T_wc with Gaussian noise (``pose_noise_trans_m`` per axis,
             ``pose_noise_rot_deg`` about a random axis); rendering always uses the true pose.
         depth_max: depth beyond this (metres) is reported as 0 (invalid); masks and colour still show the hit.
@@ -33,6 +34,9 @@ class SyntheticConfig:
         pose_noise_trans_m: per-axis sigma of the translation noise (5 mm).
         pose_noise_rot_deg: sigma of the rotation noise angle (0.3 deg).
         edge_drop_prob: probability that a pixel on a depth edge is dropped when ``depth_noise`` is on.
+        flying_pixel_prob: probability that an edge pixel that is not dropped reports a depth mixed between the
+            surfaces on either side (assumption: 0.5; Kinect-class sensors show such mixed pixels along most
+            silhouettes). These are the outliers that TSDF gating of new Gaussians exists to reject.
     """
 
     seed: int = 0
@@ -51,6 +55,7 @@ class SyntheticConfig:
     pose_noise_trans_m: float = 0.005
     pose_noise_rot_deg: float = 0.3
     edge_drop_prob: float = 0.5
+    flying_pixel_prob: float = 0.5
 
     def __post_init__(self) -> None:
         self.room_x_range = tuple(float(v) for v in self.room_x_range)  # type: ignore[assignment]
@@ -80,6 +85,8 @@ class SyntheticConfig:
             raise ValueError("pose noise sigmas must be >= 0")
         if not (0.0 <= self.edge_drop_prob <= 1.0):
             raise ValueError(f"edge_drop_prob must be within [0, 1], got {self.edge_drop_prob}")
+        if not (0.0 <= self.flying_pixel_prob <= 1.0):
+            raise ValueError(f"flying_pixel_prob must be within [0, 1], got {self.flying_pixel_prob}")
 
     @property
     def fx(self) -> float:

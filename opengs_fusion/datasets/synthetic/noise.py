@@ -35,16 +35,29 @@ def depth_edges(depth: np.ndarray, instance: np.ndarray | None = None) -> np.nda
 def apply_depth_noise(
     depth: np.ndarray, rng: np.random.Generator, config: SyntheticConfig, instance: np.ndarray | None = None
 ) -> np.ndarray:
-    """Noisy copy of ``depth`` (float32 [H, W] metres, 0 invalid): edge dropout, Gaussian sigma(z), 1 mm steps.
+    """Noisy copy of ``depth`` (float32 [H, W] metres, 0 invalid): edge dropout, flying pixels, Gaussian sigma(z),
+    1 mm steps.
 
-    Edges are found with :func:`depth_edges` (instance boundaries when ``instance`` is given).
+    Edges are found with :func:`depth_edges` (instance boundaries when ``instance`` is given). An edge pixel that is
+    not dropped becomes a flying pixel with probability ``config.flying_pixel_prob``: its depth is a uniform random
+    mix of the nearest and the farthest valid depth of its 3x3 neighbourhood (the mixed pixels of structured-light
+    and time-of-flight sensors, which float in the free space between two surfaces).
 
     Values that leave (0, depth_max] after noise become 0.
     """
+    from scipy import ndimage
+
     z = depth.astype(np.float64)
     valid = z > 0
-    drop = depth_edges(depth, instance) & (rng.random(z.shape) < config.edge_drop_prob)
+    edge = depth_edges(depth, instance)
+    drop = edge & (rng.random(z.shape) < config.edge_drop_prob)
     noisy = z + rng.standard_normal(z.shape) * kinect_sigma(z)
+    fly = edge & ~drop & (rng.random(z.shape) < config.flying_pixel_prob)
+    mix = rng.random(z.shape)
+    if fly.any():
+        near = ndimage.minimum_filter(np.where(valid, z, np.inf), size=3)
+        far = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=3)
+        noisy = np.where(fly, near + mix * (far - near), noisy)
     noisy = np.round(noisy * 1000.0) / 1000.0
     ok = valid & ~drop & (noisy > 0) & (noisy <= config.depth_max)
     return np.where(ok, noisy, 0.0).astype(np.float32)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from opengs_fusion.datasets.base import Frame
 from opengs_fusion.map.hybrid import HybridMap
@@ -160,3 +161,45 @@ def test_gicp_isolated_points_become_camera_facing_discs():
     np.testing.assert_allclose(s[:, :2], 0.01, atol=1e-7)
     assert np.all(s[:, 2] <= 1.01e-3)
     assert np.allclose(np.linalg.det(R), 1.0, atol=1e-5)
+
+
+def test_snap_to_surface_moves_noisy_points_onto_the_fused_wall_and_keeps_outliers_out():
+    """A wall at 2 m fused over 10 frames: a sample 5 cm off it (sensor noise) lands on the wall along its ray; a
+    ghost 30 cm behind and a flying pixel 50 cm in front have no zero crossing within a truncation, stay put."""
+    from functools import partial
+
+    from opengs_fusion.mapping.densify import snap_to_surface
+
+    m = HybridMap()
+    for _ in range(10):
+        m.integrate(_plane_frame(2.0).depth, K, np.eye(4))
+    ray = np.array([0.1, -0.05, 1.0])
+    ray /= np.linalg.norm(ray)
+    r_wall = 2.0 / ray[2]
+    pts = np.stack([ray * (r_wall + 0.05), ray * (r_wall - 0.04), ray * (r_wall + 0.3), ray * (r_wall - 0.5)])
+    trunc = m.tsdf.config.truncation
+    out, ok = snap_to_surface(partial(m.tsdf.lookup, interpolate=True), pts, np.zeros(3), trunc,
+                              m.tsdf.config.voxel_size / 5)
+    assert ok.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(out[:2, 2], 2.0, atol=0.01)
+    np.testing.assert_allclose(np.cross(out[:2], ray), 0.0, atol=1e-9)  # moved along the ray only
+    np.testing.assert_array_equal(out[2:], pts[2:])
+
+
+def test_mapper_snaps_noisy_candidates_instead_of_dropping_them():
+    """With gating on, a keyframe whose depth is 5 cm off a well-fused wall adds Gaussians on the wall (snapped),
+    where gate_snap=False drops them all."""
+    added = {}
+    for snap in (False, True):
+        mapper = Mapper(MapperConfig(iters_new=0, iters_window=0, keyframe_every=10, gate_snap=snap))
+        for i in range(10):
+            mapper.step(_plane_frame(2.0, i))
+        n0 = len(mapper.map.gaussians)
+        mapper.map.gaussians.keep(torch.zeros(n0, dtype=torch.bool))  # empty the map so overlap cannot reject
+        info = mapper.step(_plane_frame(2.05, 10))
+        assert info.keyframe
+        added[snap] = (info, mapper.map.gaussians.means.detach().numpy().copy())
+    assert added[False][0].added == 0 and added[False][0].rejected_gate > 0
+    info, means = added[True]
+    assert info.added > 0 and info.snapped == info.added
+    np.testing.assert_allclose(means[:, 2], 2.0, atol=0.01)

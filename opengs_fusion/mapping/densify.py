@@ -7,9 +7,12 @@ covariances from the k nearest neighbours, and the TSDF / overlap gates.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from opengs_fusion.map.tsdf import VoxelLookup
 
 
 @dataclasses.dataclass
@@ -185,6 +188,44 @@ def _facing_frames(n: np.ndarray) -> np.ndarray:
     a /= np.linalg.norm(a, axis=1, keepdims=True)
     b = np.cross(n, a)
     return np.stack([a, b, n], axis=2)
+
+
+def snap_to_surface(
+    lookup: Callable[[np.ndarray], VoxelLookup], points: np.ndarray, origin: np.ndarray, half_range: float,
+    step: float, w_min: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move points along their camera rays onto the TSDF zero crossing nearest to them.
+
+    Each ray is sampled every ``step`` metres within ``half_range`` of the point; a crossing is a sign change from
+    free space (phi > 0) to behind the surface (phi <= 0) between two samples observed with weight >= ``w_min``,
+    located by linear interpolation.
+
+    Args:
+        lookup: TSDF lookup, points float64 [N, 3] world metres -> :class:`VoxelLookup` (tsdf metres, weight).
+        points: float64 [P, 3] world metres. origin: [3] camera centre (world metres).
+        half_range, step: search range either side of each point, sample spacing (metres).
+        w_min: smallest TSDF weight a sample needs to count.
+    Returns:
+        (float64 [P, 3] snapped points (the input where none was found), bool [P] whether a crossing was found).
+    """
+    P = points.shape[0]
+    if P == 0:
+        return points.copy(), np.zeros(0, bool)
+    d = points - np.asarray(origin, np.float64)[None]
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    t = np.arange(-half_range, half_range + 0.5 * step, step)
+    S = t.size
+    look = lookup((points[:, None, :] + t[None, :, None] * d[:, None, :]).reshape(-1, 3))
+    phi = np.asarray(look.tsdf, np.float64).reshape(P, S)
+    seen = np.asarray(look.weight).reshape(P, S) >= w_min
+    a, b = phi[:, :-1], phi[:, 1:]
+    cross = seen[:, :-1] & seen[:, 1:] & (a > 0) & (b <= 0)
+    tc = t[None, :-1] + step * a / np.maximum(a - b, 1e-12)
+    dist = np.where(cross, np.abs(tc), np.inf)
+    j = dist.argmin(1)
+    rows = np.arange(P)
+    ok = np.isfinite(dist[rows, j])
+    return points + np.where(ok, tc[rows, j], 0.0)[:, None] * d, ok
 
 
 def overlap_mask(

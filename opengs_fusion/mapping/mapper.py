@@ -12,6 +12,7 @@ The mapper is synchronous and thread-agnostic: a viewer runs it in a background 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 
@@ -23,7 +24,14 @@ from opengs_fusion.map.gaussians import AdamConfig
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.snapshot import KeyframeInfo
 from opengs_fusion.map.tsdf import TSDFConfig
-from opengs_fusion.mapping.densify import backproject, count_in, gicp_covariances, overlap_mask, per_voxel_cap
+from opengs_fusion.mapping.densify import (
+    backproject,
+    count_in,
+    gicp_covariances,
+    overlap_mask,
+    per_voxel_cap,
+    snap_to_surface,
+)
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.render.api import Camera, RasterSettings
 from opengs_fusion.semantics.base import RegionExtractor
@@ -70,6 +78,12 @@ class MapperConfig:
             diagonal, which at 5 cm voxels rejected most points of thin or small objects: measured on the
             synthetic room, the table kept Gaussians on 18 % of its surface with nearest-voxel values).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
+        gate_snap: a candidate that fails |phi| <= gamma but has a TSDF zero crossing within one truncation along
+            its camera ray is moved onto that crossing instead of being dropped (assumption: on). The fused surface
+            is averaged over many frames; a point off it by more than gamma is most often sensor noise on a real
+            surface (the Kinect-like sigma is 4 cm at 5 m), and dropping it leaves a hole. Ghosts behind a surface
+            (farther than a truncation) and flying pixels in free space have no crossing near them and are still
+            dropped.
         w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
             fused first, so a higher value would discard the first keyframe).
         overlap_radius: reject a new Gaussian when an existing centre is this close (metres; assumption:
@@ -144,6 +158,7 @@ class MapperConfig:
     tsdf_gating: bool = True
     tsdf_trilinear: bool = True
     gamma: float | None = None
+    gate_snap: bool = True
     w_min: float = 1.0
     overlap_radius: float | None = 0.02
     max_per_voxel: int = 16
@@ -194,6 +209,7 @@ class StepInfo:
     Attributes:
         frame_index: source index of the frame. keyframe: whether it became a keyframe.
         added: Gaussians added. pruned: Gaussians pruned. rejected_gate / rejected_overlap: candidates rejected.
+        snapped: candidates that failed the gate and were moved onto the TSDF surface instead.
         semantic_points: points fused into semantic voxels. loss: last optimisation loss (nan if none).
         seconds: wall time of the step by phase (tsdf, semantics, densify, optimise, prune).
     """
@@ -204,6 +220,7 @@ class StepInfo:
     pruned: int = 0
     rejected_gate: int = 0
     rejected_overlap: int = 0
+    snapped: int = 0
     semantic_points: int = 0
     loss: float = float("nan")
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -291,13 +308,25 @@ class Mapper:
         gate = np.ones(len(pts), bool)
         if c.tsdf_gating:
             gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
+        sem_gate = gate.copy()  # semantics fuse the measured points only
+        if c.tsdf_gating and c.gate_snap:
+            off = np.flatnonzero(~gate & (look.weight >= c.w_min))
+            if off.size:
+                snapped, ok = snap_to_surface(functools.partial(m.tsdf.lookup, interpolate=c.tsdf_trilinear),
+                                              pts.points[off], frame.T_wc[:3, 3], c.tsdf.truncation,
+                                              c.tsdf.voxel_size / 5, c.w_min)
+                idx = off[ok]
+                pts.points[idx] = snapped[ok]
+                pts.z[idx] = ((snapped[ok] - frame.T_wc[:3, 3]) @ frame.T_wc[:3, :3])[:, 2].astype(np.float32)
+                gate[idx] = True
+                info.snapped = int(idx.size)
         info.rejected_gate = int((~gate).sum())
         # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
         # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
         if regions is not None:
             on_grid = _on_grid(pts.v, pts.u, c.downsample)
             sp = pts.select(on_grid)
-            sgate = gate[on_grid]
+            sgate = sem_gate[on_grid]
             if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
                 sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
                 sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)

@@ -83,6 +83,8 @@ def backproject(
         :class:`SampledPoints` for the pixel centres (u + 0.5, v + 0.5): the regular samples first (in row-major
         order), then the extra edge samples; points inside the band carry ``stride = edge_step``.
     """
+    if edge_step is not None and int(edge_step) < 1:
+        raise ValueError(f"backproject: edge_step must be a stride >= 1 pixel or None, got {edge_step}")
     off = step // 2 if offset is None else offset
     H, W = depth.shape
     grid = np.zeros((H, W), bool)
@@ -161,6 +163,8 @@ def gicp_covariances(
     else:
         if view_dirs is None:
             raise ValueError("gicp_covariances: view_dirs is required with footprint")
+        if not radius > 0:
+            raise ValueError(f"gicp_covariances: radius (MapperConfig.knn_radius) must be > 0, got {radius}")
         valid = dist[:, 1:] <= radius * np.asarray(footprint, np.float64)[:, None]
         d = d * valid[..., None]
         cnt = valid.sum(1)

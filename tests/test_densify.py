@@ -136,12 +136,11 @@ def test_gicp_footprint_radius_keeps_silhouette_gaussians_on_their_surface():
     depth = np.full((48, 64), 3.0, np.float32)
     depth[16:24, 28:36] = 1.5
     sp = backproject(depth, np.zeros((48, 64, 3), np.uint8), K, np.eye(4), step=4)
-    view = sp.points / np.linalg.norm(sp.points, axis=1, keepdims=True)
     fg = sp.z < 2.0
     assert fg.sum() == 4
     R0, s0 = gicp_covariances(sp.points, sp.z, k=10, shrink=False)
     R1, s1 = gicp_covariances(sp.points, sp.z, k=10, shrink=False, footprint=sp.footprint(80.0), radius=2.5,
-                              view_dirs=view)
+                              camera_center=np.zeros(3))
 
     def z_extent(R, s):  # std-dev of each Gaussian along world z (the optical axis here)
         cov = np.einsum("pij,pj,pkj->pik", R, s**2, R)
@@ -156,7 +155,7 @@ def test_gicp_isolated_points_become_camera_facing_discs():
     pts = np.array([[0.0, 0, 2.0], [1.0, 0, 2.0], [0, 1.0, 2.0], [1.0, 1.0, 2.0]])
     view = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     foot = np.full(4, 0.02)
-    R, s = gicp_covariances(pts, pts[:, 2], k=3, shrink=False, footprint=foot, radius=2.5, view_dirs=view)
+    R, s = gicp_covariances(pts, pts[:, 2], k=3, shrink=False, footprint=foot, radius=2.5, camera_center=np.zeros(3))
     np.testing.assert_allclose(np.abs(np.einsum("pi,pi->p", R[:, :, 2], view)), 1.0, atol=1e-6)
     np.testing.assert_allclose(s[:, :2], 0.01, atol=1e-7)
     assert np.all(s[:, 2] <= 1.01e-3)

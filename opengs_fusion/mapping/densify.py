@@ -95,8 +95,9 @@ def backproject(
         from scipy import ndimage
 
         band_px = step // 2 + 1 if edge_band is None else int(edge_band)
-        band = ndimage.binary_dilation(depth_edges(depth, edge_threshold), iterations=band_px) if band_px > 0 else \
-            depth_edges(depth, edge_threshold)
+        band = depth_edges(depth, edge_threshold)
+        if band_px > 0:  # (scipy dilates until nothing changes for iterations=0)
+            band = ndimage.binary_dilation(band, iterations=band_px)
         fine = np.zeros((H, W), bool)
         fine[edge_step // 2::edge_step, edge_step // 2::edge_step] = True
         extra = fine & band & ~grid
@@ -122,7 +123,7 @@ def gicp_covariances(
     factor: float = 1.0,
     footprint: np.ndarray | None = None,
     radius: float = 2.5,
-    view_dirs: np.ndarray | None = None,
+    camera_center: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """G-ICP-style Gaussian shapes from the k nearest neighbours (GS-ICP SLAM's initialisation).
 
@@ -132,7 +133,7 @@ def gicp_covariances(
     With ``footprint``, only neighbours within ``radius`` x footprint of the point count (C is averaged over those):
     at a silhouette the nearest samples may lie on the surface behind, and a plain kNN then stretches the
     foreground Gaussian across the depth gap. A point left with fewer than 3 such neighbours becomes a disc facing
-    the camera (``view_dirs``) with std-dev footprint / 2 in the image plane.
+    the camera (``camera_center``) with std-dev footprint / 2 in the image plane.
 
     Args:
         points: float [P, 3] world metres. z: float [P] camera depth (metres).
@@ -142,8 +143,7 @@ def gicp_covariances(
         footprint: float [P] metres, the size of each point's sampling cell (``SampledPoints.footprint``); None =
             plain kNN.
         radius: neighbour radius in footprints (used with ``footprint``).
-        view_dirs: float [P, 3] unit vectors from the camera centre to each point (world frame); required with
-            ``footprint``.
+        camera_center: [3] camera centre, world metres; required with ``footprint``.
     Returns:
         (rotations float32 [P, 3, 3] local-to-world, scales float32 [P, 3] metres).
     """
@@ -161,8 +161,8 @@ def gicp_covariances(
         C = np.einsum("pki,pkj->pij", d, d) / kk
         few = np.zeros(P, bool)
     else:
-        if view_dirs is None:
-            raise ValueError("gicp_covariances: view_dirs is required with footprint")
+        if camera_center is None:
+            raise ValueError("gicp_covariances: camera_center is required with footprint")
         if not radius > 0:
             raise ValueError(f"gicp_covariances: radius (MapperConfig.knn_radius) must be > 0, got {radius}")
         valid = dist[:, 1:] <= radius * np.asarray(footprint, np.float64)[:, None]
@@ -175,7 +175,7 @@ def gicp_covariances(
     U[:, :, 2] *= np.where(det < 0, -1.0, 1.0)[:, None]
     scale = np.sqrt(np.maximum(s, 0.0))
     if few.any():
-        U[few] = _facing_frames(np.asarray(view_dirs, np.float64)[few])
+        U[few] = _facing_frames(points[few] - np.asarray(camera_center, np.float64)[None])
         f = 0.5 * np.asarray(footprint, np.float64)[few]
         scale[few] = np.stack([f, f, np.zeros_like(f)], 1)
     if shrink:
@@ -185,7 +185,7 @@ def gicp_covariances(
 
 
 def _facing_frames(n: np.ndarray) -> np.ndarray:
-    """float64 [P, 3, 3] rotations whose third column is the unit vector n [P, 3] (det +1)."""
+    """float64 [P, 3, 3] rotations whose third column is the direction of n [P, 3] (det +1)."""
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
     helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
     a = np.cross(n, helper)

@@ -308,7 +308,24 @@ class Mapper:
         gate = np.ones(len(pts), bool)
         if c.tsdf_gating:
             gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
-        sem_gate = gate.copy()  # semantics fuse the measured points only
+        # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
+        # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
+        if regions is not None:
+            on_grid = _on_grid(pts.v, pts.u, c.downsample)
+            sp = pts.select(on_grid)
+            sgate = gate[on_grid]
+            if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
+                sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
+                sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
+                sgate = (
+                    (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
+                )
+            ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
+            vox = m.voxel_ids(sp.points[sgate][ok])
+            m.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
+            info.semantic_points = int(ok.sum())
+        # Points that fail the gate but lie near the fused surface are moved onto it (after semantic fusion, which
+        # reads the measured points only).
         if c.tsdf_gating and c.gate_snap:
             off = np.flatnonzero(~gate & (look.weight >= c.w_min))
             if off.size:
@@ -321,32 +338,14 @@ class Mapper:
                 gate[idx] = True
                 info.snapped = int(idx.size)
         info.rejected_gate = int((~gate).sum())
-        # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
-        # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
-        if regions is not None:
-            on_grid = _on_grid(pts.v, pts.u, c.downsample)
-            sp = pts.select(on_grid)
-            sgate = sem_gate[on_grid]
-            if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
-                sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
-                sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
-                sgate = (
-                    (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
-                )
-            ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
-            vox = m.voxel_ids(sp.points[sgate][ok])
-            m.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
-            info.semantic_points = int(ok.sum())
         cand = pts.select(gate)
         # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
-        foot = view = None
+        near: dict = {}  # the footprint-limited neighbourhood (knn_radius), or a plain kNN
         if c.knn_radius is not None:
-            foot = pts.footprint(frame.K[0, 0])
-            view = pts.points - frame.T_wc[:3, 3]
-            view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
+            near = {"footprint": pts.footprint(frame.K[0, 0]), "radius": c.knn_radius,
+                    "camera_center": frame.T_wc[:3, 3]}
         R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
-                                        factor=c.scale_factor, footprint=foot,
-                                        radius=c.knn_radius if c.knn_radius is not None else 0.0, view_dirs=view)
+                                        factor=c.scale_factor, **near)
         R_c, s_c = R_all[gate], s_all[gate]
         with m.lock:
             existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)

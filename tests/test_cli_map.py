@@ -71,3 +71,24 @@ def test_bad_input_exits_2_with_one_line_reason(room_dir: Path, tmp_path: Path, 
     assert code == 2
     assert err[-1].startswith("error: ") and message in err[-1]
     assert "Traceback" not in "\n".join(err)
+
+
+def test_an_unreadable_frame_mid_sequence_keeps_the_frames_before_it(room_dir: Path, tmp_path: Path, capsys) -> None:
+    """A corrupt colour image at frame 20 stops the run with the file named, but the 20 frames before it are saved
+    (checkpoint, mesh, summary) and the run can be resumed once the file is fixed."""
+    import shutil
+
+    room = tmp_path / "room"
+    shutil.copytree(room_dir, room)
+    good = (room / "rgb" / "000020.png").read_bytes()
+    (room / "rgb" / "000020.png").write_bytes(b"not a png")
+    assert _map(room, tmp_path / "run") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: ") and "000020.png: unreadable image" in err[-1] and "--resume" in err[-1]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["frames"] == 20 and "000020.png" in summary["stopped_early"]
+    ck = load_checkpoint(tmp_path / "run" / "map.ckpt")
+    assert ck.hmap.tsdf.frames_integrated == 20 and len(ck.hmap.gaussians) > 0
+    (room / "rgb" / "000020.png").write_bytes(good)
+    assert _map(room, tmp_path / "resumed", "--resume", str(tmp_path / "run" / "map.ckpt")) == 0
+    assert load_checkpoint(tmp_path / "resumed" / "map.ckpt").hmap.tsdf.frames_integrated == 30

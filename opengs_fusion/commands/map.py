@@ -13,7 +13,7 @@ import logging
 import time
 from pathlib import Path
 
-from opengs_fusion.datasets.base import SourceOptions
+from opengs_fusion.datasets.base import DatasetError, SourceOptions
 
 log = logging.getLogger(__name__)
 
@@ -104,18 +104,24 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     n = 0
     bar = tqdm(total=len(source), desc="mapping", unit="frame", disable=args.no_progress)
-    for i, frame in enumerate(source):
-        bar.update(1)
-        if i < skip:
-            continue
-        info = mapper.step(frame)
-        n += 1
-        if info.keyframe:
-            st = mapper.map.stats()
-            bar.set_postfix(kf=st["keyframes"], gaussians=st["gaussians"], sem=st["semantic_voxels"])
+    stopped: DatasetError | None = None
+    try:
+        for i, frame in enumerate(source):
+            bar.update(1)
+            if i < skip:
+                continue
+            info = mapper.step(frame)
+            n += 1
+            if info.keyframe:
+                st = mapper.map.stats()
+                bar.set_postfix(kf=st["keyframes"], gaussians=st["gaussians"], sem=st["semantic_voxels"])
+    except DatasetError as e:
+        # a frame that cannot be read mid-sequence: keep what was mapped (saved below, resumable), then report it
+        stopped = e
+        log.error("stopped after %d frames: %s", skip + n, e)
     bar.close()
     elapsed = time.perf_counter() - t0
-    refine_loss = mapper.refine() if args.refine else None
+    refine_loss = mapper.refine() if args.refine and stopped is None else None
 
     import open3d as o3d
 
@@ -137,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
         "mesh_triangles": len(mesh.triangles),
         "refine_loss": refine_loss,
         "config": dataclasses.asdict(mapper.config),
+        "stopped_early": None if stopped is None else str(stopped),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     print(
@@ -144,6 +151,9 @@ def run(args: argparse.Namespace) -> int:
         f"{st['gaussians']} Gaussians, {st['semantic_voxels']} semantic voxels, {len(mesh.triangles)} triangles "
         f"-> {out}"
     )
+    if stopped is not None:
+        raise DatasetError(f"{stopped}; the {skip + n} frames before it are saved in {out / 'map.ckpt'} "
+                           f"(fix the frame, then map again with --resume)")
     return 0
 
 

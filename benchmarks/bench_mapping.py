@@ -80,7 +80,10 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--refine", type=int, default=300, help="global refinement iterations (0 = skip)")
     ap.add_argument("--skip-ablation", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="60 frames, no refinement, no ablation (a before/after check)")
     args = ap.parse_args()
+    if args.quick:
+        args.frames, args.refine, args.skip_ablation = 60, 0, True
     torch.set_num_threads(2)
     from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
 

@@ -93,7 +93,10 @@ def main() -> None:
     ap.add_argument("--sweep-sizes", default="50000,200000,1000000")
     ap.add_argument("--sweep-dims", default="384,512")
     ap.add_argument("--sweep-repeats", type=int, default=5, help="per block; 3 blocks per path")
+    ap.add_argument("--quick", action="store_true", help="no sweep, 5 repeats (a before/after check)")
     a = ap.parse_args()
+    if a.quick:
+        a.no_sweep, a.repeats = True, 5
     rng = np.random.default_rng(0)
     vox = np.sort(rng.choice(1 << 40, a.voxels, replace=False)).astype(np.int64)
     emb = rng.standard_normal((a.voxels, a.dim)).astype(np.float16)

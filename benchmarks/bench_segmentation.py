@@ -118,7 +118,10 @@ def main() -> None:
     ap.add_argument("--iters-new", type=int, default=2)
     ap.add_argument("--iters-window", type=int, default=2)
     ap.add_argument("--no-ablation", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="room 0 only, 150 frames, no ablation (a before/after check)")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.frames, args.no_ablation = "0", 150, True
     cfg = dataclasses.replace(MapperConfig(), iters_new=args.iters_new, iters_window=args.iters_window)
 
     rows = []

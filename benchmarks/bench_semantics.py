@@ -116,7 +116,10 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated room seeds for the headroom figure (mean)")
     ap.add_argument("--iters-new", type=int, default=None)
     ap.add_argument("--iters-window", type=int, default=None)
+    ap.add_argument("--quick", action="store_true", help="room 0 only, 100 frames (a before/after check)")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.frames = "0", 100
 
     out: dict[str, object] = {"oracle_config": dataclasses.asdict(OracleConfig())}
     out["oracle_ms_per_frame"] = round(bench_oracle(), 2)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -16,7 +17,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 def main() -> None:
     from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
 
-    cfg = SyntheticConfig(seed=0, num_frames=300, width=320, height=240)
+    quick = "--quick" in sys.argv  # 60 frames (a before/after check)
+    cfg = SyntheticConfig(seed=0, num_frames=60 if quick else 300, width=320, height=240)
     t0 = time.perf_counter()
     src = SyntheticSource(cfg)
     t_room = time.perf_counter() - t0

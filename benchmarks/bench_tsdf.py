@@ -115,13 +115,14 @@ def main() -> int:
     from opengs_fusion.semantics.oracle import OracleExtractor
 
     cfg = TSDFConfig()
-    src = SyntheticSource(SyntheticConfig(num_frames=300, width=320, height=240))
+    quick = "--quick" in sys.argv  # 100 frames (a before/after check)
+    src = SyntheticSource(SyntheticConfig(num_frames=100 if quick else 300, width=320, height=240))
     frames = list(src)
     oracle = OracleExtractor(src.class_names)
     regions = {i: oracle.extract(f) for i, f in enumerate(frames) if i % KEYFRAME_EVERY == 0}
     out: dict = {"synthetic": measure(frames, regions, cfg)}
     out.update({k: out["synthetic"][k] for k in ("ours_ms_per_frame", "open3d_ms_per_frame", "ratio")})
-    if SEVEN.is_dir():
+    if SEVEN.is_dir() and not quick:
         from opengs_fusion.datasets.sevenscenes import SevenScenesSource
 
         seven = list(SevenScenesSource(SEVEN))

@@ -183,7 +183,7 @@ def bench_app(light: bool = False) -> dict:
 
 def main() -> None:
     out = {"device": "cpu"}
-    light = "--light" in sys.argv
+    light = "--light" in sys.argv or "--quick" in sys.argv
     out.update(bench_new_client())
     out.update(bench_app(light))
     out["app_config"] = "light (160x120, 40 frames)" if light else "default MapperConfig (320x240, 100 frames)"

@@ -25,11 +25,10 @@ import dataclasses
 import math
 
 import numpy as np
-import torch
 
-from opengs_fusion.map.gaussians import PARAMS
+from opengs_fusion.map.gaussians import GaussianRows
 from opengs_fusion.map.hybrid import HybridMap
-from opengs_fusion.map.voxels import voxel_centers, voxel_ids
+from opengs_fusion.map.semantic_store import SemanticPatch
 from opengs_fusion.query.objects import OrientedBox, QueryObject, rpy_from_rotation
 
 KINDS = ("translate", "rotate", "scale", "delete")
@@ -167,38 +166,6 @@ def transform_box(box: OrientedBox, op: EditOp, A: np.ndarray, t: np.ndarray) ->
 
 
 @dataclasses.dataclass
-class GaussianRows:
-    """Raw rows of some Gaussians (what undo writes back).
-
-    Attributes:
-        ids: int64 [n] stable ids. params / exp_avg / exp_avg_sq: name -> float32 [n, ...] raw values and Adam
-        moments (see ``map.gaussians``). voxel_ids: int64 [n]. keyframes: int32 [n].
-    """
-
-    ids: np.ndarray
-    params: dict[str, np.ndarray]
-    exp_avg: dict[str, np.ndarray]
-    exp_avg_sq: dict[str, np.ndarray]
-    voxel_ids: np.ndarray
-    keyframes: np.ndarray
-
-
-@dataclasses.dataclass
-class SemanticPatch:
-    """Pre-edit state of some semantic voxels.
-
-    Attributes:
-        voxel_ids: int64 [m] the voxels involved. found: bool [m] whether each had an embedding.
-        embeddings: float16 [m, D] (zeros where not found). confidences: float32 [m].
-    """
-
-    voxel_ids: np.ndarray
-    found: np.ndarray
-    embeddings: np.ndarray
-    confidences: np.ndarray
-
-
-@dataclasses.dataclass
 class AppliedEdit:
     """One op applied to one object, with what undo and redo need.
 
@@ -219,66 +186,6 @@ class AppliedEdit:
     semantics: SemanticPatch
 
 
-def capture_rows(hmap: HybridMap, ids: np.ndarray) -> GaussianRows:
-    """Copy the raw rows (parameters, moments, links) of the present Gaussians among ``ids``."""
-    g = hmap.gaussians
-    rows = g.rows_of(ids)
-
-    def c(x: torch.Tensor) -> np.ndarray:
-        return x[rows].detach().cpu().numpy().copy()
-
-    return GaussianRows(
-        ids=c(g.ids), params={k: c(g.params[k]) for k in PARAMS}, exp_avg={k: c(g.exp_avg[k]) for k in PARAMS},
-        exp_avg_sq={k: c(g.exp_avg_sq[k]) for k in PARAMS}, voxel_ids=c(g.voxel_ids), keyframes=c(g.keyframes),
-    )
-
-
-def capture_semantics(hmap: HybridMap, vox: np.ndarray) -> SemanticPatch:
-    vox = np.unique(np.asarray(vox, np.int64))
-    found, emb, conf = hmap.semantics.get(vox)
-    return SemanticPatch(voxel_ids=vox, found=found, embeddings=emb, confidences=conf)
-
-
-def restore_semantics(hmap: HybridMap, patch: SemanticPatch) -> None:
-    """Put the recorded voxels back exactly as they were (absent ones removed)."""
-    s = hmap.semantics
-    s.remove(patch.voxel_ids)
-    if patch.found.any():
-        s.fuse(patch.voxel_ids[patch.found], patch.embeddings[patch.found], patch.confidences[patch.found])
-
-
-def restore_rows(hmap: HybridMap, saved: GaussianRows) -> None:
-    """Write recorded raw rows back; Gaussians missing from the map (deleted) are re-added with their ids."""
-    g = hmap.gaussians
-    if len(saved.ids) == 0:
-        return
-    present = np.isin(saved.ids, g.ids.cpu().numpy())
-    if not present.all():
-        m = ~present
-        p = saved.params
-        g.add(
-            means=p["means"][m], quats=p["quats"][m], scales=np.exp(p["log_scales"][m]),
-            opacities=1.0 / (1.0 + np.exp(-p["opacity_logits"][m].astype(np.float64))), colors=p["colors"][m],
-            voxel_ids=saved.voxel_ids[m], keyframe=saved.keyframes[m], ids=saved.ids[m],
-        )
-    rows = g.rows_of(saved.ids)
-    dev = g.device
-    with torch.no_grad():
-        for k in PARAMS:
-            g.params[k] = g.params[k].detach()
-            g.params[k][rows] = torch.from_numpy(saved.params[k]).to(dev)
-            g.exp_avg[k][rows] = torch.from_numpy(saved.exp_avg[k]).to(dev)
-            g.exp_avg_sq[k][rows] = torch.from_numpy(saved.exp_avg_sq[k]).to(dev)
-    g.voxel_ids[rows] = torch.from_numpy(saved.voxel_ids).to(dev)
-    g.keyframes[rows] = torch.from_numpy(saved.keyframes).to(dev)
-
-
-def _moved_voxels(vox: np.ndarray, A: np.ndarray, t: np.ndarray, pivot: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Where HybridMap.transform_gaussians re-keys voxels: the voxel of each transformed voxel centre."""
-    c = voxel_centers(vox, voxel_size)
-    return voxel_ids((c - pivot) @ A.T + pivot + t, voxel_size)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Apply / undo / redo one object edit
 
@@ -288,30 +195,25 @@ def apply_to_object(
 ) -> AppliedEdit:
     """Apply ``op`` to one object (its Gaussians through HybridMap, its box); returns the undo/redo record."""
     with hmap.mutate():
-        g = hmap.gaussians
-        saved = capture_rows(hmap, obj.gaussian_ids)
+        saved = hmap.capture_rows(obj.gaussian_ids)
         vox = np.unique(saved.voxel_ids)
         if op.kind == "delete":
             A, t, pivot = np.eye(3), np.zeros(3), np.asarray(obj.box.center, np.float64)
-            patch = capture_semantics(hmap, vox)
+            patch = hmap.capture_semantics(vox)
             hmap.remove_gaussians(saved.ids)
             return AppliedEdit(op, obj.id, A, t, pivot, obj, None, saved, patch)
         A, t, pivot = world_transform(op, obj.box, camera_T_wc)
-        patch = capture_semantics(hmap, np.concatenate([vox, _moved_voxels(vox, A, t, pivot, hmap.voxel_size)]))
-        hmap.transform_gaussians(saved.ids, A, t, pivot)
-        rows = g.rows_of(saved.ids)
+        patch = hmap.capture_semantics(np.concatenate([vox, hmap.rekey_voxels(vox, A, t, pivot)]))
+        links = hmap.transform_gaussians(saved.ids, A, t, pivot)
         after = dataclasses.replace(
-            obj, box=transform_box(obj.box, op, A, t), voxel_ids=np.unique(g.voxel_ids[rows].cpu().numpy()),
-            gaussian_index=np.zeros(0, np.int64),
+            obj, box=transform_box(obj.box, op, A, t), voxel_ids=np.unique(links), gaussian_index=np.zeros(0, np.int64)
         )
         return AppliedEdit(op, obj.id, A, t, pivot, obj, after, saved, patch)
 
 
 def undo_edit(hmap: HybridMap, edit: AppliedEdit) -> QueryObject:
     """Restore the map state recorded by ``edit``; returns the object as it was before."""
-    with hmap.mutate():
-        restore_rows(hmap, edit.gaussians)
-        restore_semantics(hmap, edit.semantics)
+    hmap.restore(edit.gaussians, edit.semantics)
     return edit.before
 
 

@@ -72,8 +72,8 @@ def evaluate_views(hmap: HybridMap, views: list[tuple[np.ndarray, np.ndarray, np
     from opengs_fusion.render.rasterize import camera_from, render
 
     ps, ss, ds, dn, am = [], [], [], [], []
-    with hmap.lock:
-        a = {k: v.detach() for k, v in hmap.gaussians.activated().items()}
+    with hmap.read() as m:
+        a = {k: v.detach() for k, v in m.gaussians.activated().items()}
     for rgb, depth, K, T_wc in views:
         H, W = depth.shape
         with torch.no_grad():

@@ -41,9 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from opengs_fusion.map.gaussians import PARAMS
 from opengs_fusion.map.hybrid import HybridMap
-from opengs_fusion.map.snapshot import KeyframeInfo, SemanticArrays
 from opengs_fusion.map.tsdf import TSDFConfig
 
 MAGIC = b"OGSFCKPT"
@@ -185,78 +183,22 @@ def _decode(v: Any, arrays: dict[str, np.ndarray], path: Path) -> Any:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Map state <-> plain structures
-
-
-def _map_state(hmap: HybridMap) -> dict:
-    """Copy everything needed to rebuild ``hmap`` (call under its lock). Arrays are copies."""
-    g = hmap.gaussians
-    sem = hmap.semantics
-    tsdf = hmap.tsdf.state_arrays()
-
-    def t(x: torch.Tensor) -> np.ndarray:
-        return x.detach().cpu().numpy().copy()
-
-    return {
-        "version": int(hmap.version),
-        "tsdf_config": hmap.tsdf_config,
-        "tsdf": {k: v for k, v in tsdf.items()},
-        "semantics": {"arrays": sem.arrays(), "dim": sem.dim, "min_growth": sem.min_growth},
-        "gaussians": {
-            "device": str(g.device),
-            "params": {k: t(g.params[k]) for k in PARAMS},
-            "exp_avg": {k: t(g.exp_avg[k]) for k in PARAMS},
-            "exp_avg_sq": {k: t(g.exp_avg_sq[k]) for k in PARAMS},
-            "adam_steps": int(g.adam_steps),
-            "ids": t(g.ids),
-            "voxel_ids": t(g.voxel_ids),
-            "keyframes": t(g.keyframes),
-            "next_id": int(g.next_id),
-        },
-        "keyframes": list(hmap.keyframes),
-    }
+# Map state (``HybridMap.export_state`` / ``load_state``)
 
 
 def _restore_map(state: dict, path: Path, device: str | None) -> HybridMap:
+    """Rebuild a map from its saved state on ``device`` (default: the saved one, CPU when CUDA is unavailable)."""
     cfg = state["tsdf_config"]
     if not isinstance(cfg, TSDFConfig):
         raise CheckpointError(f"{path}: tsdf_config is not a TSDFConfig")
-    gs = state["gaussians"]
-    dev = device or gs["device"]
+    dev = device or state["gaussians"]["device"]
     if dev.startswith("cuda") and not torch.cuda.is_available():
         dev = "cpu"
     hmap = HybridMap(cfg, device=dev)
-    tsdf = {k: (np.asarray(v) if not isinstance(v, np.ndarray) else v) for k, v in state["tsdf"].items()}
-    hmap.tsdf.load_state_arrays(tsdf)
-    s = state["semantics"]
-    hmap.semantics.min_growth = int(s["min_growth"])
-    hmap.semantics.dim = None if s["dim"] is None else int(s["dim"])
-    arrs: SemanticArrays = s["arrays"]
-    hmap.semantics.load(arrs)
-    g = hmap.gaussians
-    tdev = g.device
-
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.array(a, copy=True)).to(tdev)
-
-    g.params = {k: t(gs["params"][k]).contiguous() for k in PARAMS}
-    g.exp_avg = {k: t(gs["exp_avg"][k]) for k in PARAMS}
-    g.exp_avg_sq = {k: t(gs["exp_avg_sq"][k]) for k in PARAMS}
-    g.adam_steps = int(gs["adam_steps"])
-    g.ids = t(gs["ids"])
-    g.voxel_ids = t(gs["voxel_ids"])
-    g.keyframes = t(gs["keyframes"])
-    g.next_id = int(gs["next_id"])
-    n = len(g)
-    for k in PARAMS:
-        for d in (g.params, g.exp_avg, g.exp_avg_sq):
-            if d[k].shape[0] != n:
-                raise CheckpointError(f"{path}: Gaussian array {k} has {d[k].shape[0]} rows, expected {n}")
-    kfs = state["keyframes"]
-    if not all(isinstance(k, KeyframeInfo) for k in kfs):
-        raise CheckpointError(f"{path}: keyframes are not KeyframeInfo records")
-    hmap.keyframes = list(kfs)
-    hmap.version = int(state["version"])
+    try:
+        hmap.load_state(state)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from None
     return hmap
 
 
@@ -278,7 +220,7 @@ def save_checkpoint(
 
     Args:
         path: target file (conventionally ``*.ogsf``); its folder must exist.
-        hmap: the map (read under its lock; the mapper may keep running afterwards).
+        hmap: the map (its state is copied under its lock; the mapper may keep running afterwards).
         mapper_config: a config dataclass (e.g. ``MapperConfig``), stored field by field and rebuilt on load.
         mapper_state: ``Mapper.state()`` (JSON-compatible values and numpy arrays).
         objects: a list of ``QueryObject`` or an ``ObjectRegistry``.
@@ -289,16 +231,14 @@ def save_checkpoint(
     """
     path = Path(path)
     enc = _Encoder()
-    with hmap.lock:
-        state = _map_state(hmap)
-        content = {
-            "map": enc.encode(state, "map"),
-            "mapper_config": enc.encode(mapper_config, "mapper_config"),
-            "mapper_state": enc.encode(mapper_state, "mapper_state"),
-            "objects": enc.encode(objects, "objects"),
-            "history": enc.encode(history, "history"),
-            "extra": enc.encode(extra, "extra"),
-        }
+    content = {
+        "map": enc.encode(hmap.export_state(), "map"),
+        "mapper_config": enc.encode(mapper_config, "mapper_config"),
+        "mapper_state": enc.encode(mapper_state, "mapper_state"),
+        "objects": enc.encode(objects, "objects"),
+        "history": enc.encode(history, "history"),
+        "extra": enc.encode(extra, "extra"),
+    }
     table: dict[str, dict] = {}
     off = 0
     for name, a in enc.arrays.items():

@@ -34,7 +34,7 @@ _SHAPES = {"means": (3,), "quats": (4,), "log_scales": (3,), "opacity_logits": (
 
 @dataclasses.dataclass
 class AdamConfig:
-    """Adam settings with GS-ICP SLAM's learning rates (DESIGN.md).
+    """Adam settings with GS-ICP SLAM's learning rates (docs/design.md).
 
     Attributes:
         lr_means: 1.6e-6 x 2.5 = 4e-6 (GS-ICP position rate scaled by its scene extent factor).
@@ -63,6 +63,23 @@ class AdamConfig:
             "opacity_logits": self.lr_opacity,
             "colors": self.lr_colors,
         }[name]
+
+
+@dataclasses.dataclass
+class GaussianRows:
+    """Raw rows of some Gaussians, captured so that an undo can write them back exactly.
+
+    Attributes:
+        ids: int64 [n] stable ids. params / exp_avg / exp_avg_sq: name -> float32 [n, ...] raw values and Adam
+        moments (see the module docstring). voxel_ids: int64 [n]. keyframes: int32 [n].
+    """
+
+    ids: np.ndarray
+    params: dict[str, np.ndarray]
+    exp_avg: dict[str, np.ndarray]
+    exp_avg_sq: dict[str, np.ndarray]
+    voxel_ids: np.ndarray
+    keyframes: np.ndarray
 
 
 def inverse_sigmoid(x: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -205,6 +222,90 @@ class GaussianMap:
                 voxel_ids=sel(self.voxel_ids).cpu().numpy().copy(),
                 keyframes=sel(self.keyframes).cpu().numpy().astype(np.int32, copy=True),
             )
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Exact capture / restore (undo) and state export / import (checkpoints)
+    def capture_rows(self, ids: np.ndarray | torch.Tensor) -> GaussianRows:
+        """Copy the raw rows (parameters, moments, links) of the present Gaussians among ``ids``."""
+        rows = self.rows_of(ids)
+
+        def c(x: torch.Tensor) -> np.ndarray:
+            return x[rows].detach().cpu().numpy().copy()
+
+        return GaussianRows(
+            ids=c(self.ids), params={k: c(self.params[k]) for k in PARAMS},
+            exp_avg={k: c(self.exp_avg[k]) for k in PARAMS}, exp_avg_sq={k: c(self.exp_avg_sq[k]) for k in PARAMS},
+            voxel_ids=c(self.voxel_ids), keyframes=c(self.keyframes),
+        )
+
+    def restore_rows(self, saved: GaussianRows) -> None:
+        """Write captured rows back bit-for-bit; Gaussians missing from the map (deleted) are re-added with their
+        ids first."""
+        if len(saved.ids) == 0:
+            return
+        present = np.isin(saved.ids, self.ids.cpu().numpy())
+        if not present.all():
+            m = ~present
+            p = saved.params
+            self.add(
+                means=p["means"][m], quats=p["quats"][m], scales=np.exp(p["log_scales"][m]),
+                opacities=1.0 / (1.0 + np.exp(-p["opacity_logits"][m].astype(np.float64))), colors=p["colors"][m],
+                voxel_ids=saved.voxel_ids[m], keyframe=saved.keyframes[m], ids=saved.ids[m],
+            )
+        rows = self.rows_of(saved.ids)
+        dev = self.device
+        with torch.no_grad():
+            for k in PARAMS:
+                self.params[k] = self.params[k].detach()
+                self.params[k][rows] = torch.from_numpy(saved.params[k]).to(dev)
+                self.exp_avg[k][rows] = torch.from_numpy(saved.exp_avg[k]).to(dev)
+                self.exp_avg_sq[k][rows] = torch.from_numpy(saved.exp_avg_sq[k]).to(dev)
+        self.voxel_ids[rows] = torch.from_numpy(saved.voxel_ids).to(dev)
+        self.keyframes[rows] = torch.from_numpy(saved.keyframes).to(dev)
+
+    def export_state(self) -> dict:
+        """Numpy copies of everything (raw parameters, Adam moments and step count, ids, links, ``next_id``)."""
+
+        def t(x: torch.Tensor) -> np.ndarray:
+            return x.detach().cpu().numpy().copy()
+
+        return {
+            "device": str(self.device),
+            "params": {k: t(self.params[k]) for k in PARAMS},
+            "exp_avg": {k: t(self.exp_avg[k]) for k in PARAMS},
+            "exp_avg_sq": {k: t(self.exp_avg_sq[k]) for k in PARAMS},
+            "adam_steps": int(self.adam_steps),
+            "ids": t(self.ids),
+            "voxel_ids": t(self.voxel_ids),
+            "keyframes": t(self.keyframes),
+            "next_id": int(self.next_id),
+        }
+
+    def import_state(self, state: dict) -> None:
+        """Replace everything with an :meth:`export_state` dict (copied onto this map's device; ``state["device"]``
+        is ignored).
+
+        Raises:
+            ValueError: the arrays disagree on the number of rows.
+        """
+        dev = self.device
+
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.array(a, copy=True)).to(dev)
+
+        self.params = {k: t(state["params"][k]).contiguous() for k in PARAMS}
+        self.exp_avg = {k: t(state["exp_avg"][k]) for k in PARAMS}
+        self.exp_avg_sq = {k: t(state["exp_avg_sq"][k]) for k in PARAMS}
+        self.adam_steps = int(state["adam_steps"])
+        self.ids = t(state["ids"])
+        self.voxel_ids = t(state["voxel_ids"])
+        self.keyframes = t(state["keyframes"])
+        self.next_id = int(state["next_id"])
+        n = len(self)
+        for k in PARAMS:
+            for d in (self.params, self.exp_avg, self.exp_avg_sq):
+                if d[k].shape[0] != n:
+                    raise ValueError(f"Gaussian array {k} has {d[k].shape[0]} rows, expected {n}")
 
     # ------------------------------------------------------------------------------------------------------------
     # Optimisation

@@ -2,7 +2,14 @@
 
 Every mutation goes through a method of :class:`HybridMap` under its re-entrant lock and bumps ``version``;
 readers (query engine, viewer, exporters) call :meth:`HybridMap.snapshot`, which copies what they need under the
-lock and returns frozen numpy arrays.
+lock and returns frozen numpy arrays. A caller that needs several reads to agree (e.g. Gaussian centres and their
+voxel links) groups them in ``with hmap.read():``; a group of writes that must appear as one change goes in
+``with hmap.mutate():`` (one ``version`` bump at the end).
+
+Lock order (outermost first): the viewer's edit lock (app) -> the :class:`~opengs_fusion.edit.history.Editor`
+(which takes no lock of its own, so its callers serialise it) -> the map lock. The map lock is re-entrant and
+innermost: code holding it takes no other lock and makes no callbacks (rendering and the loss inside an
+optimisation iteration are pure functions of tensors), so it can never wait on a lock taken in the opposite order.
 """
 
 from __future__ import annotations
@@ -14,11 +21,11 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from opengs_fusion.map.gaussians import GaussianMap
-from opengs_fusion.map.semantic_store import SemanticVoxelStore
+from opengs_fusion.map.gaussians import AdamConfig, GaussianMap, GaussianRows
+from opengs_fusion.map.semantic_store import SemanticPatch, SemanticVoxelStore
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume, VoxelLookup
-from opengs_fusion.map.voxels import voxel_centers, voxel_ids
+from opengs_fusion.map.voxels import transformed_voxel_ids, voxel_ids
 
 
 class HybridMap:
@@ -35,7 +42,8 @@ class HybridMap:
         self.semantics = SemanticVoxelStore()
         self.gaussians = GaussianMap(device)
         self.keyframes: list[KeyframeInfo] = []
-        self.lock = threading.RLock()
+        self._lock = threading.RLock()
+        self._mutating = 0  # depth of nested mutate() groups (under the lock)
         self.version = 0
 
     @property
@@ -43,11 +51,24 @@ class HybridMap:
         return self.tsdf_config.voxel_size
 
     @contextmanager
-    def mutate(self) -> Iterator[HybridMap]:
-        """Hold the lock for a group of changes; bumps ``version`` once at the end."""
-        with self.lock:
+    def read(self) -> Iterator[HybridMap]:
+        """Hold the lock for a group of reads that must see one state; yields the map. Changes nothing."""
+        with self._lock:
             yield self
-            self.version += 1
+
+    @contextmanager
+    def mutate(self) -> Iterator[HybridMap]:
+        """Hold the lock for a group of changes; yields the map. ``version`` is bumped once when the outermost
+        group ends without an exception (writes nested inside it, e.g. :meth:`remove_gaussians` within an edit,
+        add no bumps of their own)."""
+        with self._lock:
+            self._mutating += 1
+            try:
+                yield self
+            finally:
+                self._mutating -= 1
+            if self._mutating == 0:
+                self.version += 1
 
     # ------------------------------------------------------------------------------------------------------------
     # Writes (the mapper and the edit module)
@@ -62,15 +83,6 @@ class HybridMap:
             self.keyframes.append(info)
             return len(self.keyframes) - 1
 
-    def lookup(self, points: np.ndarray) -> VoxelLookup:
-        """TSDF value (metres) and weight at points (world, metres)."""
-        with self.lock:
-            return self.tsdf.lookup(points)
-
-    def voxel_ids(self, points: np.ndarray) -> np.ndarray:
-        """Stable int64 ids of the voxels containing points."""
-        return voxel_ids(points, self.voxel_size)
-
     def fuse_semantics(self, vox: np.ndarray, embeddings: np.ndarray, confidences: np.ndarray) -> int:
         """Eq. (4) for many (voxel, embedding, confidence) triples; returns new semantic voxels."""
         with self.mutate():
@@ -83,31 +95,70 @@ class HybridMap:
         with self.mutate():
             return self.semantics.fuse_regions(vox, regions, confidences, region_embeddings)
 
+    def add_gaussians(
+        self,
+        means: np.ndarray,
+        quats: np.ndarray,
+        scales: np.ndarray,
+        opacities: np.ndarray,
+        colors: np.ndarray,
+        voxel_ids: np.ndarray,
+        keyframe: int,
+    ) -> torch.Tensor:
+        """Append Gaussians in activated form with fresh ids (see :meth:`GaussianMap.add`); returns int64 [M] ids."""
+        with self.mutate():
+            return self.gaussians.add(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
+                                      voxel_ids=voxel_ids, keyframe=keyframe)
+
+    def keep_gaussians(self, keep: np.ndarray | torch.Tensor) -> int:
+        """Keep only the rows where ``keep`` (bool [N], current row order) is True; returns the number removed.
+
+        Row order is only stable while the lock is held: compute ``keep`` and call this inside one ``mutate()``.
+        """
+        with self.mutate():
+            return self.gaussians.keep(keep)
+
+    def trainable_gaussians(self) -> dict[str, torch.Tensor]:
+        """Make the raw parameters autograd leaves and return the differentiable activated ones (see
+        :meth:`GaussianMap.activated`). One optimisation iteration runs inside one ``mutate()``: this, the forward
+        and backward pass, then :meth:`adam_step`."""
+        with self.mutate():
+            self.gaussians.leaf_params()
+            return self.gaussians.activated()
+
+    def adam_step(self, config: AdamConfig) -> None:
+        """One Adam step on the Gaussians' raw parameters from their gradients (clears them)."""
+        with self.mutate():
+            self.gaussians.adam_step(config)
+
     # ------------------------------------------------------------------------------------------------------------
     # Edits on Gaussians by stable id
-    def gaussian_rows(self, ids: np.ndarray) -> torch.Tensor:
-        with self.lock:
-            return self.gaussians.rows_of(ids)
+    def rekey_voxels(
+        self, vox: np.ndarray, A: np.ndarray, t: np.ndarray, pivot: np.ndarray | None = None
+    ) -> np.ndarray:
+        """int64 [P]: where :meth:`transform_gaussians` re-keys each voxel (the voxel of its moved centre)."""
+        return transformed_voxel_ids(vox, A, t, pivot, self.voxel_size)
 
     def transform_gaussians(
         self, ids: np.ndarray, A: np.ndarray, t: np.ndarray, pivot: np.ndarray | None = None
-    ) -> None:
+    ) -> np.ndarray:
         """Apply x' = A (x - pivot) + pivot + t to the Gaussians with these stable ids and carry their semantics.
 
         The semantic voxels that only these Gaussians link to move with them (their embeddings are re-keyed to the
         voxels of the moved centres), so a later query finds the object where it now is.
+
+        Returns:
+            int64 [n] the new voxel links of the moved Gaussians (those present among ``ids``, in row order).
         """
         with self.mutate():
             rows = self.gaussians.rows_of(ids)
             if rows.numel() == 0:
-                return
+                return np.zeros(0, np.int64)
             old_vox = self.gaussians.voxel_ids[rows].cpu().numpy()
             self.gaussians.transform_rows(rows, A, t, pivot)
             # Links follow the transformed voxel centres, so a Gaussian and its embedding stay together.
             src = np.unique(old_vox)
-            c = voxel_centers(src, self.voxel_size)
-            pv = np.zeros(3) if pivot is None else np.asarray(pivot, np.float64)
-            dst = voxel_ids((c - pv) @ np.asarray(A, np.float64).T + pv + np.asarray(t, np.float64), self.voxel_size)
+            dst = self.rekey_voxels(src, A, t, pivot)
             exclusive = self._exclusive_voxels(rows, src)
             # voxels only this object links to move; voxels shared with other Gaussians are copied
             self.semantics.move(src[exclusive], dst[exclusive])
@@ -116,6 +167,7 @@ class HybridMap:
                 self.semantics.fuse(dst[~exclusive][found], emb[found], conf[found])
             new_links = dst[np.searchsorted(src, old_vox)]
             self.gaussians.voxel_ids[rows] = torch.as_tensor(new_links, device=self.gaussians.device)
+            return new_links
 
     def remove_gaussians(self, ids: np.ndarray) -> GaussianArrays:
         """Delete Gaussians by stable id (and the semantic voxels no other Gaussian links to).
@@ -143,10 +195,72 @@ class HybridMap:
         return ~np.isin(vox, other_vox)
 
     # ------------------------------------------------------------------------------------------------------------
+    # Exact capture / restore (undo)
+    def capture_rows(self, ids: np.ndarray) -> GaussianRows:
+        """Copy the raw rows (parameters, Adam moments, links) of the present Gaussians among stable ``ids``."""
+        with self._lock:
+            return self.gaussians.capture_rows(ids)
+
+    def capture_semantics(self, vox: np.ndarray) -> SemanticPatch:
+        """Copy the state of these semantic voxels (absent ones recorded as absent)."""
+        with self._lock:
+            return self.semantics.capture(vox)
+
+    def restore(self, rows: GaussianRows, semantics: SemanticPatch) -> None:
+        """Write captured Gaussian rows and semantic voxels back bit-for-bit (deleted Gaussians re-added with their
+        ids), as one change."""
+        with self.mutate():
+            self.gaussians.restore_rows(rows)
+            self.semantics.restore(semantics)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # State export / import (checkpoints)
+    def export_state(self) -> dict:
+        """A consistent copy of everything needed to rebuild the map: ``version``, ``tsdf_config``, ``tsdf``
+        (block arrays), ``semantics``, ``gaussians`` (see :meth:`GaussianMap.export_state`) and ``keyframes``."""
+        with self._lock:
+            return {
+                "version": int(self.version),
+                "tsdf_config": self.tsdf_config,
+                "tsdf": dict(self.tsdf.state_arrays()),
+                "semantics": self.semantics.export_state(),
+                "gaussians": self.gaussians.export_state(),
+                "keyframes": list(self.keyframes),
+            }
+
+    def load_state(self, state: dict) -> None:
+        """Replace the contents with an :meth:`export_state` dict (``version`` included). The map must have been
+        built with ``state["tsdf_config"]``; the Gaussians go to this map's device.
+
+        Raises:
+            ValueError: the Gaussian arrays disagree on the number of rows, or a keyframe is not a KeyframeInfo.
+        """
+        kfs = list(state["keyframes"])
+        if not all(isinstance(k, KeyframeInfo) for k in kfs):
+            raise ValueError("keyframes are not KeyframeInfo records")
+        with self._lock:
+            tsdf = {k: (np.asarray(v) if not isinstance(v, np.ndarray) else v) for k, v in state["tsdf"].items()}
+            self.tsdf.load_state_arrays(tsdf)
+            self.semantics.import_state(state["semantics"])
+            self.gaussians.import_state(state["gaussians"])
+            self.keyframes = kfs
+            self.version = int(state["version"])
+
+    # ------------------------------------------------------------------------------------------------------------
     # Reads
+    def lookup(self, points: np.ndarray, interpolate: bool = False) -> VoxelLookup:
+        """TSDF value (metres) and weight at points (float [P, 3], world, metres); trilinear when ``interpolate``
+        (see :meth:`TSDFVolume.lookup`)."""
+        with self._lock:
+            return self.tsdf.lookup(points, interpolate=interpolate)
+
+    def voxel_ids(self, points: np.ndarray) -> np.ndarray:
+        """Stable int64 ids of the voxels containing points."""
+        return voxel_ids(points, self.voxel_size)
+
     def snapshot(self, *, semantics: bool = True, keyframes: bool = True) -> MapSnapshot:
         """A consistent copy. ``semantics=False`` / ``keyframes=False`` skip those parts (cheap viewer updates)."""
-        with self.lock:
+        with self._lock:
             g = self.gaussians.to_arrays()
             s = (
                 self.semantics.arrays()
@@ -164,7 +278,7 @@ class HybridMap:
 
     def stats(self) -> dict[str, int]:
         """Counts for progress displays."""
-        with self.lock:
+        with self._lock:
             return {
                 "frames": self.tsdf.frames_integrated,
                 "keyframes": len(self.keyframes),
@@ -175,6 +289,6 @@ class HybridMap:
             }
 
     def extract_mesh(self, weight_threshold: float = 1.0):  # -> open3d.geometry.TriangleMesh
-        with self.lock:
+        """Marching-cubes mesh of the TSDF (voxels with weight >= ``weight_threshold``)."""
+        with self._lock:
             return self.tsdf.extract_mesh(weight_threshold)
-

@@ -8,11 +8,28 @@ below 12.5 %.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 from scipy import sparse
 
 from opengs_fusion.map.snapshot import SemanticArrays
+
+
+@dataclasses.dataclass
+class SemanticPatch:
+    """The state of some semantic voxels, captured so that an undo can put them back exactly.
+
+    Attributes:
+        voxel_ids: int64 [m] the voxels involved. found: bool [m] whether each had an embedding.
+        embeddings: float16 [m, D] (zeros where not found). confidences: float32 [m].
+    """
+
+    voxel_ids: np.ndarray
+    found: np.ndarray
+    embeddings: np.ndarray
+    confidences: np.ndarray
 
 
 class SemanticVoxelStore:
@@ -200,6 +217,28 @@ class SemanticVoxelStore:
         found, emb, conf = self.get(old_ids)
         self.remove(np.asarray(old_ids)[found])
         self.fuse(np.asarray(new_ids)[found], emb[found], conf[found])
+
+    def capture(self, voxel_ids: np.ndarray) -> SemanticPatch:
+        """Copy the state of these voxels (duplicates merged; absent ones recorded as absent)."""
+        vox = np.unique(np.asarray(voxel_ids, np.int64))
+        found, emb, conf = self.get(vox)
+        return SemanticPatch(voxel_ids=vox, found=found, embeddings=emb, confidences=conf)
+
+    def restore(self, patch: SemanticPatch) -> None:
+        """Put captured voxels back exactly as they were (those absent then are removed)."""
+        self.remove(patch.voxel_ids)
+        if patch.found.any():
+            self.fuse(patch.voxel_ids[patch.found], patch.embeddings[patch.found], patch.confidences[patch.found])
+
+    def export_state(self) -> dict:
+        """Everything needed to rebuild the store (checkpoints): ``arrays`` (a copy), ``dim``, ``min_growth``."""
+        return {"arrays": self.arrays(), "dim": self.dim, "min_growth": self.min_growth}
+
+    def import_state(self, state: dict) -> None:
+        """Replace the contents with an :meth:`export_state` dict."""
+        self.min_growth = int(state["min_growth"])
+        self.dim = None if state["dim"] is None else int(state["dim"])
+        self.load(state["arrays"])
 
     def arrays(self) -> SemanticArrays:
         """A copy of the store, rows ordered by ascending voxel id."""

@@ -53,3 +53,17 @@ def voxel_ids(points: np.ndarray, voxel_size: float) -> np.ndarray:
 def voxel_centers(ids: np.ndarray, voxel_size: float) -> np.ndarray:
     """float64 [P, 3] world centres (metres) of voxel ids."""
     return unpack_ids(ids).astype(np.float64) * voxel_size
+
+
+def transformed_voxel_ids(
+    ids: np.ndarray, A: np.ndarray, t: np.ndarray, pivot: np.ndarray | None, voxel_size: float
+) -> np.ndarray:
+    """int64 [P]: the voxel of each voxel centre moved by x' = A (x - pivot) + pivot + t (how edits re-key voxels).
+
+    Args:
+        ids: int64 [P] voxel ids. A: [3, 3] linear part, world frame. t: [3] translation, metres.
+        pivot: [3] point the linear part acts about, metres (origin if None). voxel_size: metres.
+    """
+    c = voxel_centers(ids, voxel_size)
+    pv = np.zeros(3) if pivot is None else np.asarray(pivot, np.float64)
+    return voxel_ids((c - pv) @ np.asarray(A, np.float64).T + pv + np.asarray(t, np.float64), voxel_size)

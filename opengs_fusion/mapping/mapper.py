@@ -20,11 +20,12 @@ import numpy as np
 import torch
 
 from opengs_fusion.datasets.base import Frame
-from opengs_fusion.map.gaussians import AdamConfig
+from opengs_fusion.map.gaussians import AdamConfig, GaussianMap
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.snapshot import KeyframeInfo
-from opengs_fusion.map.tsdf import TSDFConfig
+from opengs_fusion.map.tsdf import TSDFConfig, VoxelLookup
 from opengs_fusion.mapping.densify import (
+    SampledPoints,
     backproject,
     count_in,
     gicp_covariances,
@@ -34,7 +35,7 @@ from opengs_fusion.mapping.densify import (
 )
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.render.api import Camera, RasterSettings
-from opengs_fusion.semantics.base import RegionExtractor
+from opengs_fusion.semantics.base import RegionExtractor, RegionSet
 
 log = logging.getLogger(__name__)
 
@@ -248,7 +249,6 @@ class Mapper:
         self.frames_seen = 0
         self._last_kf_pose: np.ndarray | None = None
         self._since_kf = 0
-        self._backend: str | None = None
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
 
@@ -282,104 +282,126 @@ class Mapper:
         return bool(np.linalg.norm(d) > c.keyframe_translation or ang > c.keyframe_rotation_deg)
 
     def _keyframe(self, frame: Frame, info: StepInfo) -> None:
-        c = self.config
-        m = self.map
+        """Paper Sec. III-C on a keyframe: densify from its depth, TSDF gate, semantic fusion (eq. 4), add
+        Gaussians, optimise on the new keyframe then the window, prune."""
         t = time.perf_counter()
         regions = self.semantics.extract(frame) if self.semantics is not None else None
         info.seconds["semantics"] = time.perf_counter() - t
-        kf = KeyframeInfo(
-            frame_index=frame.index,
-            T_wc=frame.T_wc.copy(),
-            K=frame.K.copy(),
-            width=frame.width,
-            height=frame.height,
-            depth=frame.depth.copy(),
-            region_labels=None if regions is None else regions.label_map,
-            region_embeddings=None if regions is None else regions.embeddings,
-            region_confidences=None if regions is None else regions.confidences,
-            rgb=frame.rgb.copy(),
-        )
-        kf_index = m.add_keyframe(kf)
+        kf_index = self.map.add_keyframe(_keyframe_record(frame, regions))
 
         t = time.perf_counter()
-        pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample, edge_step=c.edge_step,
-                          edge_threshold=c.edge_threshold, edge_band=c.edge_band)
-        look = m.tsdf.lookup(pts.points, interpolate=c.tsdf_trilinear)
-        gate = np.ones(len(pts), bool)
-        if c.tsdf_gating:
-            gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
-        # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
-        # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
+        pts = self._densify_samples(frame)
+        look, gate = self._tsdf_gate(pts.points)
         if regions is not None:
-            on_grid = _on_grid(pts.v, pts.u, c.downsample)
-            sp = pts.select(on_grid)
-            sgate = gate[on_grid]
-            if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
-                sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
-                sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
-                sgate = (
-                    (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
-                )
-            ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
-            vox = m.voxel_ids(sp.points[sgate][ok])
-            m.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
-            info.semantic_points = int(ok.sum())
-        # Points that fail the gate but lie near the fused surface are moved onto it (after semantic fusion, which
-        # reads the measured points only).
-        if c.tsdf_gating and c.gate_snap:
-            off = np.flatnonzero(~gate & (look.weight >= c.w_min))
-            if off.size:
-                snapped, ok = snap_to_surface(functools.partial(m.tsdf.lookup, interpolate=c.tsdf_trilinear),
-                                              pts.points[off], frame.T_wc[:3, 3], c.tsdf.truncation,
-                                              c.tsdf.voxel_size / 5, c.w_min)
-                idx = off[ok]
-                pts.points[idx] = snapped[ok]
-                pts.z[idx] = ((snapped[ok] - frame.T_wc[:3, 3]) @ frame.T_wc[:3, :3])[:, 2].astype(np.float32)
-                gate[idx] = True
-                info.snapped = int(idx.size)
+            info.semantic_points = self._fuse_semantics(frame, regions, pts, gate)
+        info.snapped = self._snap_to_surface(frame, pts, look, gate)
         info.rejected_gate = int((~gate).sum())
-        cand = pts.select(gate)
-        # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
-        near: dict = {}  # the footprint-limited neighbourhood (knn_radius), or a plain kNN
-        if c.knn_radius is not None:
-            near = {"footprint": pts.footprint(frame.K[0, 0]), "radius": c.knn_radius,
-                    "camera_center": frame.T_wc[:3, 3]}
-        R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
-                                        factor=c.scale_factor, **near)
-        R_c, s_c = R_all[gate], s_all[gate]
-        with m.lock:
-            existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
-            existing_vox = m.gaussians.voxel_ids.cpu().numpy()
-        free = overlap_mask(cand.points, existing, c.overlap_m)
-        vox = m.voxel_ids(cand.points)
-        keep = free & per_voxel_cap(vox, count_in(existing_vox, vox), c.max_per_voxel)
-        info.rejected_overlap = int((~keep).sum())
-        if keep.any():
-            quats = _rotmats_to_quats(R_c[keep])
-            with m.mutate():
-                m.gaussians.add(
-                    means=cand.points[keep].astype(np.float32),
-                    quats=quats,
-                    scales=s_c[keep],
-                    opacities=np.full(int(keep.sum()), c.init_opacity, np.float32),
-                    colors=cand.colors[keep],
-                    voxel_ids=vox[keep],
-                    keyframe=kf_index,
-                )
-        info.added = int(keep.sum())
+        info.added, info.rejected_overlap = self._add_gaussians(frame, pts, gate, kf_index)
         info.seconds["densify"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        first = 0 if c.window_size is None else max(0, len(m.keyframes) - c.window_size)
-        window = list(range(first, len(m.keyframes)))
-        schedule = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
-        scales = [1] * c.iters_new + [c.window_scale] * c.iters_window
-        info.loss = self.optimise(schedule, scales)
+        info.loss = self.optimise(*self._schedule(kf_index))
         info.seconds["optimise"] = time.perf_counter() - t
 
         t = time.perf_counter()
         info.pruned = self.prune()
         info.seconds["prune"] = time.perf_counter() - t
+
+    def _densify_samples(self, frame: Frame, step: int | None = None) -> SampledPoints:
+        """Back-project every ``step``-th pixel of the keyframe's depth (default ``downsample``, plus the finer
+        ``edge_step`` samples along depth discontinuities) to world points."""
+        c = self.config
+        if step is not None:
+            return backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, step)
+        return backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample, edge_step=c.edge_step,
+                           edge_threshold=c.edge_threshold, edge_band=c.edge_band)
+
+    def _tsdf_gate(self, points: np.ndarray) -> tuple[VoxelLookup, np.ndarray]:
+        """The TSDF gate: (lookup at ``points`` (float [P, 3], world metres), bool [P] |phi| <= gamma and weight >=
+        w_min; all True when gating is off)."""
+        c = self.config
+        look = self.map.lookup(points, interpolate=c.tsdf_trilinear)
+        if not c.tsdf_gating:
+            return look, np.ones(len(points), bool)
+        return look, (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
+
+    def _fuse_semantics(self, frame: Frame, regions: RegionSet, pts: SampledPoints, gate: np.ndarray) -> int:
+        """Eq. (4): every gated point of the regular grid carries its pixel's region embedding into its voxel (the
+        extra edge samples sit on silhouettes, where a region's pixels are the least reliable). Returns the number
+        of points fused."""
+        c = self.config
+        on_grid = _on_grid(pts.v, pts.u, c.downsample)
+        sp, sgate = pts.select(on_grid), gate[on_grid]
+        if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
+            sp = self._densify_samples(frame, c.semantic_downsample)
+            sgate = self._tsdf_gate(sp.points)[1]
+        ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
+        vox = self.map.voxel_ids(sp.points[sgate][ok])
+        self.map.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
+        return int(ok.sum())
+
+    def _snap_to_surface(self, frame: Frame, pts: SampledPoints, look: VoxelLookup, gate: np.ndarray) -> int:
+        """Move observed points that fail the gate onto a TSDF zero crossing within one truncation along their
+        camera ray (``gate_snap``; after semantic fusion, which reads the measured points only). Updates ``pts``
+        (points, z) and ``gate`` in place; returns the number snapped."""
+        c = self.config
+        if not (c.tsdf_gating and c.gate_snap):
+            return 0
+        off = np.flatnonzero(~gate & (look.weight >= c.w_min))
+        if not off.size:
+            return 0
+        snapped, ok = snap_to_surface(functools.partial(self.map.lookup, interpolate=c.tsdf_trilinear),
+                                      pts.points[off], frame.T_wc[:3, 3], c.tsdf.truncation, c.tsdf.voxel_size / 5,
+                                      c.w_min)
+        idx = off[ok]
+        pts.points[idx] = snapped[ok]
+        pts.z[idx] = ((snapped[ok] - frame.T_wc[:3, 3]) @ frame.T_wc[:3, :3])[:, 2].astype(np.float32)
+        gate[idx] = True
+        return int(idx.size)
+
+    def _add_gaussians(self, frame: Frame, pts: SampledPoints, gate: np.ndarray, kf_index: int) -> tuple[int, int]:
+        """Add a Gaussian for each gated point that no existing centre overlaps and whose voxel is not full, shaped
+        by its G-ICP covariance. Returns (added, rejected by overlap or the per-voxel cap)."""
+        c = self.config
+        cand = pts.select(gate)
+        R, s = self._gicp_shapes(frame, pts)
+        with self.map.read() as m:
+            existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
+            existing_vox = m.gaussians.voxel_ids.cpu().numpy()
+        vox = self.map.voxel_ids(cand.points)
+        keep = overlap_mask(cand.points, existing, c.overlap_m)
+        keep &= per_voxel_cap(vox, count_in(existing_vox, vox), c.max_per_voxel)
+        if keep.any():
+            self.map.add_gaussians(
+                means=cand.points[keep].astype(np.float32),
+                quats=_rotmats_to_quats(R[gate][keep]),
+                scales=s[gate][keep],
+                opacities=np.full(int(keep.sum()), c.init_opacity, np.float32),
+                colors=cand.colors[keep],
+                voxel_ids=vox[keep],
+                keyframe=kf_index,
+            )
+        return int(keep.sum()), int((~keep).sum())
+
+    def _gicp_shapes(self, frame: Frame, pts: SampledPoints) -> tuple[np.ndarray, np.ndarray]:
+        """G-ICP (rotations [P, 3, 3], std-devs [P, 3] metres) of all sampled points, from their neighbours among
+        all of them (denser support than the gate), footprint-limited when ``knn_radius`` is set."""
+        c = self.config
+        near: dict = {}
+        if c.knn_radius is not None:
+            near = {"footprint": pts.footprint(frame.K[0, 0]), "radius": c.knn_radius,
+                    "camera_center": frame.T_wc[:3, 3]}
+        return gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
+                                factor=c.scale_factor, **near)
+
+    def _schedule(self, kf_index: int) -> tuple[list[int], list[int]]:
+        """(keyframe, render scale) per iteration: ``iters_new`` on the new keyframe at full resolution, then
+        ``iters_window`` on random keyframes of the window at 1 / ``window_scale``."""
+        c = self.config
+        n = len(self.map.keyframes)
+        window = list(range(0 if c.window_size is None else max(0, n - c.window_size), n))
+        keyframes = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
+        return keyframes, [1] * c.iters_new + [c.window_scale] * c.iters_window
 
     # ------------------------------------------------------------------------------------------------------------
     def optimise(self, keyframe_indices: list[int], scales: list[int] | None = None) -> float:
@@ -400,8 +422,7 @@ class Mapper:
             with m.mutate():
                 if len(m.gaussians) == 0:
                     return loss_v
-                m.gaussians.leaf_params()
-                a = m.gaussians.activated()
+                a = m.trainable_gaussians()
                 settings = base_settings
                 if c.random_background:
                     settings = dataclasses.replace(settings, background=tuple(float(x) for x in self.rng.random(3)))
@@ -419,7 +440,7 @@ class Mapper:
                                 self.skipped_iterations)
                     continue
                 loss.backward()
-                m.gaussians.adam_step(c.adam)
+                m.adam_step(c.adam)
                 loss_v = float(loss.detach())
         return loss_v
 
@@ -432,7 +453,8 @@ class Mapper:
             return hit
         from opengs_fusion.render.rasterize import camera_from
 
-        kf = self.map.keyframes[k]
+        with self.map.read() as m:
+            kf = m.keyframes[k]
         rgb = kf.rgb.astype(np.float32) / 255.0
         if scale == 1:
             out = (camera_from(kf.K, kf.T_wc, kf.width, kf.height), torch.from_numpy(rgb),
@@ -445,28 +467,19 @@ class Mapper:
         return out
 
     def prune(self) -> int:
-        """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent or oversized."""
+        """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent, oversized or non-finite."""
         c = self.config
-        m = self.map
-        with m.mutate():
-            g = m.gaussians
-            if len(g) == 0:
+        with self.map.mutate() as m:
+            if len(m.gaussians) == 0:
                 return 0
-            with torch.no_grad():
-                means = g.means.detach().cpu().numpy()
-                op = torch.sigmoid(g.params["opacity_logits"]).cpu().numpy()
-                smax = torch.exp(g.params["log_scales"]).max(-1).values.cpu().numpy()
-            finite = np.ones(len(g), bool)
-            with torch.no_grad():
-                for v in g.params.values():
-                    finite &= torch.isfinite(v.detach().reshape(len(g), -1)).all(1).cpu().numpy()
+            means, opacity, max_scale, finite = _prune_inputs(m.gaussians)
             if not finite.all():
                 log.warning("pruning %d Gaussians with non-finite parameters", int((~finite).sum()))
                 means = np.where(finite[:, None], means, 0.0)
-            look = m.tsdf.lookup(means, interpolate=c.tsdf_trilinear)
+            look = m.lookup(means, interpolate=c.tsdf_trilinear)
             behind = look.observed & (look.tsdf < c.theta_m)
-            bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale) | ~finite
-            return g.keep(torch.from_numpy(~bad))
+            bad = behind | (opacity < c.prune_min_opacity) | (max_scale > c.prune_max_scale) | ~finite
+            return m.keep_gaussians(~bad)
 
     def refine(self, iterations: int | None = None) -> float:
         """Global refinement over all keyframes after the last frame (random keyframe per iteration)."""
@@ -523,6 +536,37 @@ def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: i
     K2[0, 2] = (K2[0, 2] + 0.5) / s - 0.5
     K2[1, 2] = (K2[1, 2] + 0.5) / s - 0.5
     return K2, np.ascontiguousarray(c), np.ascontiguousarray(dm)
+
+
+def _keyframe_record(frame: Frame, regions: RegionSet | None) -> KeyframeInfo:
+    """The stored keyframe: copies of the frame's pose (camera-to-world), intrinsics, rgb and depth, and its
+    2D regions (label map, embeddings, confidences) when a semantic extractor gave them."""
+    return KeyframeInfo(
+        frame_index=frame.index,
+        T_wc=frame.T_wc.copy(),
+        K=frame.K.copy(),
+        width=frame.width,
+        height=frame.height,
+        depth=frame.depth.copy(),
+        region_labels=None if regions is None else regions.label_map,
+        region_embeddings=None if regions is None else regions.embeddings,
+        region_confidences=None if regions is None else regions.confidences,
+        rgb=frame.rgb.copy(),
+    )
+
+
+def _prune_inputs(g: GaussianMap) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per Gaussian (call under the map lock): centres float32 [N, 3] (world metres), opacities float32 [N],
+    largest std-dev float32 [N] (metres), and bool [N] whether every raw parameter is finite."""
+    with torch.no_grad():
+        a = g.activated()
+        means = a["means"].detach().cpu().numpy()
+        opacity = a["opacities"].cpu().numpy()
+        max_scale = a["scales"].max(-1).values.cpu().numpy()
+        finite = np.ones(len(g), bool)
+        for v in g.params.values():
+            finite &= torch.isfinite(v.detach().reshape(len(g), -1)).all(1).cpu().numpy()
+    return means, opacity, max_scale, finite
 
 
 def _on_grid(v: np.ndarray, u: np.ndarray, step: int) -> np.ndarray:

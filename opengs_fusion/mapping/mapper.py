@@ -1,4 +1,4 @@
-"""The online mapper: ``Mapper.step(frame)`` (paper Sec. III-C; DESIGN.md pipeline steps 2-6).
+"""The online mapper: ``Mapper.step(frame)`` (paper Sec. III-C; docs/design.md pipeline steps 2-6).
 
 Per frame: TSDF fusion. Per keyframe: 2D regions (when a semantic extractor is set), densification from the
 downsampled depth with G-ICP covariances, TSDF gating and overlap rejection, semantic fusion (eq. 4) of every gated
@@ -42,104 +42,67 @@ log = logging.getLogger(__name__)
 
 @dataclasses.dataclass
 class MapperConfig:
-    """Mapper settings.
+    """Mapper settings (the measurements behind the assumed defaults: docs/decisions.md, "Mapping").
 
     Attributes:
         tsdf: TSDF settings (paper: voxel 0.05 m, truncation 0.07 m).
         keyframe_every: a keyframe every N frames (paper: 10 on Replica-like data, 8 on ScanNet-like data).
-        keyframe_translation: also a keyframe when the camera moved this far (metres) since the last one
-            (assumption: 0.5; 0.3 made 57 instead of 36 keyframes on the synthetic room for +0.3 dB at 1.6x the
-            cost).
+        keyframe_translation: also a keyframe when the camera moved this far since the last one (metres;
+            assumption: 0.5; 0.3 gave +0.3 dB at 1.6x the cost).
         keyframe_rotation_deg: ... or turned this much (degrees; assumption: 30).
-        downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 4, which 320x240 input needs for
-            detail: 8 gave 29.0 dB vs 30.2 dB at 4 on the synthetic room).
-        knn: neighbours for the G-ICP covariance (10).
-        knn_radius: only neighbours within this many sampling footprints (z x stride / fx) shape a Gaussian
-            (assumption: 2.5; None = plain kNN as GS-ICP, whose far denser clouds rarely reach across a gap). At a
-            silhouette the nearest samples of a sparse grid may lie on the surface behind, and a plain kNN stretches
-            the foreground Gaussian across the depth gap. Measured on the synthetic room: +0.18 dB (32.32 vs
-            32.14), and 6.8 vs 8.6 cm depth L1 before any optimisation.
-        edge_step: sample every ``edge_step``-th pixel (instead of every ``downsample``-th) within a band around
-            depth discontinuities, so that silhouettes get smaller Gaussians (assumption: 2; None = off). A Gaussian
-            blends foreground and background depth over about its own width, and at 320x240 the depth edges
-            carried half of the depth error. Measured on the synthetic room (with the defaults below): depth L1
-            1.82 -> 1.48 cm and PSNR 32.11 -> 32.85 dB for 20 % more Gaussians; a stride of 1 gave 1.46 cm and
-            33.17 dB for 70 % more.
+        downsample: densify from every k-th pixel (docs/design.md: 8-10; assumption: 4, which 320x240 input needs
+            for detail).
+        knn: neighbours for the G-ICP covariance (GS-ICP: 10).
+        knn_radius: only neighbours within this many sampling footprints (z x stride / fx) shape a Gaussian, so a
+            silhouette Gaussian is not stretched across a depth gap (assumption: 2.5; None = plain kNN as GS-ICP).
+        edge_step: sample every ``edge_step``-th pixel within a band around depth discontinuities, so silhouettes
+            get smaller Gaussians (assumption: 2; None = off).
         edge_threshold: a jump between neighbouring pixels above this is a depth discontinuity (metres;
             assumption: 0.05 = one voxel).
         edge_band: half-width of that band in pixels (None = downsample // 2 + 1).
-        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; GS-ICP
-            samples far denser, and with our sampling stride the shrunk Gaussians leave 80 % of the pixels
-            uncovered: measured on the synthetic room, 60 frames, PSNR 17.6 dB with vs 29.0 dB without).
+        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; with our
+            sparser sampling the shrunk Gaussians leave most pixels uncovered).
+        scale_factor: multiplies the initial std-devs after any shrink (assumption: 1.0 = as G-ICP gives them).
         min_scale: smallest initial std-dev, metres (assumption: 1 mm; the surface-normal axis is clamped to it).
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
-        tsdf_trilinear: read the TSDF for gating and pruning by trilinear interpolation at the point instead of the
-            value at the nearest voxel centre (assumption: on; the nearest-voxel value is off by up to half a voxel
-            diagonal, which at 5 cm voxels rejected most points of thin or small objects: measured on the
-            synthetic room, the table kept Gaussians on 18 % of its surface with nearest-voxel values).
+        tsdf_trilinear: read the TSDF for gating and pruning by trilinear interpolation instead of the nearest voxel
+            centre (assumption: on; nearest-voxel values reject most points of thin or small objects).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
-        gate_snap: a candidate that fails |phi| <= gamma but has a TSDF zero crossing within one truncation along
-            its camera ray is moved onto that crossing instead of being dropped (assumption: on). The fused surface
-            is averaged over many frames; a point off it by more than gamma is most often sensor noise on a real
-            surface (the Kinect-like sigma is 4 cm at 5 m), and dropping it leaves a hole. Ghosts behind a surface
-            (farther than a truncation) and flying pixels in free space have no crossing near them and are still
-            dropped.
+        gate_snap: a candidate that fails the gate but has a TSDF zero crossing within one truncation along its
+            camera ray is moved onto it instead of dropped (assumption: on; such points are mostly sensor noise).
         w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
-            fused first, so a higher value would discard the first keyframe).
+            fused first).
         overlap_radius: reject a new Gaussian when an existing centre is this close (metres; assumption:
             0.02 = 0.4 voxel; None = voxel / 2).
         max_per_voxel: at most M Gaussians per voxel (assumption: 16).
         prune_theta: prune Gaussians in voxels whose TSDF < theta (assumption: -truncation / 2; None = that).
-        prune_min_opacity: prune below this opacity (DESIGN: 0.005; assumption: 0.1). A nearly transparent
-            Gaussian still blocks densification around it (overlap rejection), so the hole it leaves is never
-            refilled. Measured on the synthetic room (depth weight 1.0): 63.7k instead of 75.5k Gaussians, depth L1
-            1.89 -> 1.82 cm, PSNR 32.07 -> 32.11 dB.
+        prune_min_opacity: prune below this opacity (docs/design.md: 0.005; assumption: 0.1, so that a nearly
+            transparent Gaussian does not block densification of the hole it leaves).
         prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
         iters_new: optimisation iterations on the new keyframe (assumption: 10).
-        iters_window: further iterations on random keyframes of the window (assumption: 24. On the synthetic room,
-            36 keyframes, with the other defaults: 10 + 24 gave 32.26 dB and 0.93 cm depth L1 vs 32.45 dB and
-            0.92 cm for 10 + 30, in 16 % less time; before ``edge_step`` and the depth weight, 10 + 30 gave 32.2 dB
-            vs 31.7 dB for 10 + 20).
-        window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, i.e. random
-            past keyframes as MonoGS does. Measured on the synthetic room, 57 keyframes: 32.0 dB with all vs 29.9 dB
-            with the last 12, whose older views drift as later iterations reshape shared Gaussians. Uniform draws
-            favour early keyframes, which hold most Gaussians; drawing the least-trained keyframe instead gave
-            26.7 dB vs 31.7 dB at 36 keyframes).
+        iters_window: further iterations on random keyframes of the window (assumption: 24; 30 gains 0.2 dB for
+            16 % more time).
+        window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, random past
+            keyframes as MonoGS; a short window lets older views drift).
         window_scale: the window iterations render at 1 / window_scale of the keyframe resolution against
-            block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper but
-            cost 1.4 dB on the synthetic room: the coarse targets cannot teach the fine texture).
+            block-averaged targets (assumption: 1 = full resolution; 2 is 3x cheaper but costs 1.4 dB).
         adam: learning rates (GS-ICP's).
-        random_background: render each optimisation iteration over a random uniform background colour
-            (a training-only device of NeRF / 3DGS pipelines; assumption: off). With a fixed black background a dark
-            surface can be matched by a half-transparent one, and the missing opacity then shows as missing depth
-            in eq. (2). Measured on the synthetic room: mean alpha 0.987 -> 0.997 and depth L1 7.4 -> 6.0 cm, but
-            PSNR 32.15 -> 31.85 dB and the alpha-normalised depth error 4.8 -> 5.5 cm, hence off.
-        depth_mode: rendered depth used by the depth loss (``RasterSettings.depth_mode``): "center" = each
-            Gaussian contributes the camera z of its mean (paper eq. 2 as 3DGS-SLAM systems implement it);
-            "planar" = its depth at the pixel (the ray-space conditional mean, exact for flat splats on slanted
-            surfaces). Assumption: "planar". Measured on the synthetic room (300 frames, 320x240): depth L1
-            7.42 -> 4.70 cm (alpha-normalised 4.82 -> 2.26 cm) at the same PSNR (32.15 dB), for about 8 % more
-            rasteriser time. With ``random_background`` on top: 2.82 cm, but 31.86 dB.
-        loss_l1, loss_ssim, loss_depth, depth_div: the GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + w L1(depth / 10).
-            GS-ICP (and so the paper) uses w = 0.1; assumption: w = 5.0, i.e. 0.5 per metre of depth error against
-            1.0 for the colour terms (SplaTAM weighs metric depth 1.0 against colour 0.5). With 0.1 nothing holds
-            the opacity up: the colour loss matches a partly covered surface with brighter colours, the map renders
-            a mean alpha of 0.987, and the depth of eq. (2) then misses (1 - alpha) z. Measured on the synthetic
-            room with the other defaults (10 + 30 iterations): w = 0.1 -> 4.27 cm at 33.01 dB (mean alpha 0.987),
-            1.0 -> 1.48 cm at 32.85 dB, 3.0 -> 1.01 cm at 32.58 dB, 5.0 -> 0.92
-            cm at 32.45 dB (mean alpha 0.9994).
+        random_background: render each optimisation iteration over a random background colour (assumption: off;
+            it raises opacity but costs PSNR and normalised depth error).
+        depth_mode: rendered depth of the depth loss (``RasterSettings.depth_mode``): "center" = camera z of each
+            mean (paper eq. 2 as 3DGS-SLAM systems implement it), "planar" = each splat's depth at the pixel
+            (assumption: "planar"; lower depth error at the same PSNR).
+        loss_l1, loss_ssim, loss_depth, depth_div: the GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + w L1(depth / 10)
+            (paper / GS-ICP: w = 0.1; assumption: w = 5.0, which holds the opacity up so eq. 2 depth is right).
         loss_alpha: weight of an extra opacity term, the mean of (1 - alpha) over pixels with depth (not in the
-            paper; assumption: 0 = off). Measured on the synthetic room with planar depth, w = 0.1 and neither
-            ``knn_radius`` nor ``edge_step``: 0.1 gives mean alpha
-            0.9965 and depth L1 3.04 cm at 32.01 dB (vs 0.9872, 4.70 cm, 32.15 dB). For comparison, raising the
-            paper's depth weight tenfold (``loss_depth`` 1.0) gives 1.92 cm at 31.98 dB.
-        render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
+            paper; assumption: 0 = off).
+        render_backend: rasteriser backend ("auto" = gsplat on CUDA, the C++ one on CPU, torch as fallback).
         semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
         refine_iterations: iterations of the optional global refinement over all keyframes after the last frame
-            (paper follows MonoGS/GSFusion; 0 = off).
-        seed: seed of the keyframe sampling (determinism, resumable).
-        device: torch device for the Gaussians.
+            (paper follows MonoGS/GSFusion; assumption: 0 = off).
+        seed: seed of the keyframe sampling (0; determinism, resumable runs).
+        device: torch device for the Gaussians ("cpu"; "cuda" where available).
     """
 
     tsdf: TSDFConfig = dataclasses.field(default_factory=TSDFConfig)

@@ -65,6 +65,10 @@ def _undo_entry(hmap: HybridMap, registry: ObjectRegistry, entry: HistoryEntry) 
 class Editor:
     """Applies edit ops to a map and its object registry, with undo/redo.
 
+    Takes no lock of its own: a caller with other threads (the viewer) serialises ``apply`` / ``undo`` / ``redo``
+    under its edit lock, and every map change happens inside ``HybridMap.mutate()`` (lock order: app edit lock ->
+    editor -> map lock).
+
     Args:
         hmap: the map (all changes go through its lock).
         registry: the scene's objects.

@@ -1,4 +1,4 @@
-"""Gaussian densification from a keyframe's depth (paper Sec. III-C.2, DESIGN.md step 4).
+"""Gaussian densification from a keyframe's depth (paper Sec. III-C.2, docs/design.md step 4).
 
 Pure functions: back-projection of a downsampled depth image (denser along depth discontinuities), G-ICP-style
 covariances from the k nearest neighbours, and the TSDF / overlap gates.

@@ -93,12 +93,17 @@ def build() -> tuple[HybridMap, Mapper, float]:
     m = surface_points(N_GAUSS, rng)
     q = rng.normal(size=(N_GAUSS, 4)).astype(np.float32)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    h.gaussians.add(m, q, rng.uniform(0.01, 0.05, (N_GAUSS, 3)), np.full(N_GAUSS, 0.5), rng.uniform(0, 1, (N_GAUSS, 3)),
-                    h.voxel_ids(m), rng.integers(0, KEYFRAMES, N_GAUSS).astype(np.int32))
-    for k in PARAMS:
-        h.gaussians.exp_avg[k] = torch.randn_like(h.gaussians.params[k])
-        h.gaussians.exp_avg_sq[k] = torch.rand_like(h.gaussians.params[k])
-    h.gaussians.adam_steps = 600
+    with h.mutate():
+        h.add_gaussians(m, q, rng.uniform(0.01, 0.05, (N_GAUSS, 3)), np.full(N_GAUSS, 0.5),
+                        rng.uniform(0, 1, (N_GAUSS, 3)), h.voxel_ids(m),
+                        rng.integers(0, KEYFRAMES, N_GAUSS).astype(np.int32))
+        # Adam moments of a map that has been optimised for a while (the checkpoint stores them)
+        state = h.gaussians.export_state()
+        for k in PARAMS:
+            state["exp_avg"][k] = rng.standard_normal(state["params"][k].shape).astype(np.float32)
+            state["exp_avg_sq"][k] = rng.uniform(0, 1, state["params"][k].shape).astype(np.float32)
+        state["adam_steps"] = 600
+        h.gaussians.import_state(state)
     sp = surface_points(200_000, rng)
     h.fuse_semantics(h.voxel_ids(sp), rng.normal(size=(len(sp), D)).astype(np.float16), np.ones(len(sp)))
     mapper.frames_seen = FRAMES

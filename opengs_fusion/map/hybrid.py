@@ -103,7 +103,7 @@ class HybridMap:
         opacities: np.ndarray,
         colors: np.ndarray,
         voxel_ids: np.ndarray,
-        keyframe: int,
+        keyframe: int | np.ndarray,
     ) -> torch.Tensor:
         """Append Gaussians in activated form with fresh ids (see :meth:`GaussianMap.add`); returns int64 [M] ids."""
         with self.mutate():

@@ -21,16 +21,8 @@ import viser
 from app.colormaps import apply_turbo
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.voxels import voxel_centers
-from opengs_fusion.query import (
-    OfflineJudge,
-    OpenAIJudge,
-    OpenAIJudgeConfig,
-    QueryCancelled,
-    QueryConfig,
-    QueryEngine,
-    QueryProgress,
-    QueryResult,
-)
+from opengs_fusion.query import QueryCancelled, QueryConfig, QueryEngine, QueryProgress, QueryResult
+from opengs_fusion.query.judges import OfflineJudge, OpenAIJudge, OpenAIJudgeConfig
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)

@@ -33,7 +33,8 @@ from opengs_fusion.eval.segmentation import PointLink, evaluate_predictions, lin
 from opengs_fusion.map.snapshot import MapSnapshot  # noqa: E402
 from opengs_fusion.map.tsdf import TSDFConfig  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
-from opengs_fusion.query import OfflineJudge, OracleJudge, QueryEngine  # noqa: E402
+from opengs_fusion.query import QueryEngine  # noqa: E402
+from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
 from opengs_fusion.query.judges.base import JudgeContext  # noqa: E402
 from opengs_fusion.query.similarity import cosine_similarity, minmax, normalized_embeddings  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402

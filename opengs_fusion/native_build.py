@@ -1,13 +1,23 @@
-"""Shared helpers of the JIT-built C++ extensions (render/cpp_backend.py, query/native.py): cache keys and folders."""
+"""The JIT-built C++ extensions' one loader (render/cpp_backend.py, query/native.py): cache keys, folders, build.
+
+Each extension is compiled at first use with ``torch.utils.cpp_extension.load`` into
+``$XDG_CACHE_HOME/opengs_fusion/torch_extensions/<prefix><key>`` (default ``~/.cache/...``); the key hashes the
+sources, the compiler flags, the CPU flags of ``/proc/cpuinfo`` and the torch/Python versions, so a cached binary
+is never loaded on a CPU or a torch it was not built for. A failed build is remembered for the process.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import logging
 import os
 import platform
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 
 
 def cpu_flags() -> str:
@@ -38,3 +48,88 @@ def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
 def cache_root() -> Path:
     """``$XDG_CACHE_HOME/opengs_fusion/torch_extensions`` (default ``~/.cache/...``)."""
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "opengs_fusion" / "torch_extensions"
+
+
+@dataclasses.dataclass
+class JitExtension:
+    """One C++ extension, built (or loaded from the cache) at most once per process, thread-safe.
+
+    Attributes:
+        label: what the error message calls it ("C++ rasteriser", "native similarity").
+        module_name: prefix of the Python module name; the build key is appended.
+        dir_prefix: prefix of the cache folder name before the key ("" or e.g. "sim_").
+        csrc: folder of the sources.
+        sources: file names hashed into the key; the first one is compiled (the others are its headers).
+        cflags, ldflags: compiler and linker flags (part of the key).
+        include_csrc: add ``csrc`` to the include path (for headers next to the source).
+        disable_env: environment variable that, set to "0", disables the build (None: no such switch).
+        warn_to: logger that gets a warning "<error>; <fallback_note>" on a failed build (None: only raised).
+        fallback_note: the end of that warning (what the caller does instead).
+        module, error: the loaded module, or the reason the build failed (None until the first ``load``).
+    """
+
+    label: str
+    module_name: str
+    dir_prefix: str
+    csrc: Path
+    sources: tuple[str, ...]
+    cflags: tuple[str, ...]
+    ldflags: tuple[str, ...]
+    include_csrc: bool = False
+    disable_env: str | None = None
+    warn_to: logging.Logger | None = None
+    fallback_note: str = ""
+    module: ModuleType | None = None
+    error: str | None = None
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)
+
+    def key(self) -> str:
+        """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
+        return build_key(self.csrc, self.sources, [*self.cflags, *self.ldflags])
+
+    def build_dir(self) -> Path:
+        """Cache folder of the compiled extension for this machine."""
+        return cache_root() / f"{self.dir_prefix}{self.key()}"
+
+    def load(self) -> ModuleType:
+        """Build (first use) or load the cached extension. Raises RuntimeError with the reason on failure."""
+        with self._lock:
+            if self.module is not None:
+                return self.module
+            if self.error is not None:
+                raise RuntimeError(self.error)
+            if self.disable_env is not None and os.environ.get(self.disable_env, "1") == "0":
+                self.error = f"{self.label} disabled by {self.disable_env}=0"
+                raise RuntimeError(self.error)
+            try:
+                self.module = self._build()
+            except Exception as exc:  # compiler missing, ninja missing, build error, source missing
+                self.error = f"{self.label} build failed: {type(exc).__name__}: {str(exc).strip().splitlines()[-1:]}"
+                if self.warn_to is not None:
+                    self.warn_to.warning("%s; %s", self.error, self.fallback_note)
+                raise RuntimeError(self.error) from exc
+            return self.module
+
+    def is_available(self) -> bool:
+        """True when the extension builds (or is already built) on this machine."""
+        try:
+            self.load()
+        except RuntimeError:
+            return False
+        return True
+
+    def _build(self) -> ModuleType:
+        from torch.utils import cpp_extension
+
+        key = self.key()
+        out = self.build_dir()
+        out.mkdir(parents=True, exist_ok=True)
+        return cpp_extension.load(
+            name=f"{self.module_name}_{key}",
+            sources=[str(self.csrc / self.sources[0])],
+            extra_cflags=list(self.cflags),
+            extra_ldflags=list(self.ldflags),
+            extra_include_paths=[str(self.csrc)] if self.include_csrc else None,
+            build_directory=str(out),
+            verbose=False,
+        )

@@ -20,20 +20,16 @@ from test_query_scene import (
 
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.voxels import voxel_ids
-from opengs_fusion.query import (
-    AdaptiveConfig,
+from opengs_fusion.query import AdaptiveConfig, QueryCancelled, QueryConfig, QueryEngine, QueryProgress
+from opengs_fusion.query.clustering import dbscan_clusters
+from opengs_fusion.query.judges import (
     JudgeContext,
     JudgeDecision,
     JudgeError,
     OfflineJudge,
     OpenAIJudge,
     OpenAIJudgeConfig,
-    QueryCancelled,
-    QueryConfig,
-    QueryEngine,
-    QueryProgress,
 )
-from opengs_fusion.query.clustering import dbscan_clusters
 from opengs_fusion.query.views import score_keyframes
 
 

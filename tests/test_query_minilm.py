@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from test_query_scene import BIN_CENTERS, CHAIR_CENTER, make_room
 
-from opengs_fusion.query import OfflineJudge, QueryEngine
+from opengs_fusion.query import QueryEngine
+from opengs_fusion.query.judges import OfflineJudge
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 

@@ -13,6 +13,7 @@ from render_reference import assert_close_reference, relative_error, render_refe
 
 from opengs_fusion.render import (
     Camera,
+    GaussianInputs,
     RasterSettings,
     available_backends,
     camera_from,
@@ -210,8 +211,8 @@ def test_backend_selection_and_fallback(monkeypatch: pytest.MonkeyPatch, caplog:
     with pytest.raises(ValueError, match="backend"):
         rasterize.resolve_backend("opengl", dev)
     # A failing compiler: auto falls back to torch with one warning; an explicit "cpp" raises.
-    monkeypatch.setattr(cpp_backend, "_module", None)
-    monkeypatch.setattr(cpp_backend, "_error", "C++ rasteriser build failed: no compiler")
+    monkeypatch.setattr(cpp_backend.EXTENSION, "module", None)
+    monkeypatch.setattr(cpp_backend.EXTENSION, "error", "C++ rasteriser build failed: no compiler")
     monkeypatch.setattr(rasterize, "_warned_fallback", False)
     params = random_scene(10, seed=1)
     with caplog.at_level(logging.WARNING, logger="opengs_fusion.render.rasterize"):
@@ -403,7 +404,7 @@ def test_planar_depth_as_feature_channels(backend: str) -> None:
     direct = render(*ps, cam, PLANAR, backend=backend)
     g_direct = torch.autograd.grad((direct.depth * wd).sum(), ps[:4])
     qs = [p.clone().requires_grad_() for p in params]
-    feats = gsplat_backend.planar_depth_features(*qs[:4], cam, PLANAR)
+    feats = gsplat_backend.planar_depth_features(GaussianInputs(*qs), cam, PLANAR)
     chan = render(*qs[:4], feats, cam, PLANAR, backend=backend)
     depth = gsplat_backend.planar_depth_from_channels(chan.color, cam)
     assert_close_reference(depth, direct.depth, 1e-5, "planar depth from channels")

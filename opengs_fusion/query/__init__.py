@@ -1,6 +1,9 @@
 """Open-vocabulary 3D object queries with MLLM-assisted adaptive thresholding (paper Sec. III-D).
 
-Usage::
+Usage (the judges are exported by their own package, ``opengs_fusion.query.judges``)::
+
+    from opengs_fusion.query import QueryEngine
+    from opengs_fusion.query.judges import OpenAIJudge, OpenAIJudgeConfig
 
     engine = QueryEngine(text_encoder, judge=OpenAIJudge(OpenAIJudgeConfig(base_url=..., model=...)))
     result = engine.query(hybrid_map.snapshot(), "trash bin", mode="adaptive", on_progress=print)
@@ -14,30 +17,10 @@ MLLM, offline, oracle), ``adaptive`` (the four stages), ``objects`` (9-DoF boxes
 
 from opengs_fusion.query.adaptive import AdaptiveConfig, QueryCancelled, QueryProgress, run_adaptive
 from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult
-from opengs_fusion.query.judges import (
-    Judge,
-    JudgeContext,
-    JudgeDecision,
-    JudgeError,
-    OfflineJudge,
-    OfflineJudgeConfig,
-    OpenAIJudge,
-    OpenAIJudgeConfig,
-    OracleJudge,
-)
 from opengs_fusion.query.objects import OrientedBox, QueryObject, fit_oriented_box
 
 __all__ = [
     "AdaptiveConfig",
-    "Judge",
-    "JudgeContext",
-    "JudgeDecision",
-    "JudgeError",
-    "OfflineJudge",
-    "OfflineJudgeConfig",
-    "OpenAIJudge",
-    "OpenAIJudgeConfig",
-    "OracleJudge",
     "OrientedBox",
     "QueryCancelled",
     "QueryConfig",

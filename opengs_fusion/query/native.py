@@ -1,20 +1,17 @@
 """Native float16 similarity kernel: JIT build of ``csrc/similarity.cpp`` (cached), with a pure torch/numpy fallback.
 
-Built at first use with ``torch.utils.cpp_extension.load`` (-O3, OpenMP, -march=native) into
-``~/.cache/opengs_fusion/torch_extensions/<key>`` (``$XDG_CACHE_HOME`` respected), like the rasteriser backend
-(opengs_fusion/render/cpp_backend.py); the key hashes the source, the compiler flags, the CPU flags of
-``/proc/cpuinfo`` and the torch/Python versions. Where no compiler (or ninja) exists the build fails once, the
-reason is logged, and :func:`half_matvec` computes the same product without native code of its own
-(:func:`half_matvec_fallback`: float16 blocks widened to float32 by torch's vectorised cast, then one BLAS
-matrix-vector product per block; numpy's own float16 cast is ~10x slower). Set ``OGSF_NATIVE_SIMILARITY=0`` to
-force the fallback.
+Built at first use by the JIT loader shared with the rasteriser backend (opengs_fusion/native_build.py; -O3,
+OpenMP, -march=native) into ``~/.cache/opengs_fusion/torch_extensions/sim_<key>`` (``$XDG_CACHE_HOME`` respected);
+the key hashes the source, the compiler flags, the CPU flags of ``/proc/cpuinfo`` and the torch/Python versions.
+Where no compiler (or ninja) exists the build fails once, the reason is logged, and :func:`half_matvec` computes the
+same product without native code of its own (:func:`half_matvec_fallback`: float16 blocks widened to float32 by
+torch's vectorised cast, then one BLAS matrix-vector product per block; numpy's own float16 cast is ~10x slower).
+Set ``OGSF_NATIVE_SIMILARITY=0`` to force the fallback.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import threading
 from pathlib import Path
 from types import ModuleType
 
@@ -23,65 +20,35 @@ import numpy as np
 from opengs_fusion import native_build
 
 _LOG = logging.getLogger(__name__)
-_CSRC = Path(__file__).resolve().parent / "csrc"
-_SOURCES = ("similarity.cpp",)
-_CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno", "-fno-trapping-math"]
-_LDFLAGS = ["-fopenmp"]
 MAX_THREADS = 2
 """At most this many threads per product (assumption: the 2-core target machine; more buys nothing once the
 memory bus is saturated)."""
 FALLBACK_BLOCK_ROWS = 2048
 """Rows widened to float32 at a time on the fallback path (4 MB at D = 512: stays in cache; measured fastest)."""
 
-_lock = threading.Lock()
-_module: ModuleType | None = None
-_error: str | None = None
-
-
-def build_key() -> str:
-    """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
-    return native_build.build_key(_CSRC, _SOURCES, _CFLAGS + _LDFLAGS)
+EXTENSION = native_build.JitExtension(
+    label="native similarity",
+    module_name="ogsf_similarity",
+    dir_prefix="sim_",
+    csrc=Path(__file__).resolve().parent / "csrc",
+    sources=("similarity.cpp",),
+    cflags=("-O3", "-fopenmp", "-march=native", "-fno-math-errno", "-fno-trapping-math"),
+    ldflags=("-fopenmp",),
+    disable_env="OGSF_NATIVE_SIMILARITY",
+    warn_to=_LOG,
+    fallback_note="using the fallback path",
+)
+"""The similarity kernel's loader (cache folder ``sim_<key>``; a failed build is logged once, then the fallback)."""
 
 
 def load_extension() -> ModuleType:
-    """Build (first use) or load the cached extension. Raises RuntimeError with the reason on failure."""
-    global _module, _error
-    with _lock:
-        if _module is not None:
-            return _module
-        if _error is not None:
-            raise RuntimeError(_error)
-        if os.environ.get("OGSF_NATIVE_SIMILARITY", "1") == "0":
-            _error = "native similarity disabled by OGSF_NATIVE_SIMILARITY=0"
-            raise RuntimeError(_error)
-        try:
-            from torch.utils import cpp_extension
-
-            key = build_key()
-            out = native_build.cache_root() / f"sim_{key}"
-            out.mkdir(parents=True, exist_ok=True)
-            _module = cpp_extension.load(
-                name=f"ogsf_similarity_{key}",
-                sources=[str(_CSRC / "similarity.cpp")],
-                extra_cflags=list(_CFLAGS),
-                extra_ldflags=list(_LDFLAGS),
-                build_directory=str(out),
-                verbose=False,
-            )
-        except Exception as exc:  # compiler missing, ninja missing, build error, source missing
-            _error = f"native similarity build failed: {type(exc).__name__}: {str(exc).strip().splitlines()[-1:]}"
-            _LOG.warning("%s; using the fallback path", _error)
-            raise RuntimeError(_error) from exc
-        return _module
+    """The similarity kernel module, built at first use. Raises RuntimeError with the reason on failure."""
+    return EXTENSION.load()
 
 
 def is_available() -> bool:
-    """True when the native kernel builds (or is already built) on this machine."""
-    try:
-        load_extension()
-    except RuntimeError:
-        return False
-    return True
+    """True when the similarity kernel builds (or is already built) here and is not disabled."""
+    return EXTENSION.is_available()
 
 
 def half_matvec_fallback(rows: np.ndarray, scale: np.ndarray, q: np.ndarray) -> np.ndarray:

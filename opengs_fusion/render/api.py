@@ -28,6 +28,7 @@ Semantics shared by all backends (and checked by the tests against a float64 den
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import torch
 
@@ -48,6 +49,24 @@ class Camera:
     T_cw: torch.Tensor
     width: int
     height: int
+
+
+class GaussianInputs(NamedTuple):
+    """The per-Gaussian inputs of one render, as the backends take them (validated by ``rasterize.render``).
+
+    Attributes:
+        means: float32 [N, 3] centres, world frame, metres.
+        quats: [N, 4] rotations (w, x, y, z), world frame; normalised by the backends (differentiably).
+        scales: [N, 3] linear standard deviations along the rotated axes, metres (> 0).
+        opacities: [N] in (0, 1).
+        colors: [N, 3] per-Gaussian colour (RGB, usually [0, 1]; any 3 features blended like colour).
+    """
+
+    means: torch.Tensor
+    quats: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    colors: torch.Tensor
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,80 +1,43 @@
 """C++ CPU rasteriser backend: JIT build of ``csrc/rasterize.cpp`` (cached) and its ``torch.autograd.Function``.
 
-The extension is compiled at first use with ``torch.utils.cpp_extension.load`` (-O3, OpenMP, -march=native) into
-``~/.cache/opengs_fusion/torch_extensions/<key>``; the key hashes the sources, the compiler flags, the CPU flags of
-``/proc/cpuinfo``, the torch and Python versions, so a cached binary is never loaded on a CPU it was not built for.
+The extension is compiled at first use by the shared JIT loader (opengs_fusion/native_build.py; -O3, OpenMP,
+-march=native) into ``~/.cache/opengs_fusion/torch_extensions/<key>``; the key hashes the sources, the compiler
+flags, the CPU flags of ``/proc/cpuinfo``, the torch and Python versions, so a cached binary is never loaded on a CPU
+it was not built for.
 Set ``OGSF_RASTER_TIMING=1`` to print per-stage forward timings (project / sort / bin / raster) to stderr.
 """
 
 from __future__ import annotations
 
-import logging
-import threading
 from pathlib import Path
 from types import ModuleType
 
 import torch
 
 from opengs_fusion import native_build
-from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
+from opengs_fusion.render.api import Camera, GaussianInputs, RasterSettings, RenderOutput
 
-_LOG = logging.getLogger(__name__)
-_CSRC = Path(__file__).resolve().parent / "csrc"
-_SOURCES = ("rasterize.cpp", "raster_math.h", "ssim.h")
-_CFLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
-_LDFLAGS = ["-fopenmp"]
-
-_lock = threading.Lock()
-_module: ModuleType | None = None
-_error: str | None = None
-
-
-def build_key() -> str:
-    """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
-    return native_build.build_key(_CSRC, _SOURCES, _CFLAGS + _LDFLAGS)
-
-
-def build_dir() -> Path:
-    """Cache directory of the compiled extension for this machine."""
-    return native_build.cache_root() / build_key()
+EXTENSION = native_build.JitExtension(
+    label="C++ rasteriser",
+    module_name="ogsf_raster",
+    dir_prefix="",
+    csrc=Path(__file__).resolve().parent / "csrc",
+    sources=("rasterize.cpp", "raster_math.h", "ssim.h"),
+    cflags=("-O3", "-fopenmp", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"),
+    ldflags=("-fopenmp",),
+    include_csrc=True,
+)
+"""The rasteriser kernel's loader (cache folder ``<key>``; also serves the fused SSIM / loss of mapping/losses.py)."""
 
 
 def load_extension() -> ModuleType:
-    """Build (first use) or load the cached extension. Raises RuntimeError with the compiler's reason on failure."""
-    global _module, _error
-    with _lock:
-        if _module is not None:
-            return _module
-        if _error is not None:
-            raise RuntimeError(_error)
-        try:
-            from torch.utils import cpp_extension
-
-            key = build_key()
-            out = build_dir()
-            out.mkdir(parents=True, exist_ok=True)
-            _module = cpp_extension.load(
-                name=f"ogsf_raster_{key}",
-                sources=[str(_CSRC / "rasterize.cpp")],
-                extra_cflags=list(_CFLAGS),
-                extra_ldflags=list(_LDFLAGS),
-                extra_include_paths=[str(_CSRC)],
-                build_directory=str(out),
-                verbose=False,
-            )
-        except Exception as exc:  # compiler missing, ninja missing, build error
-            _error = f"C++ rasteriser build failed: {type(exc).__name__}: {str(exc).strip().splitlines()[-1:]}"
-            raise RuntimeError(_error) from exc
-        return _module
+    """The rasteriser (and fused loss) kernel module, built at first use. RuntimeError with the compiler's reason."""
+    return EXTENSION.load()
 
 
 def is_available() -> bool:
-    """True when the extension builds (or is already built) on this machine."""
-    try:
-        load_extension()
-    except RuntimeError:
-        return False
-    return True
+    """True when the rasteriser extension builds (or is already built) on this machine."""
+    return EXTENSION.is_available()
 
 
 def _camera_args(camera: Camera) -> tuple[list[float], list[float]]:
@@ -120,15 +83,7 @@ class _RasterizeCpp(torch.autograd.Function):
         return (*grads, None, None)
 
 
-def render_cpp(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    colors: torch.Tensor,
-    camera: Camera,
-    settings: RasterSettings,
-) -> RenderOutput:
+def render_cpp(g: GaussianInputs, camera: Camera, settings: RasterSettings) -> RenderOutput:
     """Render with the C++ kernel (inputs already validated, CPU). See ``opengs_fusion.render.api``."""
-    color, depth, alpha = _RasterizeCpp.apply(means, quats, scales, opacities, colors, camera, settings)
+    color, depth, alpha = _RasterizeCpp.apply(*g, camera, settings)
     return RenderOutput(color=color, depth=depth, alpha=alpha)

@@ -31,7 +31,7 @@ import importlib.util
 
 import torch
 
-from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
+from opengs_fusion.render.api import Camera, GaussianInputs, RasterSettings, RenderOutput
 from opengs_fusion.render.torch_backend import project
 
 _GSPLAT_CONSTANTS = {"min_alpha": 1.0 / 255.0, "t_min": 1e-4, "alpha_clamp": 0.99}
@@ -51,21 +51,15 @@ def _check_settings(settings: RasterSettings) -> None:
             )
 
 
-def planar_depth_features(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    camera: Camera,
-    settings: RasterSettings,
-) -> torch.Tensor:
+def planar_depth_features(g: GaussianInputs, camera: Camera, settings: RasterSettings) -> torch.Tensor:
     """Per-Gaussian channels (a, s_x, s_y) whose blend gives planar depth (see the module docstring).
 
-    Inputs as for ``render``. Returns float32 [N, 3] (differentiable): a_i = z_i - s_i . (mu_i - o) in metres,
-    s_i in metres / px, with o the image centre (width / 2, height / 2) px; computed by ``torch_backend.project``
-    (float64; the same clamped Jacobian and eps2d-dilated conic as every backend).
+    Inputs as for ``render`` (``g.colors`` unused). Returns float32 [N, 3] (differentiable):
+    a_i = z_i - s_i . (mu_i - o) in metres, s_i in metres / px, with o the image centre (width / 2, height / 2) px;
+    computed by ``torch_backend.project`` (float64; the same clamped Jacobian and eps2d-dilated conic as every
+    backend).
     """
-    proj = project(means, quats, scales, opacities, camera, settings)
+    proj = project(g, camera, settings)
     sx, sy = proj.slope[:, 0], proj.slope[:, 1]
     a = proj.z - sx * (proj.u - 0.5 * camera.width) - sy * (proj.v - 0.5 * camera.height)
     return torch.stack([a, sx, sy], -1).float()
@@ -80,20 +74,13 @@ def planar_depth_from_channels(channels: torch.Tensor, camera: Camera) -> torch.
     return channels[..., 0] + channels[..., 1] * px[None, :] + channels[..., 2] * py[:, None]
 
 
-def render_gsplat(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    colors: torch.Tensor,
-    camera: Camera,
-    settings: RasterSettings,
-) -> RenderOutput:
+def render_gsplat(g: GaussianInputs, camera: Camera, settings: RasterSettings) -> RenderOutput:
     """Render with gsplat on CUDA (inputs already validated and on one CUDA device). Differences: module docstring."""
     if not is_available():
         raise RuntimeError("gsplat backend needs CUDA and the 'gsplat' package (pip install gsplat)")
-    if not means.is_cuda:
-        raise ValueError(f"gsplat backend needs CUDA tensors (means is on {means.device})")
+    if not g.means.is_cuda:
+        raise ValueError(f"gsplat backend needs CUDA tensors (means is on {g.means.device})")
+    means, quats, scales, opacities, colors = g
     _check_settings(settings)
     import gsplat  # noqa: PLC0415 - optional dependency
 
@@ -102,7 +89,7 @@ def render_gsplat(
     feats = colors.float()
     bg = list(settings.background)
     if planar:
-        feats = torch.cat([feats, planar_depth_features(means, quats, scales, opacities, camera, settings)], -1)
+        feats = torch.cat([feats, planar_depth_features(g, camera, settings)], -1)
         bg = bg + [0.0, 0.0, 0.0]  # [N, 6] features, background 0 for the depth channels
     viewmats = camera.T_cw.detach().to(dev, torch.float32).reshape(1, 4, 4)
     Ks = camera.K.detach().to(dev, torch.float32).reshape(1, 3, 3)

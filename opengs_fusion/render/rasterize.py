@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from opengs_fusion.render import cpp_backend, gsplat_backend
-from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
+from opengs_fusion.render.api import Camera, GaussianInputs, RasterSettings, RenderOutput
 from opengs_fusion.render.torch_backend import render_torch
 
 _LOG = logging.getLogger(__name__)
@@ -70,13 +70,13 @@ def _check(name: str, t: object, shape: tuple[int, ...], n: int | None) -> int:
     return int(t.shape[0]) if t.dim() else 0
 
 
-def _validate(means, quats, scales, opacities, colors, camera: Camera) -> None:
-    n = _check("means", means, (-1, 3), None)
-    _check("quats", quats, (-1, 4), n)
-    _check("scales", scales, (-1, 3), n)
-    _check("opacities", opacities, (-1,), n)
-    _check("colors", colors, (-1, 3), n)
-    devs = {t.device for t in (means, quats, scales, opacities, colors)}
+def _validate(g: GaussianInputs, camera: Camera) -> None:
+    n = _check("means", g.means, (-1, 3), None)
+    _check("quats", g.quats, (-1, 4), n)
+    _check("scales", g.scales, (-1, 3), n)
+    _check("opacities", g.opacities, (-1,), n)
+    _check("colors", g.colors, (-1, 3), n)
+    devs = {t.device for t in g}
     if len(devs) > 1:
         raise ValueError(f"means, quats, scales, opacities, colors must be on one device, got {sorted(map(str, devs))}")
     if not isinstance(camera, Camera):
@@ -119,11 +119,9 @@ def render(
     """Render N 3D Gaussians into colour, depth and alpha images (differentiable w.r.t. all Gaussian inputs).
 
     Args:
-        means: float32 [N, 3] centres, world frame, metres.
-        quats: [N, 4] rotations (w, x, y, z), world frame; normalised inside (differentiably).
-        scales: [N, 3] linear standard deviations along the rotated axes, metres (> 0).
-        opacities: [N] in (0, 1).
-        colors: [N, 3] per-Gaussian colour (RGB, usually [0, 1]).
+        means, quats, scales, opacities, colors: the N Gaussians, world frame (shapes, units and conventions in
+            ``api.GaussianInputs``: float32 [N, 3] centres in metres, [N, 4] (w, x, y, z) quaternions, [N, 3]
+            standard deviations in metres, [N] opacities in (0, 1), [N, 3] RGB colours).
         camera: pinhole Camera (K in px, T_cw world-to-camera, width x height).
         settings: RasterSettings (defaults: 3DGS values).
         backend: "auto" | "cpp" | "torch" | "gsplat" (see ``api.py``).
@@ -136,15 +134,16 @@ def render(
         RuntimeError: an explicitly requested backend that cannot run here.
     """
     settings = settings or RasterSettings()
-    _validate(means, quats, scales, opacities, colors, camera)
+    g = GaussianInputs(means, quats, scales, opacities, colors)
+    _validate(g, camera)
     name = resolve_backend(backend, means.device)
     if name == "gsplat":
         from opengs_fusion.render.gsplat_backend import render_gsplat
 
-        return render_gsplat(means, quats, scales, opacities, colors, camera, settings)
+        return render_gsplat(g, camera, settings)
     if name == "cpp":
         if means.device.type != "cpu":
             raise ValueError(f"backend 'cpp' needs CPU tensors, means is on {means.device}")
         cpp_backend.load_extension()  # RuntimeError with the build failure if it cannot be built
-        return cpp_backend.render_cpp(means, quats, scales, opacities, colors, camera, settings)
-    return render_torch(means, quats, scales, opacities, colors, camera, settings)
+        return cpp_backend.render_cpp(g, camera, settings)
+    return render_torch(g, camera, settings)

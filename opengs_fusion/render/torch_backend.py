@@ -21,7 +21,8 @@ import dataclasses
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from opengs_fusion.render.api import Camera, RasterSettings, RenderOutput
+from opengs_fusion.map.gaussians import quat_to_rotmat as unit_quat_to_rotmat
+from opengs_fusion.render.api import Camera, GaussianInputs, RasterSettings, RenderOutput
 
 _CHUNK_ELEMS = 1 << 21  # assumption: ~2M (tile, gaussian, pixel) triples per chunk (~130 MB of temporaries)
 
@@ -61,28 +62,14 @@ def clamp_xy(xz: torch.Tensor, yz: torch.Tensor, fx, fy, cx, cy, W: int, H: int)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """[N, 4] quaternions (w, x, y, z), normalised here (differentiably) -> [N, 3, 3] rotations."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    ).reshape(-1, 3, 3)  # fmt: skip
+    """[N, 4] quaternions (w, x, y, z), normalised here (differentiably) -> [N, 3, 3] rotations
+    (``map.gaussians.quat_to_rotmat`` of the normalised quaternions)."""
+    return unit_quat_to_rotmat(q / q.norm(dim=-1, keepdim=True).clamp_min(1e-30))
 
 
-def project(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    camera: Camera,
-    settings: RasterSettings,
-) -> Projected:
-    """EWA projection of N Gaussians (float64). Inputs as for ``render``; see ``Projected`` for the outputs."""
+def project(g: GaussianInputs, camera: Camera, settings: RasterSettings) -> Projected:
+    """EWA projection of N Gaussians (float64; ``g.colors`` unused). See ``Projected`` for the outputs."""
+    means, quats, scales, opacities = g.means, g.quats, g.scales, g.opacities
     d64 = torch.float64
     dev = means.device
     K = camera.K.detach().to(dev, d64)
@@ -209,20 +196,12 @@ def _composite_chunk(
     return torch.cat([csum, dsum[..., None], t_final[..., None]], -1)
 
 
-def render_torch(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    colors: torch.Tensor,
-    camera: Camera,
-    settings: RasterSettings,
-) -> RenderOutput:
+def render_torch(g: GaussianInputs, camera: Camera, settings: RasterSettings) -> RenderOutput:
     """Render with pure PyTorch (inputs already validated). See ``opengs_fusion.render.api``."""
     W, H, ts = camera.width, camera.height, settings.tile_size
-    dev = means.device
+    dev = g.means.device
     f32 = torch.float32
-    proj = project(means, quats, scales, opacities, camera, settings)
+    proj = project(g, camera, settings)
     entries, offsets, ntx, nty = bin_tiles(proj, W, H, ts)
     ntiles, P = ntx * nty, ts * ts
     jj, ii = torch.meshgrid(torch.arange(ts, device=dev), torch.arange(ts, device=dev), indexing="xy")
@@ -237,7 +216,7 @@ def render_torch(
     tile_y0 = ((torch.arange(ntiles, device=dev) // ntx) * ts).to(torch.float64)
     cnt_list = counts[tiles].tolist()
     tiles_list = tiles.tolist()
-    conic32, opac32, col32, z32 = proj.conic.to(f32), opacities.to(f32), colors.to(f32), proj.z.to(f32)
+    conic32, opac32, col32, z32 = proj.conic.to(f32), g.opacities.to(f32), g.colors.to(f32), proj.z.to(f32)
     kk32 = proj.kk.to(f32)
     slope32 = proj.slope.to(f32) if settings.depth_mode == "planar" else None
     results: list[torch.Tensor] = []

@@ -207,6 +207,7 @@ def _wait_query(app: ViewerApp, req: QueryRequest) -> None:
     assert app.query.worker.completed == n + 1
 
 
+@pytest.mark.slow
 def test_app_streams_chunks_and_skips_unchanged(mapped_app: ViewerApp) -> None:
     app = mapped_app
     hm = app.current_map()
@@ -227,6 +228,7 @@ def test_app_streams_chunks_and_skips_unchanged(mapped_app: ViewerApp) -> None:
     assert app.errors == []
 
 
+@pytest.mark.slow
 def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
     app = mapped_app
     _wait_query(app, QueryRequest("chair", mode="fixed", threshold=0.6))
@@ -255,6 +257,7 @@ def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
     assert "unknown query mode" in app.query.worker.last_error
 
 
+@pytest.mark.slow
 def test_edit_commit_moves_gaussians_exactly_and_undoes(mapped_app: ViewerApp) -> None:
     app = mapped_app
     _wait_query(app, QueryRequest("chair", mode="fixed", threshold=0.6))
@@ -310,6 +313,7 @@ def test_edit_commit_moves_gaussians_exactly_and_undoes(mapped_app: ViewerApp) -
     app.objects.undo()
 
 
+@pytest.mark.slow
 def test_delete_removes_from_map_and_scene_and_undo_restores(mapped_app: ViewerApp) -> None:
     app = mapped_app
     _wait_query(app, QueryRequest("sofa", mode="fixed", threshold=0.6))
@@ -333,6 +337,7 @@ def test_delete_removes_from_map_and_scene_and_undo_restores(mapped_app: ViewerA
     assert vo.id in app.objects._frames
 
 
+@pytest.mark.slow
 def test_exports_write_readable_files(mapped_app: ViewerApp, tmp_path) -> None:
     from opengs_fusion.io.ply import read_splats_ply
 
@@ -350,6 +355,7 @@ def test_exports_write_readable_files(mapped_app: ViewerApp, tmp_path) -> None:
     assert m.stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_mesh_toggle_shows_and_hides_the_tsdf_mesh(mapped_app: ViewerApp) -> None:
     app = mapped_app
     n = len(app.current_map().extract_mesh().triangles)

@@ -31,6 +31,7 @@ from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 
 pytestmark = [
     pytest.mark.browser,
+    pytest.mark.slow,
     pytest.mark.skipif(not chromium_available(), reason="needs /usr/bin/chromium and playwright-python"),
 ]
 NOTES_SHOT = Path("/work/notes/viewer_query.png")

@@ -25,6 +25,7 @@ def _map(room: Path, out: Path, *extra: str) -> int:
                  "--iters", "4", "--keyframe-every", "5", *extra])  # fmt: skip
 
 
+@pytest.mark.slow
 def test_map_writes_mesh_checkpoint_and_summary(room_dir: Path, tmp_path: Path) -> None:
     assert _map(room_dir, tmp_path / "run", "--semantics", "oracle") == 0
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
@@ -36,6 +37,7 @@ def test_map_writes_mesh_checkpoint_and_summary(room_dir: Path, tmp_path: Path) 
     assert ck.extra["semantics"]["kind"] == "oracle" and ck.extra["semantics"]["dim"] == 384
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_map_as_an_uninterrupted_run(room_dir: Path, tmp_path: Path) -> None:
     assert _map(room_dir, tmp_path / "full") == 0
     assert _map(room_dir, tmp_path / "half", "--max-frames", "17") == 0
@@ -73,6 +75,7 @@ def test_bad_input_exits_2_with_one_line_reason(room_dir: Path, tmp_path: Path, 
     assert "Traceback" not in "\n".join(err)
 
 
+@pytest.mark.slow
 def test_an_unreadable_frame_mid_sequence_keeps_the_frames_before_it(room_dir: Path, tmp_path: Path, capsys) -> None:
     """A corrupt colour image at frame 20 stops the run with the file named, but the 20 frames before it are saved
     (checkpoint, mesh, summary) and the run can be resumed once the file is fixed."""

@@ -21,6 +21,7 @@ from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 from opengs_fusion.semantics.factory import build_extractor
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+pytestmark = pytest.mark.slow  # every test queries the mapped room (~30 s to build once)
 
 
 @pytest.fixture(scope="module")

@@ -314,6 +314,7 @@ class _LLMServer:
 SECRET = "sk-test-DO-NOT-LOG-4242"
 
 
+@pytest.mark.slow
 def test_llm_mode_good_invalid_and_non_json(monkeypatch, caplog):
     monkeypatch.setenv("OGSF_TEST_KEY", SECRET)
     caplog.set_level(logging.DEBUG)
@@ -353,6 +354,7 @@ def test_llm_mode_good_invalid_and_non_json(monkeypatch, caplog):
     assert SECRET not in caplog.text
 
 
+@pytest.mark.slow
 def test_edit_command_in_place_undo_and_errors(tmp_path, capsys):
     h, reg = build_scene()
     p = tmp_path / "map.ogsf"

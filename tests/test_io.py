@@ -242,6 +242,7 @@ def test_mesh_and_objects_exports(tmp_path):
     assert len(doc["objects"][0]["center"]) == 3 and len(doc["objects"][0]["rotation_rpy"]) == 3
 
 
+@pytest.mark.slow
 def test_export_command(tmp_path, capsys):
     h, objs = build_map()
     p = tmp_path / "map.ogsf"

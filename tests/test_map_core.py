@@ -86,6 +86,7 @@ def test_semantic_fusion_matches_hand_computed_example():
     np.testing.assert_allclose(seq.get(np.array([7]))[1].astype(np.float32), emb[:1].astype(np.float32), atol=1e-3)
 
 
+@pytest.mark.slow
 def test_semantic_store_grows_and_memory_is_proportional():
     rng = np.random.default_rng(1)
     store = SemanticVoxelStore(min_growth=1024)

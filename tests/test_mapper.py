@@ -12,6 +12,7 @@ from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 from opengs_fusion.render.api import RasterSettings
 
 
+@pytest.mark.slow
 def test_psnr_rises_monotonically_over_keyframes():
     """PSNR on a fixed set of training views rises with every keyframe (coverage grows, optimisation refines)."""
     src = SyntheticSource(SyntheticConfig(num_frames=300, width=128, height=96))
@@ -63,6 +64,7 @@ def _map_short_run(overrides: dict, settings: RasterSettings | None = None) -> V
     return evaluate_views(mapper.map, views, settings=settings)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("option", [{"random_background": True}, {"loss_alpha": 0.5}])
 def test_opacity_options_make_surfaces_opaque(option: dict) -> None:
     """Training over random backgrounds (no room for half-transparent dark surfaces) or with the (1 - alpha) term
@@ -72,6 +74,7 @@ def test_opacity_options_make_surfaces_opaque(option: dict) -> None:
     assert alpha[True] > alpha[False] + 0.002, alpha
 
 
+@pytest.mark.slow
 def test_depth_weight_and_edge_sampling_lower_the_depth_error():
     """The defaults (depth weight 5, finer samples along depth edges, footprint-limited G-ICP neighbours) render a
     depth much closer to the sensor's than the paper's weight with the plain sampling, at no cost in colour."""
@@ -83,6 +86,7 @@ def test_depth_weight_and_edge_sampling_lower_the_depth_error():
     assert ours.psnr > plain.psnr - 0.3, (ours, plain)
 
 
+@pytest.mark.slow
 def test_planar_depth_mode_fits_slanted_surfaces_better():
     """Trained and scored with per-pixel (planar) splat depth, the map's depth is closer to the sensor's than with
     the centre depth of each Gaussian, at no cost in colour."""

@@ -6,17 +6,16 @@ import threading
 
 import numpy as np
 import pytest
-from mllm_server import MLLMServer, Scripted
-from test_query_scene import (
+from hand_room import (
     VOXEL,
     FakeTextEncoder,
     class_vec,
     grid_box,
     intrinsics,
     look_at,
-    make_room,
     zbuffer,
 )
+from mllm_server import MLLMServer, Scripted
 
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.voxels import voxel_ids
@@ -31,11 +30,6 @@ from opengs_fusion.query.judges import (
     OpenAIJudgeConfig,
 )
 from opengs_fusion.query.views import score_keyframes
-
-
-@pytest.fixture(scope="module")
-def room() -> tuple[MapSnapshot, dict[str, np.ndarray]]:
-    return make_room()
 
 
 class NearestJudge:
@@ -58,8 +52,8 @@ def _iou_with_instance(rows: np.ndarray, inst: np.ndarray) -> float:
     return float((sel & gt).sum() / (sel | gt).sum())
 
 
-def test_stage1_dbscan_returns_every_bin(room) -> None:
-    snap, gt = room
+def test_stage1_dbscan_returns_every_bin(query_room) -> None:
+    snap, gt = query_room
     _, _, gsim = QueryEngine(FakeTextEncoder()).similarity(snap, "bin")
     sel = np.flatnonzero(gsim >= 0.8)
     clusters = dbscan_clusters(snap.gaussians.means[sel], 2 * VOXEL, 10)
@@ -102,8 +96,9 @@ def test_keyframe_scoring_prefers_close_unoccluded_views() -> None:
     assert 0.3 < cov[0] < 0.7
 
 
-def test_window_refinement_converges_and_reports_progress(room) -> None:
-    snap, gt = room
+@pytest.mark.slow
+def test_window_refinement_converges_and_reports_progress(query_room) -> None:
+    snap, gt = query_room
     judge = NearestJudge(0.72)
     events: list[QueryProgress] = []
     res = QueryEngine(FakeTextEncoder(), judge).query(snap, "bin", on_progress=events.append)
@@ -130,8 +125,9 @@ def test_window_refinement_converges_and_reports_progress(room) -> None:
     assert all(e.images is not None and len(e.images) == 5 for e in events if e.stage == 3)
 
 
-def test_offline_judge_beats_fixed_threshold(room) -> None:
-    snap, gt = room
+@pytest.mark.slow
+def test_offline_judge_beats_fixed_threshold(query_room) -> None:
+    snap, gt = query_room
     eng = QueryEngine(FakeTextEncoder(), OfflineJudge())
     res = eng.query(snap, "bin")
     fixed = eng.query(snap, "bin", mode="fixed")
@@ -277,8 +273,8 @@ def test_growth_is_bounded_by_max_growth() -> None:
     assert 5 <= bounded.size < 40 and np.all(line[bounded, 0] <= 0.08 + 0.1 + 1e-9)
 
 
-def test_cancel_between_steps(room) -> None:
-    snap, _ = room
+def test_cancel_between_steps(query_room) -> None:
+    snap, _ = query_room
     stop = threading.Event()
 
     def on_progress(ev: QueryProgress) -> None:
@@ -293,8 +289,9 @@ def test_cancel_between_steps(room) -> None:
         QueryEngine(FakeTextEncoder(), judge).query(snap, "bin", mode="fixed", cancel=lambda: True)
 
 
-def test_mllm_judge_through_the_engine(room, monkeypatch: pytest.MonkeyPatch) -> None:
-    snap, _ = room
+@pytest.mark.slow
+def test_mllm_judge_through_the_engine(query_room, monkeypatch: pytest.MonkeyPatch) -> None:
+    snap, _ = query_room
     monkeypatch.setenv("OGSF_TEST_KEY", "sk-engine-test")
     cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=2, num_views=2))
     with MLLMServer([Scripted(200, "3")]) as srv:
@@ -320,8 +317,9 @@ class AbstainingJudge:
         return JudgeDecision(0, abstain=True, agreement=1.0)
 
 
-def test_abstentions_do_not_drag_the_threshold_to_the_window_floor(room) -> None:
-    snap, _ = room
+@pytest.mark.slow
+def test_abstentions_do_not_drag_the_threshold_to_the_window_floor(query_room) -> None:
+    snap, _ = query_room
     cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=3, seed_floor=None))
     res = QueryEngine(FakeTextEncoder(), AbstainingJudge(), cfg).query(snap, "bin")
     # first iteration: the abstaining picks are all there is (0.5); then nothing more is learnt -> it stays 0.5

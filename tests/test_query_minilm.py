@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from test_query_scene import BIN_CENTERS, CHAIR_CENTER, make_room
+from hand_room import BIN_CENTERS, CHAIR_CENTER, make_room
 
 from opengs_fusion.query import QueryEngine
 from opengs_fusion.query.judges import OfflineJudge
@@ -33,6 +33,7 @@ def encoder() -> MiniLMEncoder:
     return MiniLMEncoder()
 
 
+@pytest.mark.slow
 def test_synonym_queries_find_the_right_objects(encoder: MiniLMEncoder) -> None:
     names = {"floor": "floor", "bin": "trash bin", "chair": "chair"}
     table = dict(zip(names, encoder.encode_text(list(names.values()))))  # region embeddings of the class names

@@ -113,6 +113,7 @@ def saturated_scene(cam: Camera) -> list[torch.Tensor]:
     return [means, quats, scales, opac, colors]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_saturated_pixels_and_alpha_clamp(backend: str) -> None:
     # Transmittance hits t_min (pixels stop) and the 0.99 alpha clamp is active in blended contributions.
@@ -184,6 +185,7 @@ def test_empty_and_all_culled(backend: str) -> None:
             assert p.grad is None or float(p.grad.abs().max()) == 0.0, name
 
 
+@pytest.mark.slow
 @pytest.mark.skipif("cpp" not in CPU_BACKENDS, reason="C++ extension does not build here")
 @pytest.mark.parametrize("depth_mode", ["center", "planar"])
 def test_cpp_matches_torch_mid_size(depth_mode: str) -> None:
@@ -284,7 +286,9 @@ def test_depth_mode_is_validated() -> None:
 
 
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
-@pytest.mark.parametrize("case", ["random", "rotated", "saturated", "clamped_jacobian", "settings"])
+@pytest.mark.parametrize(
+    "case", ["random", "rotated", pytest.param("saturated", marks=pytest.mark.slow), "clamped_jacobian", "settings"]
+)
 def test_planar_depth_matches_reference(backend: str, case: str) -> None:
     """Planar per-pixel depth z + s . (p - mu2d): forward and every gradient against the float64 reference, on scenes
     that exercise a rotated camera (W != I), t_min stops + the alpha clamp, the clamped Jacobian and non-default

@@ -101,6 +101,7 @@ def test_oracle_exact_is_ground_truth(minilm: MiniLMTextEncoder) -> None:
     assert np.all(rs.label_map[0:2, 0:3] == 0)
 
 
+@pytest.mark.slow
 def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame(index=5)
     rs = oracle(minilm).extract(frame)
@@ -139,6 +140,7 @@ def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> No
     assert all(CLASSES[int(np.argmax(sims[k]))] == names[inst[k]] for k in large)
 
 
+@pytest.mark.slow
 def test_oracle_deterministic_per_seed_and_view(minilm: MiniLMTextEncoder) -> None:
     a = oracle(minilm, seed=3).extract(room_frame(index=7))
     b = oracle(minilm, seed=3).extract(room_frame(index=7))
@@ -154,6 +156,7 @@ def test_oracle_deterministic_per_seed_and_view(minilm: MiniLMTextEncoder) -> No
     assert np.mean((ea * ed).sum(1)) > np.mean((ea * ec).sum(1))
 
 
+@pytest.mark.slow
 def test_oracle_context_mixing_pulls_towards_neighbours(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame(index=1)
     quiet = dict(view_noise=0.0, bleed_px=0, atypicality=0.0, confusion=0.0)
@@ -172,6 +175,7 @@ def test_oracle_context_mixing_pulls_towards_neighbours(minilm: MiniLMTextEncode
     assert mixed.embeddings[vase].astype(np.float32) @ wall_text > plain.embeddings[vase].astype(np.float32) @ wall_text
 
 
+@pytest.mark.slow
 def test_oracle_class_spread_and_config_checks(minilm: MiniLMTextEncoder) -> None:
     ex = oracle(minilm)
     spreads = [ex.class_atypicality(c) for c in range(1, len(NAMES))]

@@ -32,23 +32,13 @@ from opengs_fusion.semantics.segment_clip import SegmentClipExtractor
 
 
 @pytest.fixture(scope="module")
-def folders(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("models")
-    return {
-        "clip": build_tiny_clip(root / "clip"),
-        "sam": build_tiny_sam(root / "sam", dynamic_batch=True),
-        "sam_static": build_tiny_sam(root / "sam_static", dynamic_batch=False),
-    }
+def clip(tiny_model_folders: dict[str, Path]) -> ClipOnnx:
+    return ClipOnnx(tiny_model_folders["clip"])
 
 
 @pytest.fixture(scope="module")
-def clip(folders: dict[str, Path]) -> ClipOnnx:
-    return ClipOnnx(folders["clip"])
-
-
-@pytest.fixture(scope="module")
-def sam(folders: dict[str, Path]) -> SamOnnx:
-    return SamOnnx(folders["sam"])
+def sam(tiny_model_folders: dict[str, Path]) -> SamOnnx:
+    return SamOnnx(tiny_model_folders["sam"])
 
 
 def make_frame() -> Frame:
@@ -113,10 +103,10 @@ def test_tokenizer_layout(clip: ClipOnnx) -> None:
     assert ids[1].tolist() == [2] + [green] * 6 + [3]  # truncated, eos kept last
 
 
-def test_batched_image_encoding_is_batch_size_invariant(folders: dict[str, Path]) -> None:
+def test_batched_image_encoding_is_batch_size_invariant(tiny_model_folders: dict[str, Path]) -> None:
     x = np.random.default_rng(2).standard_normal((7, 3, 32, 32)).astype(np.float32)
-    a = ClipOnnx(folders["clip"], batch_size=1).encode_images(x)
-    b = ClipOnnx(folders["clip"], batch_size=3).encode_images(x)
+    a = ClipOnnx(tiny_model_folders["clip"], batch_size=1).encode_images(x)
+    b = ClipOnnx(tiny_model_folders["clip"], batch_size=3).encode_images(x)
     np.testing.assert_allclose(a, b, atol=1e-6)
     assert a.shape == (7, 16)
     np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
@@ -162,14 +152,14 @@ def test_ramp_prompt_is_rejected_for_stability(sam: SamOnnx) -> None:
     assert iou[1] > 0.99
 
 
-def test_static_batch_decoder_gives_same_masks(folders: dict[str, Path], sam: SamOnnx) -> None:
+def test_static_batch_decoder_gives_same_masks(tiny_model_folders: dict[str, Path], sam: SamOnnx) -> None:
     from opengs_fusion.semantics.automask import AutoMaskConfig
 
     cfg = AutoMaskConfig(points_per_side=8)
-    static = SamOnnx(folders["sam_static"], cfg)
+    static = SamOnnx(tiny_model_folders["sam_static"], cfg)
     assert static.decoder_batch == 1
     m1, s1 = static.segment(synthetic_rgb())
-    m2, s2 = SamOnnx(folders["sam"], cfg).segment(synthetic_rgb())
+    m2, s2 = SamOnnx(tiny_model_folders["sam"], cfg).segment(synthetic_rgb())
     assert len(m1) == len(m2) >= 4
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_allclose(s1, s2, atol=1e-6)
@@ -183,8 +173,8 @@ def test_point_grid_matches_sam_layout() -> None:
 # ---------------------------------------------------------------------------------------------- extractor (SAM+CLIP)
 
 
-def test_segment_clip_extractor_end_to_end(folders: dict[str, Path]) -> None:
-    ex = build_extractor("onnx", clip_dir=folders["clip"], sam_dir=folders["sam"])
+def test_segment_clip_extractor_end_to_end(tiny_model_folders: dict[str, Path]) -> None:
+    ex = build_extractor("onnx", clip_dir=tiny_model_folders["clip"], sam_dir=tiny_model_folders["sam"])
     assert isinstance(ex, SegmentClipExtractor) and isinstance(ex, RegionExtractor)
     assert isinstance(ex.text_encoder, TextEncoder) and ex.dim == ex.text_encoder.dim == 16
     frame = make_frame()
@@ -214,14 +204,14 @@ def test_segment_clip_extractor_end_to_end(folders: dict[str, Path]) -> None:
     assert rs.confidences.dtype == np.float32
     assert np.all((rs.confidences > 0.88) & (rs.confidences <= 1.0))
     # query side through the factory: same family, same space
-    te = build_text_encoder("onnx", clip_dir=folders["clip"])
+    te = build_text_encoder("onnx", clip_dir=tiny_model_folders["clip"])
     np.testing.assert_allclose(te.encode_text(["red"]), ex.text_encoder.encode_text(["red"]), atol=1e-6)
 
 
-def test_extractor_with_no_regions(folders: dict[str, Path], clip: ClipOnnx) -> None:
+def test_extractor_with_no_regions(tiny_model_folders: dict[str, Path], clip: ClipOnnx) -> None:
     from opengs_fusion.semantics.automask import AutoMaskConfig
 
-    strict = SamOnnx(folders["sam"], AutoMaskConfig(points_per_side=4, pred_iou_thresh=1.01))
+    strict = SamOnnx(tiny_model_folders["sam"], AutoMaskConfig(points_per_side=4, pred_iou_thresh=1.01))
     rs = SegmentClipExtractor(strict, clip).extract(make_frame())
     rs.validate()
     assert rs.num_regions == 0 and rs.embeddings.shape == (0, 16) and not rs.label_map.any()
@@ -235,17 +225,17 @@ def copy_folder(src: Path, dst: Path) -> Path:
     return dst
 
 
-def test_clip_missing_file_names_it(folders: dict[str, Path], tmp_path: Path) -> None:
+def test_clip_missing_file_names_it(tiny_model_folders: dict[str, Path], tmp_path: Path) -> None:
     for name in ("tokenizer.json", "text_encoder.onnx", "config.json", "image_encoder.onnx"):
-        bad = copy_folder(folders["clip"], tmp_path / name.replace(".", "_"))
+        bad = copy_folder(tiny_model_folders["clip"], tmp_path / name.replace(".", "_"))
         (bad / name).unlink()
         with pytest.raises(ModelError, match=name.replace(".", r"\.")):
             ClipOnnx(bad)
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_clip_wrong_input_name(folders: dict[str, Path], tmp_path: Path) -> None:
-    bad = copy_folder(folders["clip"], tmp_path / "bad")
+def test_clip_wrong_input_name(tiny_model_folders: dict[str, Path], tmp_path: Path) -> None:
+    bad = copy_folder(tiny_model_folders["clip"], tmp_path / "bad")
     torch.onnx.export(TinyClipImage(16), (torch.zeros(1, 3, 32, 32),), str(bad / "image_encoder.onnx"),
                       input_names=["pixels"], output_names=["image_embeds"], dynamo=False)
     with pytest.raises(ModelError, match=r"image_encoder\.onnx.*'pixel_values'"):
@@ -258,8 +248,8 @@ def test_clip_wrong_embedding_size(tmp_path: Path) -> None:
         ClipOnnx(tmp_path / "bad")
 
 
-def test_clip_bad_config(folders: dict[str, Path], tmp_path: Path) -> None:
-    bad = copy_folder(folders["clip"], tmp_path / "bad")
+def test_clip_bad_config(tiny_model_folders: dict[str, Path], tmp_path: Path) -> None:
+    bad = copy_folder(tiny_model_folders["clip"], tmp_path / "bad")
     cfg = json.loads((bad / "config.json").read_text())
     del cfg["context_length"]
     (bad / "config.json").write_text(json.dumps(cfg))
@@ -270,8 +260,9 @@ def test_clip_bad_config(folders: dict[str, Path], tmp_path: Path) -> None:
         ClipOnnx(bad)
 
 
-def test_sam_malformed(folders: dict[str, Path], tmp_path: Path) -> None:
-    bad = copy_folder(folders["sam"], tmp_path / "nodec")
+@pytest.mark.slow
+def test_sam_malformed(tiny_model_folders: dict[str, Path], tmp_path: Path) -> None:
+    bad = copy_folder(tiny_model_folders["sam"], tmp_path / "nodec")
     (bad / "decoder.onnx").unlink()
     with pytest.raises(ModelError, match=r"decoder\.onnx"):
         SamOnnx(bad)
@@ -282,10 +273,10 @@ def test_sam_malformed(folders: dict[str, Path], tmp_path: Path) -> None:
         SamOnnx(tmp_path / "does_not_exist")
 
 
-def test_factory_needs_model_dirs(folders: dict[str, Path]) -> None:
+def test_factory_needs_model_dirs(tiny_model_folders: dict[str, Path]) -> None:
     with pytest.raises(ValueError, match="sam_dir"):
-        build_extractor("onnx", clip_dir=folders["clip"])
+        build_extractor("onnx", clip_dir=tiny_model_folders["clip"])
     with pytest.raises(ValueError, match="clip_dir"):
-        build_extractor("onnx", sam_dir=folders["sam"])
+        build_extractor("onnx", sam_dir=tiny_model_folders["sam"])
     with pytest.raises(ValueError, match="unknown extractor kind"):
         build_extractor("sam3")

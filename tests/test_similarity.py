@@ -36,7 +36,7 @@ def reference(emb16: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.where(n > 0, e @ q.astype(np.float64) / np.maximum(n, 1e-300), 0.0) / np.linalg.norm(q)
 
 
-@pytest.mark.parametrize("d", [384, 512])
+@pytest.mark.parametrize("d", [384, pytest.param(512, marks=pytest.mark.slow)])
 def test_agrees_with_float64_reference_and_keeps_rankings(d: int) -> None:
     emb, qs = fused_like(20_000, d)
     unit = normalized_embeddings(emb)
@@ -99,6 +99,7 @@ def test_native_kernel_builds_here() -> None:
     assert native.is_available()
 
 
+@pytest.mark.slow
 def test_fallback_when_no_compiler(tmp_path: Path) -> None:
     """A fresh cache and a compiler that does not exist: the build fails once, queries still answer exactly."""
     code = textwrap.dedent(

@@ -36,6 +36,7 @@ def _frames(cfg: SyntheticConfig, options: SourceOptions | None = None) -> list:
     return list(SyntheticSource(cfg, options))
 
 
+@pytest.mark.slow
 def test_same_seed_bit_identical_and_other_seed_differs() -> None:
     opts = SourceOptions(stride=50)
     a, b = _frames(SMALL, opts), _frames(SMALL, opts)
@@ -111,6 +112,7 @@ def test_objects_rest_and_do_not_interpenetrate(src: SyntheticSource) -> None:
         assert abs(b.center[0]) + 0.0 < lx / 2 and abs(b.center[1]) < ly / 2
 
 
+@pytest.mark.slow
 def test_every_object_seen_from_several_viewpoints(src: SyntheticSource) -> None:
     """Default trajectory, 100 of its 300 poses at 320x240: each object >= 100 px in >= 5 % of them."""
     n = len(src.instances) + 1

@@ -9,6 +9,7 @@ such as most of the ceiling, cannot be reconstructed by any method and are repor
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
@@ -34,6 +35,7 @@ def observed_mask(points: np.ndarray, frames, tol: float = 0.02) -> np.ndarray:
     return seen
 
 
+@pytest.mark.slow
 def test_tsdf_mesh_matches_the_synthetic_room_surface():
     src = SyntheticSource(SyntheticConfig(num_frames=100, width=160, height=120))
     frames = list(src)

@@ -20,6 +20,7 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q
 
+# Every component once, for real, without the tests over a few seconds (slow) or the headless Chromium ones.
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow and not browser"
 

@@ -1,4 +1,4 @@
-"""Fixtures shared by several test modules (pytest finds them here; test modules never import each other).
+"""Fixtures shared by the test modules (pytest finds them here; test modules never import each other).
 
 The helpers they are built from live in plain modules next to this one, imported by name (pytest puts tests/ on
 ``sys.path``): ``hand_room`` (the hand-built query room), ``mllm_server`` (the OpenAI-compatible MLLM stand-in),

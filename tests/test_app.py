@@ -133,6 +133,7 @@ def test_pose_ops_compose_to_the_gizmo_transform() -> None:
 
 # ---------------------------------------------------------------------------------------------------------------
 # The mapper thread
+@pytest.mark.slow
 def test_mapping_controller_pause_step_resume_restart() -> None:
     spec = SourceSpec(synthetic=dict(width=64, height=48, num_frames=12))
     cfg = MapperConfig(keyframe_every=6, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=1,

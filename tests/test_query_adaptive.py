@@ -237,6 +237,7 @@ class AgreementJudge:
         return JudgeDecision(len(images) // 2, agreement=self.agreement)
 
 
+@pytest.mark.slow
 def test_low_seeds_found_only_when_the_judge_vouches_and_rejection() -> None:
     snap = _blobs([1.0, 0.5])  # the second "bin" is atypical: below delta1 everywhere, above seed_floor 0.6
     _, _, gsim = QueryEngine(FakeTextEncoder()).similarity(snap, "bin")

@@ -46,8 +46,8 @@ def test_minmax_edge_cases() -> None:
     assert voxel_lookup(np.array([2, 5, 9]), np.array([9, 1, 5, 10])).tolist() == [2, -1, 1, -1]
 
 
-def test_engine_fixed_finds_both_bins_and_topk() -> None:
-    snap, gt = make_room()
+def test_engine_fixed_finds_both_bins_and_topk(query_room: tuple[MapSnapshot, dict[str, np.ndarray]]) -> None:
+    snap, gt = query_room
     eng = QueryEngine(FakeTextEncoder())
     res = eng.query(snap, "bin", mode="fixed", threshold=0.8)
     assert len(res.objects) == 2

@@ -36,6 +36,7 @@ def minilm() -> MiniLMTextEncoder:
 # ----------------------------------------------------------------------------------------------------------- MiniLM
 
 
+@pytest.mark.slow
 def test_minilm_synonyms_rank_first(minilm: MiniLMTextEncoder) -> None:
     cls = minilm.encode_text(CLASSES)
     q = minilm.encode_text(["couch", "trash can", "armchair"])
@@ -84,6 +85,7 @@ def region_instances(rs, frame: Frame) -> list[int]:
     return out
 
 
+@pytest.mark.slow
 def test_oracle_exact_is_ground_truth(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame()
     ex = OracleExtractor(NAMES, OracleConfig.exact(), text_encoder=minilm)

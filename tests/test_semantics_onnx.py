@@ -152,6 +152,7 @@ def test_ramp_prompt_is_rejected_for_stability(sam: SamOnnx) -> None:
     assert iou[1] > 0.99
 
 
+@pytest.mark.slow
 def test_static_batch_decoder_gives_same_masks(tiny_model_folders: dict[str, Path], sam: SamOnnx) -> None:
     from opengs_fusion.semantics.automask import AutoMaskConfig
 

@@ -8,19 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 from pathlib import Path
 
+from opengs_fusion.commands.common import parse_size
 
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse "WxH" (e.g. "320x240") into (width, height); ValueError unless both are integers >= 8."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not m:
-        raise ValueError(f"--size must look like WIDTHxHEIGHT (e.g. 320x240), got {text!r}")
-    w, h = int(m.group(1)), int(m.group(2))
-    if w < 8 or h < 8 or w > 8192 or h > 8192:
-        raise ValueError(f"--size must be between 8x8 and 8192x8192 pixels, got {w}x{h}")
-    return w, h
+MIN_SIDE, MAX_SIDE = 8, 8192  # accepted --size range per side, pixels (assumption: sane room renders)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     """Generate the sequence; returns 0. Raises ValueError on bad arguments."""
     from ..datasets.synthetic import SyntheticConfig, SyntheticSource, write_synthetic
 
-    width, height = parse_size(args.size)
+    width, height = parse_size(args.size, "--size", MIN_SIDE, MAX_SIDE)
     if args.frames is None or int(args.frames) < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     if args.seed is None or int(args.seed) < 0:

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from opengs_fusion.datasets.base import SourceOptions
+from opengs_fusion.semantics.factory import SEMANTICS
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -35,7 +36,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--format", dest="fmt", required=True, help="dataset format (synthetic, replica, scannet, tum, "
                    "7scenes)")
-    p.add_argument("--semantics", default="oracle", choices=("oracle", "onnx", "open_clip", "none"),
+    p.add_argument("--semantics", default="oracle", choices=SEMANTICS,
                    help="region extractor (default oracle: needs instance masks, e.g. synthetic data)")
     p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
     p.add_argument("--sam-dir", type=Path, default=None, help="SAM ONNX model folder (onnx / open_clip)")
@@ -70,7 +71,7 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
 
     source = open_frames(spec)  # bad input fails here, before a server starts
     fmt = spec.fmt if spec.data is not None else "synthetic"
-    extractor = build_semantics(semantics, class_names_of(source), clip_dir, sam_dir)
+    extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
     mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args))
     controller = MappingController(
         source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 from opengs_fusion.datasets.base import FrameSource, SourceOptions
-from opengs_fusion.semantics.base import RegionExtractor
+from opengs_fusion.semantics.factory import SEMANTICS, build_semantics, class_names_of
 
-SEMANTICS = ("oracle", "onnx", "open_clip", "none")
+# the extractor rules live in semantics.factory (shared with `opengs-fusion map`); re-exported for the app
+__all__ = ["SEMANTICS", "SourceSpec", "build_semantics", "class_names_of", "open_frames", "source_factory"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,27 +43,3 @@ def open_frames(spec: SourceSpec) -> FrameSource:
 
 def source_factory(spec: SourceSpec) -> Callable[[], FrameSource]:
     return lambda: open_frames(spec)
-
-
-def class_names_of(source: FrameSource) -> list[str] | None:
-    """The source's class names (index = class id, 0 = none) when it carries instance masks, else None."""
-    names = getattr(source, "class_names", None)
-    return list(names) if names else None
-
-
-def build_semantics(
-    kind: str,
-    class_names: Sequence[str] | None,
-    clip_dir: str | Path | None = None,
-    sam_dir: str | Path | None = None,
-) -> RegionExtractor | None:
-    """The region extractor for ``--semantics`` (None for "none"), through ``semantics.factory``."""
-    if kind not in SEMANTICS:
-        raise ValueError(f"unknown --semantics {kind!r}; expected one of {', '.join(SEMANTICS)}")
-    if kind == "none":
-        return None
-    from opengs_fusion.semantics.factory import build_extractor
-
-    if kind == "oracle" and not class_names:
-        raise ValueError("--semantics oracle needs a source with instance masks and class names (e.g. synthetic)")
-    return build_extractor(kind, class_names=class_names, clip_dir=clip_dir, sam_dir=sam_dir)

@@ -1,4 +1,8 @@
-"""Build region extractors and text encoders by name: "oracle", "onnx", "open_clip" ("none" is the caller's)."""
+"""Build region extractors and text encoders by name: "oracle", "onnx", "open_clip".
+
+:func:`build_semantics` is the one place that turns a ``--semantics`` choice (the kinds above or "none") and a frame
+source into an extractor; ``opengs-fusion map``, ``serve`` and ``demo`` all go through it.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from opengs_fusion.semantics.base import ModelError, RegionExtractor, TextEncode
 from opengs_fusion.semantics.oracle import OracleConfig
 
 KINDS = ("oracle", "onnx", "open_clip")
+SEMANTICS = (*KINDS, "none")  # the --semantics choices: an extractor kind, or no semantics
 
 
 def _check_kind(kind: str) -> None:
@@ -82,3 +87,31 @@ def build_text_encoder(kind: str, *, clip_dir: str | Path | None = None, oracle_
 
         return MiniLMTextEncoder((oracle_config or OracleConfig()).prompt)
     return _clip_model(kind, clip_dir, device, open_clip_model)
+
+
+def class_names_of(source: object) -> list[str] | None:
+    """A frame source's class names (index = class id, 0 = none) when it carries instance masks, else None."""
+    names = getattr(source, "class_names", None)
+    return list(names) if names else None
+
+
+def build_semantics(kind: str, class_names: Sequence[str] | None = None, *, clip_dir: str | Path | None = None,
+                    sam_dir: str | Path | None = None, device: str = "cpu") -> RegionExtractor | None:
+    """The region extractor for a ``--semantics`` choice (None for "none").
+
+    Args:
+        kind: one of ``SEMANTICS``.
+        class_names: the source's class names (:func:`class_names_of`); "oracle" needs them.
+        clip_dir, sam_dir, device: as in :func:`build_extractor`.
+    Raises:
+        ValueError for an unknown kind or an oracle without class names; ModelError for a bad model folder.
+    """
+    if kind not in SEMANTICS:
+        raise ValueError(f"unknown --semantics {kind!r}; expected one of {', '.join(SEMANTICS)}")
+    if kind == "none":
+        return None
+    if kind == "oracle" and not class_names:
+        raise ValueError(
+            "--semantics oracle needs a source with instance masks and class names (e.g. --format synthetic)"
+        )
+    return build_extractor(kind, class_names=class_names, clip_dir=clip_dir, sam_dir=sam_dir, device=device)

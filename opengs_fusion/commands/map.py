@@ -12,23 +12,16 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from opengs_fusion.datasets.base import DatasetError, SourceOptions
+from opengs_fusion.commands.common import parse_size
+from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
+
+if TYPE_CHECKING:
+    from opengs_fusion.mapping.mapper import Mapper
+    from opengs_fusion.semantics.base import RegionExtractor
 
 log = logging.getLogger(__name__)
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """'WxH' -> (W, H); None stays None."""
-    if text is None:
-        return None
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError as e:
-        raise ValueError(f"--size/--resize must look like 320x240, got {text!r}") from e
-    if w < 1 or h < 1:
-        raise ValueError(f"--size/--resize must be positive, got {text!r}")
-    return w, h
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,58 +45,73 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def build_semantics(kind: str, source: object, clip_dir: str | None = None, sam_dir: str | None = None):
-    """The region extractor for ``--semantics`` (None for "none")."""
-    if kind == "none":
-        return None
-    from opengs_fusion.semantics.factory import build_extractor
+@dataclasses.dataclass
+class MappingRun:
+    """What :func:`map_frames` did: ``frames`` stepped in this run (after the ``skipped`` frames a resumed map had
+    already seen), wall ``seconds`` of the stepping, and the read error that ``stopped`` it early (None: the whole
+    source was mapped)."""
 
-    class_names = getattr(source, "class_names", None)
-    if kind == "oracle" and not class_names:
-        raise ValueError(
-            "--semantics oracle needs a source with instance masks and class names (e.g. --format synthetic)"
-        )
-    return build_extractor(kind, class_names=class_names, clip_dir=clip_dir, sam_dir=sam_dir)
+    frames: int
+    skipped: int
+    seconds: float
+    stopped: DatasetError | None
 
 
-def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+def open_frames(args: argparse.Namespace) -> FrameSource:
+    """The frame source of ``--data``/``--format`` with ``--stride``, ``--max-frames`` and ``--resize``."""
     from opengs_fusion.datasets.registry import open_source
+
+    resize = None if args.resize is None else parse_size(args.resize, "--resize")
+    opts = SourceOptions(stride=args.stride, max_frames=args.max_frames, resize=resize)
+    return open_source(args.data, args.format, opts)
+
+
+def config_overrides(args: argparse.Namespace) -> dict[str, object]:
+    """``MapperConfig`` fields set by the flags; ``--iters N`` is split between new-keyframe and window iterations
+    in the ratio of the defaults."""
+    from opengs_fusion.mapping.mapper import MapperConfig
+
+    overrides: dict[str, object] = {"refine_iterations": args.refine, "tsdf_gating": not args.no_gating}
+    if args.keyframe_every:
+        overrides["keyframe_every"] = args.keyframe_every
+    if args.iters is not None:
+        base = MapperConfig()
+        frac = base.iters_new / (base.iters_new + base.iters_window)
+        iters_new = max(1, round(args.iters * frac))
+        overrides["iters_new"] = iters_new
+        overrides["iters_window"] = max(0, args.iters - iters_new)
+    return overrides
+
+
+def build_mapper(args: argparse.Namespace, semantics: RegionExtractor | None) -> Mapper:
+    """A new mapper configured by the flags, or (``--resume``) the checkpoint's mapper with its map and state."""
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 
-    out = Path(args.out)
-    opts = SourceOptions(stride=args.stride, max_frames=args.max_frames, resize=parse_size(args.resize))
-    source = open_source(args.data, args.format, opts)
-    semantics = build_semantics(args.semantics, source, args.clip_dir, args.sam_dir)
+    if not args.resume:
+        return Mapper(MapperConfig.for_format(args.format, **config_overrides(args)), semantics=semantics)
+    from opengs_fusion.io.checkpoint import load_checkpoint
 
-    skip = 0
-    if args.resume:
-        from opengs_fusion.io.checkpoint import load_checkpoint
+    ck = load_checkpoint(args.resume)
+    cfg = ck.mapper_config or MapperConfig.for_format(args.format)
+    mapper = Mapper(cfg, semantics=semantics, hybrid_map=ck.hmap)
+    if ck.mapper_state:
+        mapper.load_state(ck.mapper_state)
+    log.info("resuming from %s after %d frames", args.resume, mapper.frames_seen)
+    return mapper
 
-        ck = load_checkpoint(args.resume)
-        cfg = ck.mapper_config or MapperConfig.for_format(args.format)
-        mapper = Mapper(cfg, semantics=semantics, hybrid_map=ck.hmap)
-        if ck.mapper_state:
-            mapper.load_state(ck.mapper_state)
-        skip = mapper.frames_seen
-        log.info("resuming from %s after %d frames", args.resume, skip)
-    else:
-        overrides: dict[str, object] = {"refine_iterations": args.refine, "tsdf_gating": not args.no_gating}
-        if args.keyframe_every:
-            overrides["keyframe_every"] = args.keyframe_every
-        if args.iters is not None:
-            base = MapperConfig()
-            frac = base.iters_new / (base.iters_new + base.iters_window)
-            overrides["iters_new"] = max(1, round(args.iters * frac))
-            overrides["iters_window"] = max(0, args.iters - int(overrides["iters_new"]))  # type: ignore[arg-type]
-        cfg = MapperConfig.for_format(args.format, **overrides)
-        mapper = Mapper(cfg, semantics=semantics)
 
-    out.mkdir(parents=True, exist_ok=True)
+def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True) -> MappingRun:
+    """Step the mapper over the source (skipping the frames a resumed mapper has seen) with a progress bar.
+
+    A frame that cannot be read mid-sequence stops the loop; the error is returned (not raised) so the frames
+    mapped before it can still be saved.
+    """
+    from tqdm import tqdm
+
+    skip = mapper.frames_seen
     t0 = time.perf_counter()
     n = 0
-    bar = tqdm(total=len(source), desc="mapping", unit="frame", disable=args.no_progress)
+    bar = tqdm(total=len(source), desc="mapping", unit="frame", disable=not progress)
     stopped: DatasetError | None = None
     try:
         for i, frame in enumerate(source):
@@ -116,45 +124,70 @@ def run(args: argparse.Namespace) -> int:
                 st = mapper.map.stats()
                 bar.set_postfix(kf=st["keyframes"], gaussians=st["gaussians"], sem=st["semantic_voxels"])
     except DatasetError as e:
-        # a frame that cannot be read mid-sequence: keep what was mapped (saved below, resumable), then report it
+        # a frame that cannot be read mid-sequence: keep what was mapped (saved by the caller, resumable)
         stopped = e
         log.error("stopped after %d frames: %s", skip + n, e)
     bar.close()
-    elapsed = time.perf_counter() - t0
-    refine_loss = mapper.refine() if args.refine and stopped is None else None
+    return MappingRun(frames=n, skipped=skip, seconds=time.perf_counter() - t0, stopped=stopped)
 
+
+def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, mapped: MappingRun,
+                 refine_loss: float | None) -> dict:
+    """Write ``mesh.ply``, ``map.ckpt`` and ``summary.json`` into ``--out``; returns the summary."""
     import open3d as o3d
 
-    mesh = mapper.map.extract_mesh()
-    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     from opengs_fusion.io.checkpoint import save_checkpoint
 
+    out = Path(args.out)
+    mesh = mapper.map.extract_mesh()
+    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     semantics_info = {"kind": args.semantics, "clip_dir": args.clip_dir, "sam_dir": args.sam_dir,
                       "dim": mapper.map.semantics.dim}
     save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state(),
                     extra={"semantics": semantics_info, "format": args.format, "data": str(args.data)})
-    st = mapper.map.stats()
+    n, elapsed = mapped.frames, mapped.seconds
     summary = {
         "frames": n,
         "skipped_frames": int(getattr(source, "skipped", 0)),
         "seconds": round(elapsed, 3),
         "fps": round(n / elapsed, 3) if elapsed > 0 else None,
-        **st,
+        **mapper.map.stats(),
         "mesh_triangles": len(mesh.triangles),
         "refine_loss": refine_loss,
         "config": dataclasses.asdict(mapper.config),
-        "stopped_early": None if stopped is None else str(stopped),
+        "stopped_early": None if mapped.stopped is None else str(mapped.stopped),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    print(
-        f"mapped {n} frames in {elapsed:.1f} s ({summary['fps']} FPS): {st['keyframes']} keyframes, "
-        f"{st['gaussians']} Gaussians, {st['semantic_voxels']} semantic voxels, {len(mesh.triangles)} triangles "
-        f"-> {out}"
-    )
-    if stopped is not None:
-        raise DatasetError(f"{stopped}; the {skip + n} frames before it are saved in {out / 'map.ckpt'} "
-                           f"(fix the frame, then map again with --resume)")
+    return summary
+
+
+def summary_line(summary: dict, seconds: float, out: Path) -> str:
+    """The one line printed after a run (``seconds``: the mapping wall time)."""
+    return (f"mapped {summary['frames']} frames in {seconds:.1f} s ({summary['fps']} FPS): "
+            f"{summary['keyframes']} keyframes, {summary['gaussians']} Gaussians, {summary['semantic_voxels']} "
+            f"semantic voxels, {summary['mesh_triangles']} triangles -> {out}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Open the frames, build extractor and mapper, map the frames, refine, save; a read error mid-sequence is
+    raised after the frames before it are saved."""
+    from opengs_fusion.semantics.factory import build_semantics, class_names_of
+
+    source = open_frames(args)
+    semantics = build_semantics(args.semantics, class_names_of(source), clip_dir=args.clip_dir,
+                                sam_dir=args.sam_dir)
+    mapper = build_mapper(args, semantics)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mapped = map_frames(mapper, source, progress=not args.no_progress)
+    refine_loss = mapper.refine() if args.refine and mapped.stopped is None else None
+    summary = save_outputs(args, mapper, source, mapped, refine_loss)
+    print(summary_line(summary, mapped.seconds, out))
+    if mapped.stopped is not None:
+        raise DatasetError(f"{mapped.stopped}; the {mapped.skipped + mapped.frames} frames before it are saved in "
+                           f"{out / 'map.ckpt'} (fix the frame, then map again with --resume)")
     return 0
 
 
-__all__ = ["add_arguments", "run", "parse_size", "build_semantics"]
+__all__ = ["add_arguments", "run", "open_frames", "config_overrides", "build_mapper", "map_frames", "save_outputs",
+           "summary_line", "MappingRun"]

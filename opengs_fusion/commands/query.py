@@ -25,8 +25,11 @@ import logging
 import sys
 from pathlib import Path
 
+from opengs_fusion.commands.common import error_line
 from opengs_fusion.io.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from opengs_fusion.query.engine import MODES
+from opengs_fusion.query.judges.base import Judge
+from opengs_fusion.query.judges.factory import JUDGES, build_judge
 from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
 from opengs_fusion.semantics.base import TextEncoder
 
@@ -40,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("text", help='the object to find, e.g. "chair", "trash bin"')
     parser.add_argument("--mode", choices=MODES, default="adaptive",
                         help="adaptive (MLLM-assisted thresholds, default), fixed (--threshold) or topk (--k)")
-    parser.add_argument("--judge", choices=("offline", "openai"), default="offline",
+    parser.add_argument("--judge", choices=JUDGES, default="offline",
                         help="who picks thresholds in adaptive mode: offline (no network) or an OpenAI-compatible "
                              "MLLM (--base-url, --model, --api-key-env)")
     parser.add_argument("--threshold", type=float, default=None, help="threshold of --mode fixed (default 0.6)")
@@ -104,17 +107,10 @@ def build_query_encoder(record: dict, clip_dir: str | None = None) -> TextEncode
     raise ValueError(f"unknown semantics kind {kind!r} recorded in the map")
 
 
-def build_judge(args: argparse.Namespace):
-    """OfflineJudge or OpenAIJudge from the CLI flags."""
-    from opengs_fusion.query.judges import OfflineJudge, OpenAIJudge
-
-    if args.judge == "offline":
-        return OfflineJudge()
-    if args.mllm_retries < 0 or args.mllm_timeout <= 0:
-        raise ValueError("--mllm-retries must be >= 0 and --mllm-timeout > 0")
-    cfg = OpenAIJudgeConfig(base_url=args.base_url.rstrip("/"), model=args.model, api_key_env=args.api_key_env,
-                            timeout=float(args.mllm_timeout), max_retries=int(args.mllm_retries))
-    return OpenAIJudge(cfg)
+def judge_of(args: argparse.Namespace) -> Judge:
+    """The adaptive mode's judge from ``--judge`` and the MLLM flags (through ``query.judges.factory``)."""
+    return build_judge(args.judge, base_url=args.base_url, model=args.model, api_key_env=args.api_key_env,
+                       timeout=args.mllm_timeout, max_retries=args.mllm_retries)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -142,12 +138,11 @@ def run(args: argparse.Namespace) -> int:
     if int(encoder.dim) != d_map:
         raise ValueError(f"{path}: the map's embeddings have D={d_map} but the query encoder "
                          f"({semantics_record(ckpt)['kind']}) has D={encoder.dim}; map and query need the same model")
-    engine = QueryEngine(encoder, judge=build_judge(args) if args.mode == "adaptive" else None)
+    engine = QueryEngine(encoder, judge=judge_of(args) if args.mode == "adaptive" else None)
     try:
         result = engine.query(snap, text, mode=args.mode, threshold=args.threshold, k=args.k)
     except JudgeError as e:
-        raise ValueError(f"judge failed: {str(e).strip().splitlines()[0] if str(e).strip() else 'unreachable'}"
-                         ) from None
+        raise ValueError(f"judge failed: {error_line(e, 'unreachable')}") from None
     out = result.to_json()
     for o, j in zip(result.objects, out["objects"]):
         j["threshold_source"] = o.threshold_source
@@ -163,4 +158,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "run", "resolve_map_path", "semantics_record", "build_query_encoder", "build_judge"]
+__all__ = ["add_arguments", "run", "resolve_map_path", "semantics_record", "build_query_encoder", "judge_of"]

@@ -194,54 +194,67 @@ def _num(s: str) -> float:
     return _WORDNUM.get(s, None) or float(s)
 
 
-def _scale(verb: str, rest: str, clause: str) -> tuple[EditOp, str]:
-    axis: int | None = None
-    m_axis = re.search(r"\b(?:along|in)\s+(?:the\s+)?(x|y|z|length|width|height|vertical)(?:[- ]?(?:axis|direction))?"
-                       r"\b", rest)
-    if m_axis:
-        axis = _BOX_AXES[m_axis.group(1)]
-        rest = rest[: m_axis.start()].rstrip()
-    if verb in ("double", "halve"):
-        return EditOp("scale", _target(rest, clause), factors=_factors(axis, 2.0 if verb == "double" else 0.5)), \
-            _target(rest, clause)
-    if verb == "make":
-        m = re.search(r"\b(" + "|".join(_COMPARATIVE) + r")\b", rest)
-        if m:
-            ax, sign = _COMPARATIVE[m.group(1)]
-            ax = axis if ax is None else ax
-            pre = rest[: m.start()].rstrip()
-            amounts = list(_AMOUNT.finditer(pre))
-            am = amounts[-1] if amounts else None
-            f = 1.0 + sign * DEFAULT_STEP
-            cut = len(pre)
-            if am is not None and am.end() == len(pre):
-                cut = am.start()
-                if am.group("pct"):
-                    f = 1.0 + sign * float(am.group("pct")) / 100.0
-                elif am.group("times"):
-                    k = _num(am.group("times"))
-                    f = k if sign > 0 else 1.0 / k
-                elif am.group("twice"):
-                    f = 2.0 if sign > 0 else 0.5
-            target = _target(pre[:cut], clause)
-            if f <= 0:
-                raise EditError(f"{clause!r} would shrink the object to nothing")
-            return EditOp("scale", target, factors=_factors(ax, f)), target
-        m = re.search(r"\b(?:(?P<k>twice|half|\d+(?:\.\d+)?\s*times|two times|three times)\s+(?:as\s+)?"
-                      r"(?:big|large|tall|wide|long)(?:\s+as\s+(?:before|now|it is))?|half the size)\b", rest)
-        if m:
-            k = m.group("k") or "half"
-            f = 2.0 if k == "twice" else 0.5 if k == "half" else _num(k.split()[0])
-            target = _target(rest[: m.start()], clause)
-            return EditOp("scale", target, factors=_factors(axis, f)), target
-        raise EditError(f"cannot read a size change in {clause!r} (e.g. 'make the table 20% bigger')")
-    # scale / resize / enlarge / grow / shrink
+_SCALE_AXIS = re.compile(r"\b(?:along|in)\s+(?:the\s+)?(x|y|z|length|width|height|vertical)(?:[- ]?(?:axis|direction))?"
+                         r"\b")
+_AS_BIG = re.compile(r"\b(?:(?P<k>twice|half|\d+(?:\.\d+)?\s*times|two times|three times)\s+(?:as\s+)?"
+                     r"(?:big|large|tall|wide|long)(?:\s+as\s+(?:before|now|it is))?|half the size)\b")
+_BY_FACTOR = re.compile(rf"\b(?:by|to)\s+(?:a\s+factor\s+of\s+)?(?P<n>{_NUM_RE})\s*(?P<pct>percent)?|\bby\s+half\b")
+
+
+def _scale_axis(rest: str) -> tuple[int | None, str]:
+    """An "along the z axis" phrase -> (box axis index, text before it); (None, rest) when there is none."""
+    m = _SCALE_AXIS.search(rest)
+    if not m:
+        return None, rest
+    return _BOX_AXES[m.group(1)], rest[: m.start()].rstrip()
+
+
+def _comparative_amount(pre: str, sign: int) -> tuple[float, int]:
+    """The factor of a comparative ("20% bigger", "3 times smaller", "twice bigger", bare "bigger") and where the
+    target text in ``pre`` (the words before the comparative) ends."""
+    amounts = list(_AMOUNT.finditer(pre))
+    am = amounts[-1] if amounts else None
+    f = 1.0 + sign * DEFAULT_STEP
+    if am is None or am.end() != len(pre):
+        return f, len(pre)
+    if am.group("pct"):
+        f = 1.0 + sign * float(am.group("pct")) / 100.0
+    elif am.group("times"):
+        k = _num(am.group("times"))
+        f = k if sign > 0 else 1.0 / k
+    elif am.group("twice"):
+        f = 2.0 if sign > 0 else 0.5
+    return f, am.start()
+
+
+def _scale_make(rest: str, axis: int | None, clause: str) -> tuple[EditOp, str]:
+    """The "make" phrasings: "make the table 20% bigger / taller / twice as big / half the size"."""
+    m = re.search(r"\b(" + "|".join(_COMPARATIVE) + r")\b", rest)
+    if m:
+        ax, sign = _COMPARATIVE[m.group(1)]
+        pre = rest[: m.start()].rstrip()
+        f, cut = _comparative_amount(pre, sign)
+        target = _target(pre[:cut], clause)
+        if f <= 0:
+            raise EditError(f"{clause!r} would shrink the object to nothing")
+        return EditOp("scale", target, factors=_factors(axis if ax is None else ax, f)), target
+    m = _AS_BIG.search(rest)
+    if m:
+        k = m.group("k") or "half"
+        f = 2.0 if k == "twice" else 0.5 if k == "half" else _num(k.split()[0])
+        target = _target(rest[: m.start()], clause)
+        return EditOp("scale", target, factors=_factors(axis, f)), target
+    raise EditError(f"cannot read a size change in {clause!r} (e.g. 'make the table 20% bigger')")
+
+
+def _scale_by(verb: str, rest: str, axis: int | None, clause: str) -> tuple[EditOp, str]:
+    """scale / resize / enlarge / grow / shrink [up|down] the table by 1.5 / by 150% / to 50% / by half."""
     direction = {"enlarge": 1, "grow": 1, "shrink": -1}.get(verb, 0)
     m_ud = re.match(r"^(up|down)\s+", rest)
     if m_ud:
         direction = 1 if m_ud.group(1) == "up" else -1
         rest = rest[m_ud.end() :]
-    m = re.search(rf"\b(?:by|to)\s+(?:a\s+factor\s+of\s+)?(?P<n>{_NUM_RE})\s*(?P<pct>percent)?|\bby\s+half\b", rest)
+    m = _BY_FACTOR.search(rest)
     if m is None:
         if direction:
             target = _target(rest, clause)
@@ -260,6 +273,17 @@ def _scale(verb: str, rest: str, clause: str) -> tuple[EditOp, str]:
     if f <= 0:
         raise EditError(f"scale factor must be positive in {clause!r}")
     return EditOp("scale", target, factors=_factors(axis, f)), target
+
+
+def _scale(verb: str, rest: str, clause: str) -> tuple[EditOp, str]:
+    """A scale clause: an optional box axis, then double / halve, make ..., or scale ... by."""
+    axis, rest = _scale_axis(rest)
+    if verb in ("double", "halve"):
+        target = _target(rest, clause)
+        return EditOp("scale", target, factors=_factors(axis, 2.0 if verb == "double" else 0.5)), target
+    if verb == "make":
+        return _scale_make(rest, axis, clause)
+    return _scale_by(verb, rest, axis, clause)
 
 
 def parse_instruction(text: str, frame: str = "world") -> list[EditOp]:

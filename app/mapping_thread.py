@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import psutil
 
+from opengs_fusion.commands.common import error_line
 from opengs_fusion.datasets.base import Frame, FrameSource
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.mapping.mapper import Mapper, StepInfo
@@ -171,6 +172,18 @@ class MappingController:
             return self._paused
 
     @property
+    def running(self) -> bool:
+        """True while the mapper thread is alive (after :meth:`start`, until it stops)."""
+        return self._thread.is_alive()
+
+    def is_current(self, hybrid_map: HybridMap | None) -> bool:
+        """True when ``hybrid_map`` is the current generation's map (None: no generation has started); False once a
+        restart replaced it. The app's one test for "the map was restarted"."""
+        with self._cond:
+            current = None if self._mapper is None else self._mapper.map
+        return hybrid_map is current
+
+    @property
     def hybrid_map(self) -> HybridMap | None:
         """The current generation's map (None before the first generation starts)."""
         with self._cond:
@@ -248,7 +261,7 @@ class MappingController:
             self._state = "paused" if self._paused else "running"
 
     def _fail(self, e: BaseException) -> None:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        msg = error_line(e)
         log.error("mapping stopped: %s", msg)
         with self._cond:
             self._state = "error"

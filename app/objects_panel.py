@@ -20,6 +20,7 @@ import viser
 
 from app.editing import SceneEditor, pose_ops
 from app.scene_stream import ObjectSplats, matrix_from_wxyz, wxyz_from_matrix
+from opengs_fusion.commands.common import error_line
 from opengs_fusion.edit import EditOp, HistoryEntry
 from opengs_fusion.query.engine import QueryResult
 from opengs_fusion.query.objects import QueryObject
@@ -122,7 +123,7 @@ class ObjectsPanel:
         try:
             fn()
         except Exception as e:  # shown in the panel, never a dead callback
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            msg = error_line(e)
             log.warning("edit failed: %s", msg)
             self.status_md.content = f"**error:** {msg}"
 

@@ -19,11 +19,10 @@ import numpy as np
 import viser
 
 from app.colormaps import apply_turbo
+from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.voxels import voxel_centers
 from opengs_fusion.query import (
-    OfflineJudge,
-    OpenAIJudge,
     OpenAIJudgeConfig,
     QueryCancelled,
     QueryConfig,
@@ -31,12 +30,13 @@ from opengs_fusion.query import (
     QueryProgress,
     QueryResult,
 )
+from opengs_fusion.query.engine import MODES
+from opengs_fusion.query.judges.base import Judge
+from opengs_fusion.query.judges.factory import JUDGES, build_judge
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
 
-JUDGES = ("offline", "openai")
-MODES = ("adaptive", "fixed", "topk")
 MAX_IMAGES = 5
 HIST_BINS = 40
 
@@ -55,18 +55,14 @@ class QueryRequest:
     mode: str = "adaptive"
     threshold: float = 0.6
     judge: str = "offline"
-    base_url: str = "https://api.openai.com/v1"
-    model: str = "gpt-4o-mini"
-    api_key_env: str = "OPENAI_API_KEY"
+    base_url: str = OpenAIJudgeConfig.base_url
+    model: str = OpenAIJudgeConfig.model
+    api_key_env: str = OpenAIJudgeConfig.api_key_env
 
 
-def make_judge(req: QueryRequest) -> object:
-    if req.judge == "offline":
-        return OfflineJudge()
-    if req.judge == "openai":
-        return OpenAIJudge(OpenAIJudgeConfig(base_url=req.base_url.strip(), model=req.model.strip(),
-                                             api_key_env=req.api_key_env.strip()))
-    raise ValueError(f"unknown judge {req.judge!r}; expected one of {', '.join(JUDGES)}")
+def make_judge(req: QueryRequest) -> Judge:
+    """The request's judge (through ``query.judges.factory``, as ``opengs-fusion query`` builds it)."""
+    return build_judge(req.judge, base_url=req.base_url, model=req.model, api_key_env=req.api_key_env)
 
 
 def similarity_histogram(sim: np.ndarray, thresholds: list[float], bins: int = HIST_BINS) -> tuple[np.ndarray, ...]:
@@ -157,7 +153,7 @@ class QueryWorker:
         except QueryCancelled:
             err = "cancelled"
         except Exception as e:  # JudgeError, ValueError, ...: one line in the panel
-            err = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            err = error_line(e)
             log.warning("query %r failed: %s", req.text, err)
         self.last_error = err
         try:
@@ -197,9 +193,9 @@ class QueryPanel:
                 self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, config.fixed_threshold,
                                                 hint="fixed mode only")
                 self.judge = gui.add_dropdown("Judge", JUDGES, initial_value="offline")
-                self.base_url = gui.add_text("Base URL", "https://api.openai.com/v1", visible=False)
-                self.model = gui.add_text("Model", "gpt-4o-mini", visible=False)
-                self.key_env = gui.add_text("API key env var", "OPENAI_API_KEY", visible=False,
+                self.base_url = gui.add_text("Base URL", QueryRequest.base_url, visible=False)
+                self.model = gui.add_text("Model", QueryRequest.model, visible=False)
+                self.key_env = gui.add_text("API key env var", QueryRequest.api_key_env, visible=False,
                                             hint="the NAME of the environment variable, never the key")
                 self.run_btn = gui.add_button("Run query")
             self.cancel_btn = gui.add_button("Cancel query", disabled=True)
@@ -219,9 +215,28 @@ class QueryPanel:
         self.judge.on_update(self._on_judge)
         self.run_btn.on_click(lambda _e: self.form.submit())
         self.form.on_submit(lambda _e: self.submit_from_form())
-        self.cancel_btn.on_click(lambda _e: self.worker.cancel())
+        self.cancel_btn.on_click(lambda _e: self.cancel())
         self.heat_cb.on_update(self._on_heat)
         self._heat: viser.PointCloudHandle | None = None
+
+    @property
+    def busy(self) -> bool:
+        """True while a query runs."""
+        return self.worker.busy
+
+    @property
+    def result_map(self) -> HybridMap | None:
+        """The map the last successful query ran on (compare with the current map: a restart replaces it)."""
+        return self.worker.last_map
+
+    @property
+    def heatmap(self) -> viser.PointCloudHandle | None:
+        """The similarity heatmap node of the last result (None when cleared)."""
+        return self._heat
+
+    def cancel(self) -> None:
+        """Ask the running query to stop (adaptive queries stop at the next stage)."""
+        self.worker.cancel()
 
     # ------------------------------------------------------------------------------------------------------------
     def _on_judge(self, _e: object) -> None:
@@ -310,5 +325,11 @@ class QueryPanel:
         self.on_result(result)
 
     def clear(self) -> None:
+        """Remove the heatmap (a new map)."""
         self.server.scene.remove_by_name("/heatmap")
         self._heat = None
+
+    def discard(self, reason: str) -> None:
+        """Drop the last result from the scene and say why in the status line."""
+        self.status_md.content = reason
+        self.clear()

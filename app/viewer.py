@@ -22,6 +22,7 @@ from app.mapping_thread import MappingController
 from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
 from app.scene_stream import SceneStreamer
+from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query import QueryConfig, QueryResult
 from opengs_fusion.semantics.base import TextEncoder
@@ -37,8 +38,8 @@ class ViewerConfig:
         host: bind address (default 127.0.0.1: local only). port: wanted port (viser takes the next free one;
             0 = any free port).
         chunk_size: edge of the streaming chunks, metres (assumption: 2 m).
-        update_hz: scene/stats update rate (assumption: 1 Hz, the low end of the brief's 1-2 Hz: each update costs
-            the mapper CPU on 2 cores).
+        update_hz: scene/stats update rate (assumption: 1 Hz, the low end of the 1-2 Hz in docs/design.md: each
+            update costs the mapper CPU on 2 cores).
         mesh_period_s: TSDF mesh refresh period while the mesh toggle is on (assumption: 5 s).
         export_dir: where export buttons write files.
         title: page title.
@@ -95,10 +96,9 @@ class ViewerApp:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
-        self._generation = 0
+        self._shown_map: HybridMap | None = None  # the map the scene shows (a restart replaces it)
         self._map_version = -1
         self._editor: SceneEditor | None = None
-        self._editor_map: HybridMap | None = None
         self._mesh_t = 0.0
         self._mesh_version = -1
         self.tick_count = 0
@@ -130,7 +130,7 @@ class ViewerApp:
         return f"http://{host}:{self.port}"
 
     def start(self) -> ViewerApp:
-        if not self.controller._thread.is_alive() and self.controller.status().state == "starting":
+        if not self.controller.running and self.controller.status().state == "starting":
             self.controller.start()
         self._thread.start()
         return self
@@ -139,7 +139,7 @@ class ViewerApp:
         """Stop the update thread, the mapper thread and the server."""
         self._stop.set()
         self._wake.set()
-        self.query.worker.cancel()
+        self.query.cancel()
         if self._thread.is_alive():
             self._thread.join(10.0)
         self.controller.stop()
@@ -150,12 +150,10 @@ class ViewerApp:
 
     def editor(self) -> SceneEditor | None:
         """The objects and edit history of the current map (a new map gets a new editor)."""
-        hm = self.current_map()
-        if hm is None:
-            return None
         with self.lock:
-            if self._editor_map is not hm:
-                self._editor_map, self._editor = hm, SceneEditor(hm)
+            if self._editor is None or not self.controller.is_current(self._editor.map):
+                hm = self.current_map()
+                self._editor = None if hm is None else SceneEditor(hm)
             return self._editor
 
     def request_update(self) -> None:
@@ -180,7 +178,7 @@ class ViewerApp:
         try:
             fn(*a)
         except Exception as e:
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            msg = error_line(e)
             self.errors.append(msg)
             log.warning("action failed: %s", msg)
         self.callback_latency_ms.append((time.perf_counter() - t0) * 1e3)
@@ -227,7 +225,7 @@ class ViewerApp:
         try:
             paths = self.export(what)
         except Exception as e:
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            msg = error_line(e)
             self.export_md.content = f"**export failed:** {msg}"
             return
         self.export_md.content = "wrote " + ", ".join(f"`{p}`" for p in paths)
@@ -277,17 +275,16 @@ class ViewerApp:
 
     # ------------------------------------------------------------------------------------------------------------
     def _on_result(self, result: QueryResult) -> None:
-        if self.query.worker.last_map is not self.current_map():  # the map was restarted during the query
-            self.query.status_md.content = "the map was restarted during the query: run it again"
-            self.query.clear()
+        if not self.controller.is_current(self.query.result_map):
+            self.query.discard("the map was restarted during the query: run it again")
             return
         self.objects.set_result(result)
 
     def tick(self) -> None:
-        """One update: new generation -> clear; new map version -> stream; stats; mesh at its lower rate."""
+        """One update: new map (restart) -> clear; new map version -> stream; stats; mesh at its lower rate."""
         st = self.controller.status()
-        if st.generation != self._generation:
-            self._generation = st.generation
+        if not self.controller.is_current(self._shown_map):
+            self._shown_map = self.current_map()
             self._map_version = -1
             self.objects.clear()
             self.query.clear()

@@ -13,6 +13,8 @@ import importlib
 import logging
 import sys
 
+from opengs_fusion.commands.common import error_line
+
 # name -> (module, help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("opengs_fusion.commands.synth", "generate a synthetic room with ground truth"),
@@ -69,8 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except USER_ERRORS as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"error: {msg}", file=sys.stderr)
+        print(f"error: {error_line(e)}", file=sys.stderr)
         return 2
 
 

@@ -137,8 +137,11 @@ def test_mapping_controller_pause_step_resume_restart() -> None:
     spec = SourceSpec(synthetic=dict(width=64, height=48, num_frames=12))
     cfg = MapperConfig(keyframe_every=6, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=1,
                        iters_window=0)
-    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, None), start_paused=True).start()
+    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, None), start_paused=True)
+    assert not ctl.running and ctl.is_current(None)  # no generation before start
+    ctl.start()
     try:
+        assert ctl.running
         ctl.wait_for(lambda s: s.state == "paused" and s.generation == 1, 30)
         time.sleep(0.3)
         assert ctl.status().frames_done == 0
@@ -149,7 +152,7 @@ def test_mapping_controller_pause_step_resume_restart() -> None:
         assert s.frames_done == 2 and s.state == "paused" and s.total == 12
         assert len(ctl.trajectory()) == 2 and ctl.camera() is not None
         map1 = ctl.hybrid_map
-        assert map1 is not None and map1.stats()["frames"] == 2
+        assert map1 is not None and map1.stats()["frames"] == 2 and ctl.is_current(map1)
         ctl.resume()
         s = ctl.wait_for(lambda s: s.state == "done", 60)
         assert s.frames_done == 12 and s.progress == 100.0 and s.keyframes == 2 and s.gaussians > 0
@@ -160,12 +163,13 @@ def test_mapping_controller_pause_step_resume_restart() -> None:
         ctl.restart()
         ctl.wait_for(lambda s: s.generation == 2, 30)
         assert ctl.hybrid_map is not map1 and ctl.status().frames_done == 0
+        assert not ctl.is_current(map1) and ctl.is_current(ctl.hybrid_map)  # how the app notices a restart
         ctl.resume()
         s = ctl.wait_for(lambda s: s.state == "done" and s.generation == 2, 60)
         assert s.frames_done == 12
     finally:
         ctl.stop()
-    assert ctl.status().state == "stopped"
+    assert ctl.status().state == "stopped" and not ctl.running
 
 
 def test_mapping_controller_reports_bad_source() -> None:
@@ -235,7 +239,8 @@ def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
     assert res is not None and res.objects
     live = app.objects.live()
     assert [vo.id for vo in live] == [o.id for o in res.objects]
-    assert app.query._heat is not None and len(app.query._heat.points) == len(app.query.worker.last_snapshot.semantics)
+    heat = app.query.heatmap
+    assert heat is not None and len(heat.points) == len(app.query.worker.last_snapshot.semantics)
     # the objects' Gaussians left the chunks and are shown under /objects/<id>/splats
     app.request_update()
     app.tick()
@@ -246,8 +251,8 @@ def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
     assert shown == len(snap.gaussians) - np.isin(snap.gaussians.ids, hidden).sum()
     # a busy worker refuses a second query; cancel stops the adaptive one
     assert app.query.submit(QueryRequest("sofa", mode="adaptive"))
-    assert not app.query.submit(QueryRequest("table", mode="fixed"))
-    app.query.worker.cancel()
+    assert app.query.busy and not app.query.submit(QueryRequest("table", mode="fixed"))
+    app.query.cancel()
     assert app.query.worker.wait(120)
     assert app.query.worker.last_error in ("cancelled", "")
     # an empty map / no semantics error is one line in the panel, never a crash

@@ -31,16 +31,18 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 import os
 import struct
-import tempfile
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from opengs_fusion.io.atomic import atomic_write_bytes
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.tsdf import TSDFConfig
 
@@ -270,53 +272,37 @@ def _pad(n: int) -> int:
     return (n + _ALIGN - 1) // _ALIGN * _ALIGN
 
 
+def _file_chunks(head: bytes, arrays: dict[str, np.ndarray]) -> Iterator[bytes | memoryview]:
+    """The file's bytes in order: header + manifest + padding, each array padded to 64 bytes, the end marker."""
+    yield head
+    for a in arrays.values():
+        if a.nbytes:
+            yield _bytes_of(a)
+        pad = _pad(int(a.nbytes)) - int(a.nbytes)
+        if pad:
+            yield b"\0" * pad
+    yield END_MAGIC
+
+
 def _atomic_write(path: Path, head: bytes, arrays: dict[str, np.ndarray], data_len: int) -> int:
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise CheckpointError(f"{path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    """Write the file through :func:`atomic_write_bytes`; errors become :class:`CheckpointError`."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(head)
-            for a in arrays.values():
-                if a.nbytes:
-                    f.write(_bytes_of(a))
-                pad = _pad(int(a.nbytes)) - int(a.nbytes)
-                if pad:
-                    f.write(b"\0" * pad)
-            f.write(END_MAGIC)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise CheckpointError(f"{path}: write failed ({e}); the previous file is untouched") from None
+        atomic_write_bytes(path, _file_chunks(head, arrays))
+    except OSError as e:
+        raise CheckpointError(f"{path}: write failed ({e}); the previous file is untouched") from None
+    except CheckpointError:
         raise
-    try:  # make the rename durable
-        dfd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    except ValueError as e:  # the folder does not exist
+        raise CheckpointError(str(e)) from None
     return len(head) + data_len + len(END_MAGIC)
 
 
-def read_manifest(path: str | os.PathLike) -> tuple[dict, int]:
-    """Validate the header and return (manifest, data offset) without reading the arrays.
+def _read_header(path: Path, size: int) -> tuple[int, int, bytes]:
+    """(format version, manifest crc32, manifest bytes), the manifest length checked against the file size first.
 
-    Raises:
-        CheckpointError: missing, foreign, truncated or corrupted file, or a newer format version.
+    The length field is never trusted: a value past the end of the file is refused before anything is read, so a
+    forged header cannot make the reader allocate more than the file holds.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    size = path.stat().st_size
     with open(path, "rb") as f:
         raw = f.read(_HEADER.size)
         if len(raw) < 8 or raw[:8] != MAGIC:
@@ -330,18 +316,84 @@ def read_manifest(path: str | os.PathLike) -> tuple[dict, int]:
             raise CheckpointError(
                 f"{path}: checkpoint format version {version} is newer than this build supports ({FORMAT_VERSION})"
             )
+        if mlen > size - _HEADER.size - len(END_MAGIC):
+            raise CheckpointError(
+                f"{path}: checkpoint is truncated or its header is corrupted (manifest length {mlen} bytes does not "
+                f"fit in the {size}-byte file)"
+            )
         mbytes = f.read(mlen)
     if len(mbytes) < mlen:
         raise CheckpointError(f"{path}: checkpoint is truncated ({size} bytes, manifest incomplete)")
+    return version, mcrc, mbytes
+
+
+def _is_count(v: Any) -> bool:
+    """True for a non-negative JSON integer (not a bool)."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _check_array_entry(name: str, a: Any, path: Path) -> int:
+    """Check one array-table entry (dtype, shape, offset, nbytes, crc32) is self-consistent; return its nbytes.
+
+    ``nbytes`` must equal ``prod(shape) * itemsize`` (computed in Python integers, so it cannot overflow), so a
+    forged shape cannot ask for more bytes than the entry, and the entries together, cover.
+    """
+    bad = f"{path}: array {name} has a bad table entry"
+    if not isinstance(a, dict) or not isinstance(a.get("dtype"), str) or not isinstance(a.get("shape"), list):
+        raise CheckpointError(f"{bad} (needs dtype, shape, offset, nbytes, crc32)")
+    if not all(_is_count(a.get(k)) for k in ("offset", "nbytes", "crc32")) or not all(map(_is_count, a["shape"])):
+        raise CheckpointError(f"{bad} (offset, nbytes, crc32 and shape must be non-negative integers)")
+    try:
+        dt = np.dtype(a["dtype"])
+    except (TypeError, ValueError):
+        raise CheckpointError(f"{bad} (unknown dtype {a['dtype'][:40]!r})") from None
+    if dt.hasobject or dt.itemsize == 0:
+        raise CheckpointError(f"{bad} (dtype {a['dtype'][:40]!r} cannot be read from raw bytes)")
+    if math.prod(a["shape"]) * dt.itemsize != a["nbytes"]:
+        raise CheckpointError(f"{bad} (shape {a['shape']} of {dt} is not {a['nbytes']} bytes)")
+    return a["nbytes"]
+
+
+def _check_array_table(manifest: Any, path: Path) -> int:
+    """Validate the manifest's structure and array table; return the data section's length in bytes.
+
+    Every array must lie inside the data section, whose length is the sum of the padded array sizes (the writer's
+    layout), so the caller can compare it with the file size before reading any data.
+    """
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("arrays"), dict):
+        raise CheckpointError(f"{path}: checkpoint manifest is malformed (no array table)")
+    if not isinstance(manifest.get("content"), dict):
+        raise CheckpointError(f"{path}: checkpoint manifest is malformed (no content)")
+    sizes = {name: _check_array_entry(name, a, path) for name, a in manifest["arrays"].items()}
+    data_len = sum(_pad(n) for n in sizes.values())
+    for name, n in sizes.items():
+        if manifest["arrays"][name]["offset"] + n > data_len:
+            raise CheckpointError(f"{path}: array {name} lies outside the data section (bad offset)")
+    return data_len
+
+
+def read_manifest(path: str | os.PathLike) -> tuple[dict, int]:
+    """Validate the header and return (manifest, data offset) without reading the arrays.
+
+    Every length and count read from the file (manifest length, array offsets, sizes and shapes) is checked
+    against the file size before it is used.
+
+    Raises:
+        CheckpointError: missing, foreign, truncated or corrupted file, or a newer format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    size = path.stat().st_size
+    _, mcrc, mbytes = _read_header(path, size)
     if zlib.crc32(mbytes) != mcrc:
         raise CheckpointError(f"{path}: checkpoint manifest is corrupted (crc mismatch)")
     try:
         manifest = json.loads(mbytes.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path}: checkpoint manifest is not valid JSON ({e})") from None
-    data_off = _pad(_HEADER.size + mlen)
-    data_len = sum(_pad(int(a["nbytes"])) for a in manifest.get("arrays", {}).values())
-    expected = data_off + data_len + len(END_MAGIC)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise CheckpointError(f"{path}: checkpoint manifest is not valid JSON ({type(e).__name__})") from None
+    data_off = _pad(_HEADER.size + len(mbytes))
+    expected = data_off + _check_array_table(manifest, path) + len(END_MAGIC)
     if size != expected:
         raise CheckpointError(f"{path}: checkpoint is truncated or padded ({size} bytes, expected {expected})")
     return manifest, data_off
@@ -390,5 +442,10 @@ def load_checkpoint(path: str | os.PathLike, *, device: str | None = None, verif
             extra=_decode(content.get("extra"), arrays, path),
             format_version=int(manifest["format_version"]),
         )
-    except (KeyError, TypeError) as e:
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, AttributeError, IndexError) as e:
         raise CheckpointError(f"{path}: checkpoint content is incomplete ({type(e).__name__}: {e})") from None
+    except (ValueError, RuntimeError, RecursionError) as e:  # a forged value the map or a class refuses
+        msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+        raise CheckpointError(f"{path}: checkpoint content is invalid ({type(e).__name__}: {msg})") from None

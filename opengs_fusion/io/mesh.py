@@ -1,13 +1,14 @@
-"""TSDF mesh export: marching cubes on the TSDF, written with Open3D's ``write_triangle_mesh``."""
+"""TSDF mesh export: marching cubes on the TSDF, written with Open3D's ``write_triangle_mesh`` to a temporary name
+in the target folder and moved into place (:func:`opengs_fusion.io.atomic.atomic_path`)."""
 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import open3d as o3d
 
+from opengs_fusion.io.atomic import atomic_path
 from opengs_fusion.map.hybrid import HybridMap
 
 
@@ -28,17 +29,7 @@ def export_mesh(path: str | os.PathLike, hmap: HybridMap, weight_threshold: floa
     nv, nt = len(mesh.vertices), len(mesh.triangles)
     if nt == 0:
         raise ValueError(f"{path}: the map has no TSDF surface to mesh (integrate frames first)")
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise ValueError(f"{path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.stem}.", suffix=path.suffix or ".ply")
-    os.close(fd)
-    try:
-        ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False)
-        if not ok:
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
             raise ValueError(f"{path}: Open3D could not write the mesh (unsupported extension?)")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return nv, nt

@@ -17,7 +17,7 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
-from opengs_fusion.io.ply import _atomic_bytes
+from opengs_fusion.io.atomic import atomic_write_json
 from opengs_fusion.query.objects import QueryObject
 
 BOX_CONVENTION = (
@@ -42,8 +42,7 @@ def objects_document(objects: Iterable[QueryObject], metadata: dict | None = Non
 def write_objects_json(path: str | os.PathLike, objects: Iterable[QueryObject], metadata: dict | None = None) -> int:
     """Write the objects document atomically; returns the number of objects."""
     doc = objects_document(objects, metadata)
-    data = json.dumps(doc, indent=2, allow_nan=False).encode("utf-8")
-    _atomic_bytes(Path(path), [data, b"\n"])
+    atomic_write_json(path, doc, indent=2)
     return len(doc["objects"])
 
 

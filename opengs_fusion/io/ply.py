@@ -19,11 +19,11 @@ ignored, any scalar property types are accepted), binary little-endian only.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from opengs_fusion.io.atomic import atomic_write_bytes
 from opengs_fusion.map.snapshot import GaussianArrays
 
 C0 = 0.28209479177387814
@@ -68,69 +68,84 @@ def splats_to_records(g: GaussianArrays) -> np.ndarray:
 def write_splats_ply(path: str | os.PathLike, g: GaussianArrays) -> int:
     """Write Gaussians as a 3DGS PLY, atomically (temp file + ``os.replace``). Returns the number written."""
     rec = splats_to_records(g)
-    _atomic_bytes(Path(path), [splat_header(len(rec)), memoryview(rec.view(np.uint8))])
+    atomic_write_bytes(path, [splat_header(len(rec)), memoryview(rec.view(np.uint8))])
     return len(rec)
 
 
-def _atomic_bytes(path: Path, chunks: list) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise ValueError(f"{path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            for c in chunks:
-                f.write(c)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+_HEADER_LIMIT = 65536
+"""Bytes searched for ``end_header`` (assumption: 64 KiB, far above a 3DGS header of about 1 KiB)."""
+
+
+def _malformed(path: Path, n: int, parts: list[str], expected: str) -> ValueError:
+    """The error for header line ``n`` (its text cut to 80 characters) that is not of the ``expected`` form."""
+    return ValueError(f"{path}: malformed PLY header line {n} {' '.join(parts)[:80]!r} (expected {expected!r})")
+
+
+def _header_line(path: Path, n: int, parts: list[str], count: int, seen_other: bool) -> tuple[int, bool]:
+    """Check one ``element`` line (``element <name> <count>``); return the updated (vertex count, seen_other)."""
+    if len(parts) != 3 or not parts[2].isdigit() or len(parts[2]) > 19:  # a count fits in 64 bits
+        raise _malformed(path, n, parts, "element NAME COUNT")
+    if parts[1] != "vertex":
+        return count, True
+    if seen_other:
+        raise ValueError(f"{path}: elements before 'vertex' are not supported")
+    if count >= 0:
+        raise ValueError(f"{path}: PLY header has two 'vertex' elements")
+    return int(parts[2]), seen_other
+
+
+def _property_line(path: Path, n: int, parts: list[str]) -> tuple[str, str]:
+    """Check one vertex ``property`` line (``property <type> <name>``); return (name, numpy dtype str)."""
+    if len(parts) >= 2 and parts[1] == "list":
+        raise ValueError(f"{path}: list property {parts[-1]!r} in the vertex element is not supported")
+    if len(parts) != 3:
+        raise _malformed(path, n, parts, "property TYPE NAME")
+    if parts[1] not in _PLY_TYPES:
+        raise ValueError(f"{path}: unknown PLY property type {parts[1][:40]!r}")
+    return parts[2], _PLY_TYPES[parts[1]]
 
 
 def read_ply_header(path: str | os.PathLike) -> tuple[int, list[tuple[str, str]], int]:
     """Parse a binary little-endian PLY's ``vertex`` element.
 
+    Only the first 64 KiB are read. The vertex count is returned as declared; :func:`read_splats_ply` checks it
+    against the file size before reading.
+
     Returns:
         (vertex count, [(property name, numpy dtype str)] in file order, byte offset of the vertex data).
     Raises:
-        ValueError: not a PLY, ASCII/big-endian, list properties in the vertex element, or other elements before it.
+        ValueError: not a PLY, ASCII/big-endian, a malformed or non-ASCII header line, duplicate vertex properties,
+            list properties in the vertex element, or other elements before it (the message names the file).
     """
     path = Path(path)
     with open(path, "rb") as f:
-        head = f.read(65536)
+        head = f.read(_HEADER_LIMIT)
     end = head.find(b"end_header\n")
     if not head.startswith(b"ply") or end < 0:
         raise ValueError(f"{path}: not a PLY file (no 'ply' magic / 'end_header')")
-    lines = head[:end].decode("ascii", errors="replace").splitlines()
-    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ")), "")
-    if fmt != "binary_little_endian":
-        raise ValueError(f"{path}: PLY format {fmt!r} not supported (expected binary_little_endian)")
+    try:
+        lines = head[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: PLY header is not ASCII text") from None
+    fmt = next((ln.split() for ln in lines if ln.startswith("format ")), [])
+    if fmt[1:2] != ["binary_little_endian"]:
+        got = " ".join(fmt[1:2])[:40]
+        raise ValueError(f"{path}: PLY format {got!r} not supported (expected binary_little_endian)")
     count, props, current, seen_other = -1, [], None, False
-    for ln in lines:
+    for n, ln in enumerate(lines, start=1):
         parts = ln.split()
         if not parts:
             continue
         if parts[0] == "element":
+            count, seen_other = _header_line(path, n, parts, count, seen_other)
             current = parts[1]
-            if current == "vertex":
-                if seen_other:
-                    raise ValueError(f"{path}: elements before 'vertex' are not supported")
-                count = int(parts[2])
-            else:
-                seen_other = True
         elif parts[0] == "property" and current == "vertex":
-            if parts[1] == "list":
-                raise ValueError(f"{path}: list property {parts[-1]!r} in the vertex element is not supported")
-            if parts[1] not in _PLY_TYPES:
-                raise ValueError(f"{path}: unknown PLY property type {parts[1]!r}")
-            props.append((parts[2], _PLY_TYPES[parts[1]]))
+            props.append(_property_line(path, n, parts))
     if count < 0:
         raise ValueError(f"{path}: PLY has no vertex element")
+    names = [p for p, _ in props]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: PLY vertex element has duplicate property names")
     return count, props, end + len(b"end_header\n")
 
 
@@ -143,7 +158,8 @@ def read_splats_ply(path: str | os.PathLike, voxel_size: float | None = None) ->
     Returns:
         GaussianArrays with ids 0..N-1 (file order), keyframes -1.
     Raises:
-        ValueError: the file is not a readable 3DGS PLY (the message names the missing property).
+        ValueError: the file is not a readable 3DGS PLY: a malformed header (:func:`read_ply_header`), a missing
+            property (named), or a vertex count the file is too short for (checked before anything is allocated).
     """
     path = Path(path)
     n, props, off = read_ply_header(path)
@@ -153,10 +169,13 @@ def read_splats_ply(path: str | os.PathLike, voxel_size: float | None = None) ->
     if missing:
         raise ValueError(f"{path}: not a 3DGS PLY, missing vertex properties {', '.join(missing)}")
     dt = np.dtype(props)
-    need = off + n * dt.itemsize
+    need = off + n * dt.itemsize  # Python integers: a forged count cannot overflow; checked before reading
     size = path.stat().st_size
     if size < need:
-        raise ValueError(f"{path}: PLY is truncated ({size} bytes, expected at least {need})")
+        raise ValueError(
+            f"{path}: PLY is truncated or its vertex count is wrong ({size} bytes, {n} vertices of "
+            f"{dt.itemsize} bytes need at least {need})"
+        )
     rec = np.fromfile(path, dtype=dt, count=n, offset=off)
 
     def cols(*ks: str) -> np.ndarray:

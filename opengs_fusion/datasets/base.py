@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import warnings
 from collections.abc import Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -169,25 +170,69 @@ def check_depth_scale(depth_m: np.ndarray, path: Path | str, scale: float) -> No
         )
 
 
-def read_image(path: Path, *, mode: str | None = None) -> np.ndarray:
+def require_depth_scale(scale: object, where: str) -> float:
+    """``scale`` (raw depth units per metre) as a float, or :class:`DatasetError` naming ``where`` unless finite > 0.
+
+    Every loader and option taking a depth scale goes through this: a zero scale would turn every depth into
+    infinity and a negative one into negative depth.
+    """
+    try:
+        value = float(scale)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: depth scale must be a number of raw units per metre, got {scale!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise DatasetError(f"{where}: depth scale must be a finite number > 0 (raw units per metre), got {scale!r}")
+    return value
+
+
+MAX_IMAGE_PIXELS: int = 40_000_000
+"""Largest colour, depth or label image read, in pixels (width * height).
+
+Assumption: 40 MP, four times a 4K UHD frame and far above every RGB-D sensor the loaders know (ScanNet colour
+1296x968, Replica 1200x680, 7-Scenes/TUM 640x480), so only forged "decompression bomb" files hit it; decoding one
+RGB image at the limit allocates 120 MB. It is below Pillow's own limit (``PIL.Image.MAX_IMAGE_PIXELS``, 89 MP by
+default), so the size is refused before Pillow warns or decodes anything.
+"""
+
+
+def read_image(path: Path, *, mode: str | None = None, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
     """Read an image file with Pillow; raise :class:`DatasetError` naming the file if missing or unreadable.
+
+    The size in the file's header is checked against ``max_pixels`` before any pixel is decoded.
 
     Args:
         path: image path.
         mode: Pillow mode to convert to ("RGB"), or None to keep (e.g. 16-bit depth PNGs stay uint16).
+        max_pixels: refuse images with more pixels than this (default :data:`MAX_IMAGE_PIXELS`).
     Returns:
         numpy array (uint8 [H, W, 3] for RGB, uint16/int32 [H, W] for 16-bit depth).
+    Raises:
+        DatasetError: missing file, unreadable or truncated image, or an image over the pixel limit (Pillow's own
+            ``DecompressionBombError``/``DecompressionBombWarning`` included, which are not ``OSError``).
     """
     from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
     try:
-        with Image.open(path) as im:
-            if mode is not None:
-                im = im.convert(mode)
-            arr = np.array(im)
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        with warnings.catch_warnings():
+            # Pillow warns (and goes on decoding) between its limit and twice it: make that an error here too
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                w, h = im.size
+                if w * h > max_pixels:
+                    raise DatasetError(
+                        f"{path}: image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels} "
+                        f"(a decompression bomb or not an RGB-D frame)"
+                    )
+                if mode is not None:
+                    im = im.convert(mode)
+                arr = np.array(im)
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise DatasetError(f"{path}: image is over the pixel limit of {max_pixels} ({e})") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        if isinstance(e, DatasetError):
+            raise
         raise DatasetError(f"{path}: unreadable image ({e})") from e
     if mode is None and arr.dtype == np.int32:
         arr = arr.astype(np.uint16)  # Pillow reads 16-bit PNG as I;16 or I
@@ -285,6 +330,25 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def relative_path_inside(rel: str, where: str) -> PurePosixPath:
+    """A path read from a dataset file (e.g. a TUM list), refused unless it stays inside the dataset folder.
+
+    The check is on the text: an absolute path (``/x``, ``\\x``, ``C:x``) or any ``..`` component is refused, so
+    the joined path cannot leave the folder whatever the current directory; symbolic links inside the folder are
+    followed as usual (datasets are often linked in from elsewhere).
+
+    Args:
+        rel: the path as written in the file ('/'-separated; a backslash also counts as a separator).
+        where: file and line named in the error.
+    Raises:
+        DatasetError: empty, absolute or ``..`` path.
+    """
+    p = PurePosixPath(rel.replace("\\", "/"))
+    if not rel or p.is_absolute() or re.match(r"^[A-Za-z]:", rel) or ".." in p.parts:
+        raise DatasetError(f"{where}: path {rel[:80]!r} must be relative and inside the dataset folder (no '..')")
+    return p
+
+
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """float64 [3, 3] pinhole K from focal lengths and principal point (pixels)."""
     vals = (fx, fy, cx, cy)
@@ -316,9 +380,10 @@ def read_depth_m(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> n
     Returns:
         float32 [H, W] depth in metres, 0 = invalid.
     Raises:
-        DatasetError: missing/unreadable file, not single-channel 16-bit, or a median depth outside 0.1-20 m
-            (the message names the file and the scale).
+        DatasetError: a scale that is not finite and > 0, a missing/unreadable file, not single-channel 16-bit,
+            or a median depth outside 0.1-20 m (the message names the file and the scale).
     """
+    scale = require_depth_scale(scale, str(path))
     raw = read_image(path)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise DatasetError(f"{path}: expected a single-channel 16-bit depth image, got {raw.dtype} {raw.shape}")

@@ -62,7 +62,7 @@ class ReplicaSource:
         intrinsics: ``(fx, fy, cx, cy)`` in pixels (default: NICE-SLAM's 600, 600, 599.5, 339.5).
         image_size: ``(width, height)`` the intrinsics belong to (default 1200x680); a frame of another size is a
             :class:`DatasetError` rather than silently wrong intrinsics.
-        depth_scale: raw depth units per metre (default 6553.5).
+        depth_scale: raw depth units per metre (default 6553.5); must be finite and > 0.
         fps: frame rate for ``timestamp = index / fps`` (Replica renders have no timestamps; assumption: 30).
     Attributes:
         name: ``"replica:<folder name>"``.
@@ -89,7 +89,7 @@ class ReplicaSource:
         self.name = f"replica:{self.root.name}"
         self.K = base.intrinsics_matrix(*intrinsics)
         self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.fps = float(fps)
         self.skipped = 0
 

@@ -30,7 +30,7 @@ class ScanNetSource:
     Args:
         root: scan folder holding ``color/``, ``depth/``, ``pose/`` and ``intrinsic/intrinsic_depth.txt``.
         options: shared loader options; ``None`` = defaults.
-        depth_scale: raw depth units per metre (default 1000: millimetres).
+        depth_scale: raw depth units per metre (default 1000: millimetres); must be finite and > 0.
         fps: frame rate for ``timestamp = index / fps`` (the export has no timestamps; ScanNet records at 30 Hz).
     Attributes:
         name: ``"scannet:<folder name>"``.
@@ -55,7 +55,7 @@ class ScanNetSource:
         self.K = base.read_intrinsics(k_path, (4, 4))
         self.options = options or SourceOptions()
         self.name = f"scannet:{self.root.name}"
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.fps = float(fps)
         self.skipped = 0
         self.instance_dir = self.root / "instance-filt"

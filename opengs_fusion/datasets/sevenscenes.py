@@ -89,7 +89,7 @@ class SevenScenesSource:
         root: sequence folder (holds ``frame-*.color.*``, ``frame-*.depth.png``, ``frame-*.pose.txt``).
         options: shared loader options; ``None`` = defaults.
         intrinsics: ``(fx, fy, cx, cy)`` in pixels overriding ``camera-intrinsics.txt`` / the default.
-        depth_scale: raw depth units per metre (default 1000: millimetres).
+        depth_scale: raw depth units per metre (default 1000: millimetres); must be finite and > 0.
         fps: frame rate for ``timestamp = index / fps`` (7-Scenes has no timestamps; 30 Hz Kinect).
         color_registration: colour-camera model used to register colour to depth (see :func:`register_color`);
             None = use the colour image as it is (one K for both). Applied at the native resolution.
@@ -113,7 +113,7 @@ class SevenScenesSource:
         self.root = base.require_dir(Path(root), "7-Scenes sequence")
         self.options = options or SourceOptions()
         self.name = f"7scenes:{self.root.name}"
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.fps = float(fps)
         self.skipped = 0
         k_path = self.root / "camera-intrinsics.txt"

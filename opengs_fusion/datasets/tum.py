@@ -2,7 +2,8 @@
 
 Layout::
 
-    rgb.txt            "timestamp path" per line ('#' comments), path relative to the folder (colour PNG)
+    rgb.txt            "timestamp path" per line ('#' comments), path relative to the folder (colour PNG);
+                       absolute paths and '..' are refused, so every listed file is inside the folder
     depth.txt          "timestamp path" per line, depth PNG: uint16, depth / 5000 = metres, 0 = invalid
     groundtruth.txt    "timestamp tx ty tz qx qy qz qw": pose of the colour camera's optical centre in the world
                        (camera-to-world, OpenCV optical axes)
@@ -43,11 +44,17 @@ def intrinsics_for_folder(name: str) -> tuple[float, float, float, float]:
     return KNOWN_INTRINSICS[f"freiburg{m.group(1)}"] if m else ROS_DEFAULT_INTRINSICS
 
 
-def read_list(path: Path, columns: int) -> list[list[str]]:
+def read_list(path: Path, columns: int, *, path_column: int | None = None) -> list[list[str]]:
     """Non-comment, non-empty lines of a TUM text file split on whitespace; each must have ``columns`` fields.
 
-    Raises :class:`DatasetError` naming the file and line when a line has the wrong number of fields or a
-    non-numeric timestamp.
+    Args:
+        path: the list file (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``).
+        columns: fields per line.
+        path_column: the field holding an image path relative to the list's folder, which must stay inside it
+            (:func:`opengs_fusion.datasets.base.relative_path_inside`); ``None`` when there is none.
+    Raises:
+        DatasetError: naming the file and line, when a line has the wrong number of fields, a timestamp that is
+            not a finite number (NaN/inf refused), or an absolute or ``..`` path; or the file has no entries.
     """
     rows: list[list[str]] = []
     for n, line in enumerate(base.require_file(path, "TUM list").read_text().splitlines(), start=1):
@@ -58,9 +65,13 @@ def read_list(path: Path, columns: int) -> list[list[str]]:
         if len(fields) != columns:
             raise DatasetError(f"{path}:{n}: expected {columns} fields, found {len(fields)}")
         try:
-            float(fields[0])
+            t = float(fields[0])
         except ValueError as e:
-            raise DatasetError(f"{path}:{n}: timestamp {fields[0]!r} is not a number") from e
+            raise DatasetError(f"{path}:{n}: timestamp {fields[0][:40]!r} is not a number") from e
+        if not np.isfinite(t):
+            raise DatasetError(f"{path}:{n}: timestamp {fields[0][:40]!r} is not a finite number")
+        if path_column is not None:
+            base.relative_path_inside(fields[path_column], f"{path}:{n}")
         rows.append(fields)
     if not rows:
         raise DatasetError(f"{path}: no entries")
@@ -104,7 +115,7 @@ class TUMSource:
         intrinsics: ``(fx, fy, cx, cy)`` override; default from the folder name (freiburg1/2/3) else ROS default.
         max_dt_rgb: max |depth time - colour time| in seconds for a match (default 0.02).
         max_dt_pose: max |depth time - ground-truth time| in seconds for a match (default 0.08).
-        depth_scale: raw depth units per metre (default 5000).
+        depth_scale: raw depth units per metre (default 5000); must be finite and > 0.
     Attributes:
         name: ``"tum:<folder name>"``.
         skipped: frames dropped (no colour/pose match, or non-finite pose), each with a warning.
@@ -122,14 +133,14 @@ class TUMSource:
         depth_scale: float = DEPTH_SCALE,
     ) -> None:
         self.root = base.require_dir(Path(root), "TUM RGB-D sequence")
-        rgb_rows = read_list(self.root / "rgb.txt", 2)
-        depth_rows = read_list(self.root / "depth.txt", 2)
+        rgb_rows = read_list(self.root / "rgb.txt", 2, path_column=1)
+        depth_rows = read_list(self.root / "depth.txt", 2, path_column=1)
         gt_path = self.root / "groundtruth.txt"
         gt_rows = read_list(gt_path, 8)
         self.options = options or SourceOptions()
         self.name = f"tum:{self.root.name}"
         self.K = base.intrinsics_matrix(*(intrinsics or intrinsics_for_folder(self.root.resolve().name)))
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.max_dt_rgb = float(max_dt_rgb)
         self.max_dt_pose = float(max_dt_pose)
         self.skipped = 0

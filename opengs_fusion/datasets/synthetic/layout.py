@@ -25,7 +25,15 @@ from typing import Any
 
 import numpy as np
 
-from ..base import DatasetError, Frame, SourceOptions, read_image, resize_frame, select_indices
+from ..base import (
+    DatasetError,
+    Frame,
+    SourceOptions,
+    read_image,
+    require_depth_scale,
+    resize_frame,
+    select_indices,
+)
 from .scene import GTPoints, InstanceBox
 from .source import SyntheticGT, SyntheticSource
 
@@ -70,12 +78,15 @@ def read_gt_ply(path: Path) -> GTPoints:
         if not parts or parts[0] == "comment":
             continue
         if parts[0] == "format" and parts[1:2] != ["binary_little_endian"]:
-            raise DatasetError(f"{path}: expected format binary_little_endian, got {' '.join(parts[1:])}")
+            raise DatasetError(f"{path}: expected format binary_little_endian, got {' '.join(parts[1:])[:80]!r}")
         if parts[0] == "element":
-            if parts[1] != "vertex" or n is not None:
-                raise DatasetError(f"{path}: expected a single 'element vertex', got {ln!r}")
-            n = int(parts[2])
+            count_ok = len(parts) == 3 and parts[2].isdigit() and len(parts[2]) <= 19  # a count fits in 64 bits
+            if parts[1:2] != ["vertex"] or n is not None or not count_ok:
+                raise DatasetError(f"{path}: expected a single 'element vertex COUNT', got {ln[:80]!r}")
+            n = int(parts[2])  # checked against the body length below, before anything is read into arrays
         if parts[0] == "property":
+            if len(parts) != 3:
+                raise DatasetError(f"{path}: malformed PLY header line {ln[:80]!r} (expected 'property TYPE NAME')")
             props.append((parts[1], parts[2]))
     if n is None or props != _PLY_PROPS:
         raise DatasetError(f"{path}: expected vertex properties {_PLY_PROPS}, got {props}")
@@ -168,8 +179,8 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(f"{path}: file not found")
     try:
         return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: unreadable JSON ({e})") from e
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise DatasetError(f"{path}: unreadable JSON ({type(e).__name__}: {str(e)[:200]})") from None
 
 
 def _read_meta(root: Path) -> dict[str, Any]:
@@ -201,8 +212,11 @@ class SyntheticDirSource:
         meta = _read_meta(self.root)
         self.meta = meta
         self.class_names: list[str] = [str(c) for c in meta["class_names"]]
-        self.depth_scale = float(meta["depth_scale"])
-        n = int(meta["num_frames"])
+        mpath = self.root / "meta.json"
+        self.depth_scale = require_depth_scale(meta["depth_scale"], str(mpath))
+        n = meta["num_frames"]
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise DatasetError(f"{mpath}: num_frames must be a positive integer, got {str(n)[:40]!r}")
         ipath = self.root / "intrinsics.json"
         intr = _read_json(ipath)
         try:
@@ -222,10 +236,15 @@ class SyntheticDirSource:
         if poses.ndim != 2 or poses.shape != (n, 16):
             raise DatasetError(f"{ppath}: expected {n} lines of 16 numbers (meta.json num_frames), got {poses.shape}")
         self._poses = poses.reshape(n, 4, 4)
-        self._frame_indices = [int(i) for i in meta.get("frame_indices", range(n))]
-        self._stamps = [float(t) for t in meta.get("timestamps", [i / 30.0 for i in range(n)])]
+        try:
+            self._frame_indices = [int(i) for i in meta.get("frame_indices", range(n))]
+            self._stamps = [float(t) for t in meta.get("timestamps", [i / 30.0 for i in range(n)])]
+        except (TypeError, ValueError, OverflowError) as e:
+            raise DatasetError(f"{mpath}: frame_indices/timestamps must be lists of numbers ({e})") from None
         if len(self._frame_indices) != n or len(self._stamps) != n:
-            raise DatasetError(f"{self.root / 'meta.json'}: frame_indices/timestamps must have num_frames={n} entries")
+            raise DatasetError(f"{mpath}: frame_indices/timestamps must have num_frames={n} entries")
+        if not all(np.isfinite(self._stamps)):
+            raise DatasetError(f"{mpath}: timestamps must be finite numbers (NaN/inf found)")
         self._indices = select_indices(n, self.options)
         for k in self._indices:
             for sub in ("rgb", "depth", "instance", "class"):

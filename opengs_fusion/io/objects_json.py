@@ -50,13 +50,15 @@ def read_objects_json(path: str | os.PathLike) -> dict:
     """Read an objects document (the dict above).
 
     Raises:
-        ValueError: not JSON or not an OpenGS-Fusion objects document.
+        ValueError: not JSON (deep nesting included) or not an OpenGS-Fusion objects document.
     """
     path = Path(path)
     try:
         doc = json.loads(path.read_text("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not a JSON file ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a JSON file (nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("format") != "opengs-fusion-objects":
         raise ValueError(f"{path}: not an OpenGS-Fusion objects document")
     return doc

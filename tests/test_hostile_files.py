@@ -408,6 +408,8 @@ def test_atomic_write_json_refuses_nan_before_touching_the_file(tmp_path: Path) 
         atomic_write_json(p, {"x": {1, 2}})
     assert json.loads(p.read_text()) == {"frames": 3, "fps": 1.5}
     assert sorted(x.name for x in tmp_path.iterdir()) == ["summary.json"]
+    atomic_write_json(p, {"out": tmp_path}, default=str)
+    assert json.loads(p.read_text()) == {"out": str(tmp_path)}
 
 
 def test_atomic_path_for_writers_that_open_the_file(tmp_path: Path) -> None:

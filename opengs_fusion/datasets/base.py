@@ -198,7 +198,9 @@ default), so the size is refused before Pillow warns or decodes anything.
 def read_image(path: Path, *, mode: str | None = None, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
     """Read an image file with Pillow; raise :class:`DatasetError` naming the file if missing or unreadable.
 
-    The size in the file's header is checked against ``max_pixels`` before any pixel is decoded.
+    The size in the file's header is checked against ``max_pixels`` before any pixel is decoded. Pillow's
+    ``DecompressionBombWarning`` is raised as an error inside this call (``warnings.catch_warnings``, which swaps the
+    process-wide filter list for the duration of the call; only that one category is affected).
 
     Args:
         path: image path.

@@ -17,7 +17,7 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -82,17 +82,24 @@ def atomic_write_bytes(path: str | os.PathLike, chunks: Iterable[bytes | bytearr
     return written
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> int:
+def atomic_write_json(
+    path: str | os.PathLike, obj: Any, *, indent: int | None = 2, default: Callable[[Any], Any] | None = None
+) -> int:
     """Write ``obj`` as UTF-8 JSON (plus a final newline) atomically; returns the bytes written.
 
     NaN and infinity are refused (``allow_nan=False``: they are not JSON), before anything is written.
 
+    Args:
+        path: target file; its folder must exist.
+        obj: the document.
+        indent: as for :func:`json.dumps` (default 2: files meant to be read by people).
+        default: as for :func:`json.dumps` (e.g. ``str`` for paths in a run summary); ``None`` refuses other types.
     Raises:
         ValueError: ``obj`` is not JSON-serialisable, holds NaN/inf, or the folder does not exist.
         OSError: as for :func:`atomic_write_bytes`.
     """
     try:
-        data = json.dumps(obj, indent=indent, allow_nan=False).encode("utf-8")
+        data = json.dumps(obj, indent=indent, allow_nan=False, default=default).encode("utf-8")
     except (TypeError, ValueError) as e:
         raise ValueError(f"{path}: cannot encode as JSON ({e})") from None
     return atomic_write_bytes(path, [data, b"\n"])

@@ -16,10 +16,12 @@ array inside the contents is the reference ``{"__ndarray__": name}``, a dataclas
 ``{"__dataclass__": "module.QualName", "fields": {...}}`` (rebuilt on load; only classes under ``opengs_fusion.``
 are imported), a tuple is ``{"__tuple__": [...]}``. Data is uncompressed for speed.
 
-Writes are atomic: the file is written to a temporary file in the same folder, fsynced and moved over the target
-with ``os.replace`` (then the folder is fsynced), so a crash or a failing save never leaves a half-written file
-at ``path`` and never destroys the previous checkpoint. A truncated, corrupted or foreign file raises
-:class:`CheckpointError` naming the file.
+Writes are atomic (:func:`opengs_fusion.io.atomic.atomic_write_bytes`): the file is written to a temporary file in
+the same folder, fsynced and moved over the target with ``os.replace`` (then the folder is fsynced), so a crash or
+a failing save never leaves a half-written file at ``path`` and never destroys the previous checkpoint. A
+truncated, corrupted, forged or foreign file raises :class:`CheckpointError` naming the file: the manifest length
+is checked against the file size before the manifest is read, and every array's offset, size, dtype and shape
+against the data section before any array is read, so a reader never allocates more than the file's size.
 
 Restored arrays are bit-identical to the saved ones: TSDF blocks (keys, tsdf, weight, colour), semantic voxels,
 Gaussians (raw parameters, Adam moments and step count, ids, voxel ids, keyframe indices, ``next_id``), keyframes

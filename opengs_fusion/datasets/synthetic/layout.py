@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from opengs_fusion.io.atomic import atomic_write_bytes
+
 from ..base import (
     DatasetError,
     Frame,
@@ -50,16 +52,14 @@ _PLY_PROPS = [("float", "x"), ("float", "y"), ("float", "z"), ("int", "instance"
 
 
 def write_gt_ply(path: Path, pts: GTPoints) -> None:
-    """Write labelled points as a binary little-endian PLY (float x, y, z; int instance, class)."""
+    """Write labelled points as a binary little-endian PLY (float x, y, z; int instance, class), atomically."""
     arr = np.empty(len(pts), dtype=_PLY_DTYPE)
     arr["x"], arr["y"], arr["z"] = pts.points[:, 0], pts.points[:, 1], pts.points[:, 2]
     arr["instance"], arr["class"] = pts.instance_ids, pts.class_ids
     header = "ply\nformat binary_little_endian 1.0\ncomment opengs-fusion synthetic GT points (world metres)\n"
     header += f"element vertex {len(pts)}\n"
     header += "".join(f"property {t} {n}\n" for t, n in _PLY_PROPS) + "end_header\n"
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(arr.tobytes())
+    atomic_write_bytes(path, [header.encode("ascii"), memoryview(arr.view(np.uint8))])
 
 
 def read_gt_ply(path: Path) -> GTPoints:
@@ -142,7 +142,7 @@ def write_synthetic(source: SyntheticSource, out_dir: str | Path, progress: bool
         K, size = fr.K, (fr.width, fr.height)
     if K is None or size is None:
         raise ValueError("source has no frames to write")
-    (out / "poses.txt").write_text("\n".join(poses) + "\n")
+    atomic_write_bytes(out / "poses.txt", ["\n".join(poses).encode() + b"\n"])
     intr = {
         "fx": float(K[0, 0]),
         "fy": float(K[1, 1]),
@@ -151,7 +151,7 @@ def write_synthetic(source: SyntheticSource, out_dir: str | Path, progress: bool
         "width": int(size[0]),
         "height": int(size[1]),
     }
-    (out / "intrinsics.json").write_text(json.dumps(intr, indent=2))
+    atomic_write_bytes(out / "intrinsics.json", [json.dumps(intr, indent=2).encode()])
     meta = {
         "format": FORMAT,
         "version": VERSION,
@@ -164,8 +164,9 @@ def write_synthetic(source: SyntheticSource, out_dir: str | Path, progress: bool
         "room_size": list(source.room.size),
         "gt_points_density": GT_DENSITY,
     }
-    (out / "meta.json").write_text(json.dumps(meta, indent=2))
-    (out / "gt_objects.json").write_text(json.dumps([b.to_dict() for b in source.instances], indent=2))
+    atomic_write_bytes(out / "meta.json", [json.dumps(meta, indent=2).encode()])
+    gt_objects = json.dumps([b.to_dict() for b in source.instances], indent=2)
+    atomic_write_bytes(out / "gt_objects.json", [gt_objects.encode()])
     write_gt_ply(out / "gt_points.ply", source.gt_points(GT_DENSITY))
     return out
 

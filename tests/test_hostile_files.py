@@ -9,6 +9,7 @@ every output writer is atomic (a failing write leaves the previous file and no t
 from __future__ import annotations
 
 import json
+import re
 import struct
 import tracemalloc
 import warnings
@@ -24,6 +25,7 @@ from test_loaders import make
 from opengs_fusion.cli import main
 from opengs_fusion.datasets import base
 from opengs_fusion.datasets.base import MAX_IMAGE_PIXELS, DatasetError, read_depth_m, read_image
+from opengs_fusion.datasets.registry import open_source
 from opengs_fusion.datasets.synthetic import SyntheticDirSource
 from opengs_fusion.datasets.synthetic.layout import FORMAT, VERSION, read_gt_ply
 from opengs_fusion.datasets.tum import TUMSource
@@ -75,7 +77,7 @@ def peak_bytes(fn) -> tuple[BaseException | None, int]:
     err = None
     try:
         fn()
-    except Exception as e:  # noqa: BLE001 - returned to the caller, which asserts its type
+    except Exception as e:  # returned to the caller, which asserts its type
         err = e
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -188,15 +190,9 @@ def test_relative_paths_inside_the_folder_still_load(tmp_path: Path) -> None:
 def test_bad_depth_scale_refused_by_every_loader(tmp_path: Path, fmt: str, scale: float) -> None:
     root, truth = make(fmt, tmp_path)
     with pytest.raises(DatasetError, match=rf"{root.name}: depth scale must be a finite number > 0"):
-        open_fmt_with_scale(fmt, root, scale)
+        open_source(root, fmt, depth_scale=scale)
     with pytest.raises(DatasetError, match=rf"{truth.depth_paths[0].name}: depth scale must be a finite number > 0"):
         read_depth_m(truth.depth_paths[0], scale)
-
-
-def open_fmt_with_scale(fmt: str, root: Path, scale: float):
-    from opengs_fusion.datasets.registry import open_source
-
-    return open_source(root, fmt, depth_scale=scale)
 
 
 @pytest.mark.parametrize("scale", [0, -5, "mm", None])
@@ -338,7 +334,7 @@ def test_forged_array_table_refused(good_ckpt: Path, tmp_path: Path, edit, messa
     err, peak = peak_bytes(lambda: load_checkpoint(bad))
     assert isinstance(err, CheckpointError), repr(err)
     assert "forged.ogsf" in str(err) and "\n" not in str(err)
-    assert __import__("re").search(message, str(err)), str(err)
+    assert re.search(message, str(err)), str(err)
     assert peak < 2 * good_ckpt.stat().st_size + 1_000_000  # never more than the file (read once, parsed once)
 
 

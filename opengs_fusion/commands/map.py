@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
+import math
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -136,11 +136,13 @@ def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, 
     """Write ``mesh.ply``, ``map.ckpt`` and ``summary.json`` into ``--out``; returns the summary."""
     import open3d as o3d
 
+    from opengs_fusion.io.atomic import atomic_path, atomic_write_json
     from opengs_fusion.io.checkpoint import save_checkpoint
 
     out = Path(args.out)
     mesh = mapper.map.extract_mesh()
-    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
+    with atomic_path(out / "mesh.ply") as tmp:
+        o3d.io.write_triangle_mesh(str(tmp), mesh)
     semantics_info = {"kind": args.semantics, "clip_dir": args.clip_dir, "sam_dir": args.sam_dir,
                       "dim": mapper.map.semantics.dim}
     save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state(),
@@ -157,8 +159,19 @@ def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, 
         "config": dataclasses.asdict(mapper.config),
         "stopped_early": None if mapped.stopped is None else str(mapped.stopped),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    atomic_write_json(out / "summary.json", _finite_or_none(summary), indent=2, default=str)
     return summary
+
+
+def _finite_or_none(value: object) -> object:
+    """``value`` with every NaN / inf float replaced by None (JSON has no such numbers)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
 
 
 def summary_line(summary: dict, seconds: float, out: Path) -> str:

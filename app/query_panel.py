@@ -264,8 +264,8 @@ class QueryPanel:
     # ------------------------------------------------------------------------------------------------------------
     def _progress(self, p: QueryProgress) -> None:
         self.progress_events += 1
-        lines = [f"stage {p.stage}" + (f", iteration {p.iteration + 1}" if p.iteration >= 0 else "")
-                 + (f", cluster {p.cluster_index + 1}/{p.num_clusters}" if p.cluster_index >= 0 else ""),
+        lines = [f"stage {p.stage}" + (f", iteration {p.iteration + 1}" if p.iteration is not None else "")
+                 + (f", cluster {p.cluster + 1}/{p.clusters}" if p.cluster is not None else ""),
                  p.message]
         if p.thresholds:
             lines.append("thresholds: " + ", ".join(f"{t:.2f}" for t in p.thresholds))

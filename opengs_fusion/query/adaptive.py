@@ -29,18 +29,20 @@ Extensions beyond the paper (each a documented config field, "assumption"):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from opengs_fusion.map.snapshot import MapSnapshot
 from opengs_fusion.query.clustering import dbscan_clusters, keep_seed_components
-from opengs_fusion.query.judges.base import Judge, JudgeContext, JudgeError
+from opengs_fusion.query.judges.base import Judge, JudgeContext, JudgeDecision, JudgeError
 from opengs_fusion.query.rendering import crop_window, paste_mask, render_candidate
-from opengs_fusion.query.views import score_keyframes, select_views
+from opengs_fusion.query.views import ViewScore, score_keyframes, select_views
 
 
 class QueryCancelled(RuntimeError):
@@ -139,31 +141,43 @@ class AdaptiveConfig:
             )
 
 
-@dataclasses.dataclass
+#: ``QueryProgress.stage`` of the final event (the paper's stages are 1-4).
+DONE = 0
+
+#: What each ``QueryProgress.stage`` is called (Fig. 3 of the paper), for displays.
+STAGE_NAMES = {1: "seed clustering", 2: "view selection", 3: "candidate rendering", 4: "judging", DONE: "done"}
+
+
+@dataclasses.dataclass(frozen=True)
 class QueryProgress:
     """One progress event (the viewer shows them live).
 
     Attributes:
-        stage: 1-4 (paper stages); 0 for the final "done" event.
-        iteration: refinement iteration (0-based), or -1 outside the loop.
-        cluster_index: Stage-1 cluster index, or -1.
-        num_clusters: number of Stage-1 clusters (known from the end of Stage 1).
+        stage: 1-4 (paper stages, see ``STAGE_NAMES``); ``DONE`` (0) for the final event.
         message: one line for humans.
-        thresholds: candidate thresholds of this round (Stage 3/4) or None.
-        images: candidate renders, uint8 [h, w, 3] each (Stage 3/4) or None.
-        keyframe_index: the view being judged, or None.
+        clusters: number of clusters (Stage-1 plus low-seed clusters; known from the end of Stage 1).
+        cluster: index of the cluster the event is about, or None (Stage 1, done).
+        iteration: refinement iteration (0-based), or None outside the refinement loop.
+        thresholds: candidate thresholds of this round, ascending (Stage 3/4 per view) or None.
+        images: candidate renders, uint8 [h, w, 3] each, same order as ``thresholds`` (Stage 3/4) or None.
+        keyframe_index: the view being judged (index into ``MapSnapshot.keyframes``), or None.
         chosen_threshold: the judge's pick (Stage 4, per view) or the aggregated threshold (end of an iteration).
     """
 
     stage: int
-    iteration: int
-    cluster_index: int
-    num_clusters: int
     message: str
+    clusters: int
+    cluster: int | None = None
+    iteration: int | None = None
     thresholds: list[float] | None = None
     images: list[np.ndarray] | None = None
     keyframe_index: int | None = None
     chosen_threshold: float | None = None
+
+    @property
+    def stage_name(self) -> str:
+        """``STAGE_NAMES[stage]``."""
+        return STAGE_NAMES[self.stage]
 
 
 def is_cancelled(cancel: threading.Event | Callable[[], bool] | None) -> bool:
@@ -304,6 +318,355 @@ def query_reference(snapshot: MapSnapshot, query_embedding: np.ndarray) -> float
     return best
 
 
+@dataclasses.dataclass
+class _AdaptiveRun:
+    """What the stages of one query share: its inputs, the progress/cancel hooks and the running tallies.
+
+    Attributes:
+        snapshot: the map; means: float64 [N, 3] Gaussian centres, world metres.
+        sim: float32 [N] normalised similarity per Gaussian.
+        query: the text; embedding: float32 [D] normalised query embedding.
+        reference: :func:`query_reference` of the query in this map, or None.
+        judge: the judge, or None; config: settings; eps: DBSCAN radius, metres.
+        on_progress, cancel: as in :func:`run_adaptive`.
+        clusters: number of clusters (set at the end of Stage 1; reported with every event).
+        timings: milliseconds per stage ("stage1_ms", "stage2_ms", "render_ms", "judge_ms").
+        judge_calls, judge_fallbacks: decisions so far and how many of them were fallbacks.
+        judge_broken: the judge raised :class:`JudgeError` under ``on_judge_error="fallback"``; it is not called
+            again in this query.
+    """
+
+    snapshot: MapSnapshot
+    means: np.ndarray
+    sim: np.ndarray
+    query: str
+    embedding: np.ndarray
+    reference: float | None
+    judge: Judge | None
+    config: AdaptiveConfig
+    eps: float
+    on_progress: Callable[[QueryProgress], None] | None
+    cancel: threading.Event | Callable[[], bool] | None
+    clusters: int = 0
+    timings: dict[str, float] = dataclasses.field(
+        default_factory=lambda: {"stage1_ms": 0.0, "stage2_ms": 0.0, "render_ms": 0.0, "judge_ms": 0.0}
+    )
+    judge_calls: int = 0
+    judge_fallbacks: int = 0
+    judge_broken: bool = False
+
+    def emit(self, stage: int, message: str, cluster: int | None = None, **fields: Any) -> None:
+        """Send a :class:`QueryProgress` (``fields``: its optional attributes) to ``on_progress``."""
+        if self.on_progress is not None:
+            self.on_progress(QueryProgress(stage, message, self.clusters, cluster, **fields))
+
+    def check(self) -> None:
+        """Raise :class:`QueryCancelled` when the cancel flag is set."""
+        if is_cancelled(self.cancel):
+            raise QueryCancelled("query cancelled")
+
+    @contextlib.contextmanager
+    def timed(self, key: str) -> Iterator[None]:
+        """Add the wall time of the block to ``timings[key]`` (milliseconds), also when it raises."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[key] += (time.perf_counter() - t0) * 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cluster:
+    """One cluster B_l on its way through Stages 2-4.
+
+    Attributes:
+        index: l (Stage-1 clusters first, then low-seed clusters).
+        seed: int64 row indices of its seed Gaussians.
+        extra: True for a low-seed cluster (below delta1).
+        neighbourhood: int64 rows of all Gaussians within ``neighbourhood_margin`` (metres) of the seed's
+            axis-aligned bounding box; the candidates are drawn from these.
+        centroid: float64 [3] seed centroid, world metres.
+    """
+
+    index: int
+    seed: np.ndarray
+    extra: bool
+    neighbourhood: np.ndarray
+    centroid: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class _Candidates:
+    """The n candidates of one round: ``thresholds`` float64 [n] ascending; ``rows[i]`` int64 neighbourhood rows
+    with similarity >= thresholds[i]; ``superset`` the largest candidate (the seed when that is empty), around
+    which the crop window is fitted."""
+
+    thresholds: np.ndarray
+    rows: list[np.ndarray]
+    superset: np.ndarray
+
+
+@dataclasses.dataclass
+class _Votes:
+    """The judge decisions of one refinement round over the chosen views.
+
+    Attributes:
+        picks, agreements: thresholds picked by the views that voted, and the agreements they reported.
+        abstained, abstained_agreements: the same for views whose judge abstained (all candidates tied).
+        decisions, fallbacks: decisions taken in this round and how many of them were fallbacks.
+    """
+
+    picks: list[float] = dataclasses.field(default_factory=list)
+    agreements: list[float] = dataclasses.field(default_factory=list)
+    abstained: list[float] = dataclasses.field(default_factory=list)
+    abstained_agreements: list[float] = dataclasses.field(default_factory=list)
+    decisions: int = 0
+    fallbacks: int = 0
+
+    def add(self, threshold: float, decision: JudgeDecision, ignore_abstentions: bool) -> None:
+        self.decisions += 1
+        self.fallbacks += int(decision.fallback)
+        abstains = decision.abstain and ignore_abstentions
+        (self.abstained if abstains else self.picks).append(threshold)
+        if decision.agreement is not None:
+            (self.abstained_agreements if abstains else self.agreements).append(float(decision.agreement))
+
+    def counted(self, first_round: bool) -> tuple[list[float], list[float]]:
+        """(picks, agreements) that count; in the first round, when every view abstained, the abstentions."""
+        if not self.picks and self.abstained and first_round:
+            return self.abstained, self.abstained_agreements
+        return self.picks, self.agreements
+
+
+@dataclasses.dataclass
+class _Refinement:
+    """Outcome of the Stage 3-4 loop of one cluster.
+
+    Attributes:
+        history: aggregated threshold delta after each completed iteration.
+        agreements: the agreements that counted in the last completed iteration.
+        decisions, fallbacks: judge decisions over all iterations and how many were fallbacks.
+    """
+
+    history: list[float] = dataclasses.field(default_factory=list)
+    agreements: list[float] = dataclasses.field(default_factory=list)
+    decisions: int = 0
+    fallbacks: int = 0
+
+
+def _stage1_seed_clusters(run: _AdaptiveRun) -> tuple[list[np.ndarray], int]:
+    """Stage 1: Gaussians with similarity >= delta1, DBSCAN on their centres -> clusters B_l (every instance).
+
+    Low-seed clusters (``config.seed_floor``, only with a judge) are appended after the Stage-1 clusters. Sets
+    ``run.clusters``.
+    Returns:
+        (int64 seed row arrays, largest first within each kind; number of Stage-1 clusters among them).
+    """
+    cfg = run.config
+    with run.timed("stage1_ms"):
+        sel1 = np.flatnonzero(run.sim >= cfg.delta1)
+        seeds = [sel1[c] for c in dbscan_clusters(run.means[sel1], run.eps, cfg.dbscan_min_samples)]
+        n_main = len(seeds)
+        if cfg.seed_floor is not None and cfg.seed_floor < cfg.delta1 and run.judge is not None:
+            seeds += low_seeds(run.means, run.sim, sel1, cfg, run.eps)
+    run.clusters = len(seeds)
+    low = f" (+{len(seeds) - n_main} below it, >= {cfg.seed_floor:g})" if len(seeds) > n_main else ""
+    run.emit(1, f"stage 1: {sel1.size} Gaussians >= {cfg.delta1:g} -> {n_main} clusters" + low)
+    return seeds, n_main
+
+
+def _stage2_select_views(run: _AdaptiveRun, cluster: _Cluster) -> list[ViewScore]:
+    """Stage 2: score every keyframe E = Cov / (d + eps) for the cluster's seed and keep the u best."""
+    cfg, seed = run.config, cluster.seed
+    with run.timed("stage2_ms"):
+        tol = cfg.depth_tolerance_voxels * float(run.snapshot.voxel_size)
+        scores = score_keyframes(run.means[seed], run.snapshot.keyframes, tol, cfg.score_eps)
+        views = select_views(scores, cfg.num_views, cfg.min_coverage)
+    shown = ", ".join(f"kf{v.keyframe_index} (E={v.score:.3g}, cov={v.coverage:.2f})" for v in views) or "none"
+    run.emit(2, f"cluster {cluster.index}: {seed.size} seed Gaussians, views {shown}", cluster.index)
+    return views
+
+
+def _candidates(run: _AdaptiveRun, cluster: _Cluster, window: tuple[float, float]) -> _Candidates:
+    """``samples`` thresholds uniform in the window (end points included) and the Gaussians at or above each."""
+    thresholds = np.linspace(window[0], window[1], run.config.samples)
+    nb = cluster.neighbourhood
+    nb_sim = run.sim[nb]
+    rows = [nb[nb_sim >= t] for t in thresholds]
+    return _Candidates(thresholds, rows, rows[0] if rows[0].size else cluster.seed)
+
+
+def _stage3_render_candidates(
+    run: _AdaptiveRun, cluster: _Cluster, view: ViewScore, cands: _Candidates, iteration: int
+) -> tuple[list[np.ndarray], JudgeContext] | None:
+    """Stage 3: render each candidate alone (plain background) from one chosen keyframe, all in one crop window.
+
+    Returns:
+        (n uint8 [h, w, 3] images, the judge's context), or None when the candidates are not in the view.
+    """
+    cfg, g = run.config, run.snapshot.gaussians
+    kf = run.snapshot.keyframes[view.keyframe_index]
+    win = crop_window(run.means[cands.superset], kf, cfg.render_max_side, cfg.crop_margin)
+    if win is None:
+        return None
+    with run.timed("render_ms"):
+        rendered = [render_candidate(g.select(c), kf, win, cfg.background) for c in cands.rows]
+        _, seed_alpha = render_candidate(g.select(cluster.seed), kf, win, cfg.background)
+    images = [im for im, _ in rendered]
+    ctx = JudgeContext(
+        thresholds=cands.thresholds.copy(), keyframe=kf, keyframe_index=view.keyframe_index,
+        masks=[paste_mask(a > 0.5, win) for _, a in rendered], seed_mask=paste_mask(seed_alpha > 0.5, win),
+        crop=(win.x0, win.y0, win.x1, win.y1), scale=win.scale,
+        query_embedding=np.asarray(run.embedding, dtype=np.float32), cluster_index=cluster.index,
+        cluster_centroid=cluster.centroid.copy(), iteration=iteration, query_reference=run.reference,
+        voxel_size=float(run.snapshot.voxel_size),
+    )
+    run.emit(
+        3, f"cluster {cluster.index}, iteration {iteration + 1}: {len(images)} candidates from kf{view.keyframe_index}",
+        cluster.index, iteration=iteration, thresholds=[float(x) for x in cands.thresholds], images=images,
+        keyframe_index=view.keyframe_index,
+    )
+    return images, ctx
+
+
+def _stage4_judge_view(
+    run: _AdaptiveRun, cluster: _Cluster, cands: _Candidates, images: list[np.ndarray], ctx: JudgeContext
+) -> JudgeDecision | None:
+    """Stage 4 in one view: the judge picks one candidate. None when the judge failed (``on_judge_error="fallback"``).
+
+    Raises:
+        JudgeError: the judge failed and ``on_judge_error == "raise"``.
+        ValueError: the judge returned an index outside the candidates.
+    """
+    assert run.judge is not None
+    run.check()
+    try:
+        with run.timed("judge_ms"):
+            dec = run.judge.pick(run.query, images, ctx)
+    except JudgeError:
+        if run.config.on_judge_error == "raise":
+            raise
+        run.judge_broken = True
+        return None
+    run.judge_calls += 1
+    if not 0 <= dec.index < len(images):
+        raise ValueError(f"judge returned index {dec.index} for {len(images)} candidates")
+    run.judge_fallbacks += int(dec.fallback)
+    picked = float(cands.thresholds[dec.index])
+    run.emit(
+        4, f"cluster {cluster.index}, iteration {ctx.iteration + 1}: kf{ctx.keyframe_index} picked {picked:.3f}"
+        + (" (fallback)" if dec.fallback else ""),
+        cluster.index, iteration=ctx.iteration, thresholds=[float(x) for x in cands.thresholds], images=images,
+        keyframe_index=ctx.keyframe_index, chosen_threshold=picked,
+    )
+    return dec
+
+
+def _judge_round(run: _AdaptiveRun, cluster: _Cluster, views: list[ViewScore], window: tuple[float, float],
+                 iteration: int) -> _Votes:
+    """One refinement round: Stage 3 then Stage 4 in each chosen view (stops early when the judge fails)."""
+    cands = _candidates(run, cluster, window)
+    votes = _Votes()
+    for view in views:
+        run.check()
+        shown = _stage3_render_candidates(run, cluster, view, cands, iteration)
+        if shown is None:
+            continue
+        dec = _stage4_judge_view(run, cluster, cands, *shown)
+        if dec is None:
+            break
+        votes.add(float(cands.thresholds[dec.index]), dec, run.config.ignore_abstentions)
+    return votes
+
+
+def _shrink_window(config: AdaptiveConfig, window: tuple[float, float], delta: float, iteration: int
+                   ) -> tuple[float, float]:
+    """TW = [delta - xi, delta + xi], the low end clipped to min(min_threshold, current low end), the high end
+    to 1; xi = config.xi * xi_decay**iteration."""
+    xi = config.xi * config.xi_decay**iteration
+    return max(min(config.min_threshold, window[0]), delta - xi), min(1.0, delta + xi)
+
+
+def _refine_threshold(run: _AdaptiveRun, cluster: _Cluster, views: list[ViewScore]) -> _Refinement:
+    """Stages 3-4 iterated: render, judge, aggregate the picks (median) into delta, shrink the window, repeat.
+
+    Stops early when the judge fails or when no view voted (the previous iteration's threshold then stands).
+    """
+    window = run.config.window
+    out = _Refinement()
+    for it in range(run.config.iterations):
+        votes = _judge_round(run, cluster, views, window, it)
+        out.decisions += votes.decisions
+        out.fallbacks += votes.fallbacks
+        if run.judge_broken:
+            break
+        picks, agreements = votes.counted(first_round=not out.history)
+        if not picks:
+            break
+        delta = float(np.median(picks))
+        out.history.append(delta)
+        out.agreements = agreements
+        window = _shrink_window(run.config, window, delta, it)
+        run.emit(4, f"cluster {cluster.index}, iteration {it + 1}: threshold {delta:.3f}, "
+                 f"window [{window[0]:.3f}, {window[1]:.3f}]", cluster.index, iteration=it, chosen_threshold=delta)
+    return out
+
+
+def _no_object(cluster: _Cluster, extra: bool, threshold: float = float("nan"), source: str = "adaptive",
+               history: list[float] | None = None, agreement: float | None = None, rejected: bool = False
+               ) -> ClusterResult:
+    """The result of a cluster that yields no object (a duplicate, or dropped or rejected)."""
+    return ClusterResult(cluster.index, cluster.seed, np.zeros(0, np.int64), float(threshold), source,
+                         history or [], skipped=True, extra=extra, agreement=agreement, rejected=rejected)
+
+
+def _is_rejected(config: AdaptiveConfig, agreement: float | None, extra: bool) -> bool:
+    """Stage-1 clusters are rejected on a reported agreement below ``min_agreement``; low seeds need one above."""
+    if extra:
+        return agreement is None or agreement <= 0.0 or agreement < config.min_agreement
+    return agreement is not None and agreement < config.min_agreement
+
+
+def _adapt_cluster(run: _AdaptiveRun, cluster: _Cluster, claimed: np.ndarray) -> ClusterResult:
+    """Stages 2-4 for one cluster, then its object: the seed's component(s) above its threshold.
+
+    ``claimed`` (bool [N], Gaussians already in earlier objects) gets the new object's Gaussians.
+    """
+    cfg, l = run.config, cluster.index
+    views = _stage2_select_views(run, cluster)
+    if cluster.extra and (not views or run.judge_broken):
+        run.emit(2, f"cluster {l}: below delta1 and no usable view, dropped", l)
+        return _no_object(cluster, extra=True, rejected=True)
+    ref = _Refinement()
+    if views and run.judge is not None and not run.judge_broken:
+        ref = _refine_threshold(run, cluster, views)
+    delta = ref.history[-1] if ref.history else cfg.fallback_threshold
+    judged = bool(ref.history) and not (ref.decisions and ref.fallbacks == ref.decisions)
+    source = "adaptive" if judged else "adaptive-fallback"
+    run.check()
+    agreement = float(np.median(ref.agreements)) if ref.agreements else None
+    if _is_rejected(cfg, agreement, cluster.extra):
+        run.emit(4, f"cluster {l}: judge agreement " + ("none" if agreement is None else f"{agreement:.2f}")
+                 + ", rejected", l)
+        return _no_object(cluster, cluster.extra, delta, source, ref.history, agreement, rejected=True)
+    final = grow_object(run.means, run.sim >= delta, cluster.seed, cfg.neighbourhood_margin, run.eps,
+                        cfg.dbscan_min_samples, cfg.max_growth)
+    if final.size == 0:
+        final = cluster.seed
+    final = final[~claimed[final]]
+    claimed[final] = True
+    return ClusterResult(l, cluster.seed, final, float(delta), source, ref.history, extra=cluster.extra,
+                         agreement=agreement)
+
+
+def _cluster(run: _AdaptiveRun, index: int, seed: np.ndarray, extra: bool) -> _Cluster:
+    """The cluster of a seed: its neighbourhood (seed box grown by ``neighbourhood_margin``) and centroid."""
+    margin = run.config.neighbourhood_margin
+    lo, hi = run.means[seed].min(axis=0) - margin, run.means[seed].max(axis=0) + margin
+    nb = np.flatnonzero(np.all((run.means >= lo) & (run.means <= hi), axis=1))
+    return _Cluster(index, seed, extra, nb, run.means[seed].mean(axis=0))
+
+
 def run_adaptive(
     snapshot: MapSnapshot,
     gaussian_sim: np.ndarray,
@@ -316,6 +679,9 @@ def run_adaptive(
 ) -> AdaptiveOutcome:
     """Run the four stages on one snapshot.
 
+    Stage 1 once; then per cluster, largest first: skipped when earlier objects already hold most of its seed,
+    else Stage 2, the Stage 3-4 refinement and its object.
+
     Args:
         snapshot: the map.
         gaussian_sim: float32 [N] normalised similarity per Gaussian (row order of ``snapshot.gaussians``).
@@ -327,222 +693,21 @@ def run_adaptive(
         cancel: Event or callable; checked between steps (raises :class:`QueryCancelled`).
     """
     config.validate()
-    g = snapshot.gaussians
-    means = np.asarray(g.means, dtype=np.float64)
-    vs = float(snapshot.voxel_size)
-    eps = config.dbscan_eps_voxels * vs
-    timings = {"stage1_ms": 0.0, "stage2_ms": 0.0, "render_ms": 0.0, "judge_ms": 0.0}
-    judge_calls = 0
-    judge_fallbacks = 0
-    judge_broken = False
-
-    def emit(ev: QueryProgress) -> None:
-        if on_progress is not None:
-            on_progress(ev)
-
-    def check() -> None:
-        if is_cancelled(cancel):
-            raise QueryCancelled("query cancelled")
-
-    # Stage 1
-    t0 = time.perf_counter()
-    sel1 = np.flatnonzero(gaussian_sim >= config.delta1)
-    seeds = [sel1[c] for c in dbscan_clusters(means[sel1], eps, config.dbscan_min_samples)]
-    n_main = len(seeds)
-    if config.seed_floor is not None and config.seed_floor < config.delta1 and judge is not None:
-        seeds += low_seeds(means, gaussian_sim, sel1, config, eps)
-    timings["stage1_ms"] = (time.perf_counter() - t0) * 1e3
-    nc = len(seeds)
-    emit(
-        QueryProgress(
-            1, -1, -1, nc,
-            f"stage 1: {sel1.size} Gaussians >= {config.delta1:g} -> {n_main} clusters"
-            + (f" (+{nc - n_main} below it, >= {config.seed_floor:g})" if nc > n_main else ""),
-        )
+    run = _AdaptiveRun(
+        snapshot, np.asarray(snapshot.gaussians.means, dtype=np.float64), gaussian_sim, query, query_embedding,
+        query_reference(snapshot, query_embedding), judge, config,
+        config.dbscan_eps_voxels * float(snapshot.voxel_size), on_progress, cancel,
     )
-    reference = query_reference(snapshot, query_embedding)
-
-    claimed = np.zeros(len(g), dtype=bool)
+    seeds, n_main = _stage1_seed_clusters(run)
+    claimed = np.zeros(len(snapshot.gaussians), dtype=bool)
     results: list[ClusterResult] = []
     for l, seed in enumerate(seeds):
-        check()
-        extra = l >= n_main
+        run.check()
+        cluster = _cluster(run, l, seed, extra=l >= n_main)
         if claimed[seed].mean() >= config.dedupe_overlap:
-            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float("nan"), "adaptive", [], skipped=True))
-            emit(QueryProgress(2, -1, l, nc, f"cluster {l}: merged into an earlier object, skipped"))
+            results.append(_no_object(cluster, extra=False))
+            run.emit(2, f"cluster {l}: merged into an earlier object, skipped", l)
             continue
-        lo_b = means[seed].min(axis=0) - config.neighbourhood_margin
-        hi_b = means[seed].max(axis=0) + config.neighbourhood_margin
-        nb = np.flatnonzero(np.all((means >= lo_b) & (means <= hi_b), axis=1))
-        nb_sim = gaussian_sim[nb]
-        centroid = means[seed].mean(axis=0)
-
-        # Stage 2
-        t0 = time.perf_counter()
-        views = select_views(
-            score_keyframes(means[seed], snapshot.keyframes, config.depth_tolerance_voxels * vs, config.score_eps),
-            config.num_views,
-            config.min_coverage,
-        )
-        timings["stage2_ms"] += (time.perf_counter() - t0) * 1e3
-        emit(
-            QueryProgress(
-                2,
-                -1,
-                l,
-                nc,
-                f"cluster {l}: {seed.size} seed Gaussians, views "
-                + (", ".join(f"kf{v.keyframe_index} (E={v.score:.3g}, cov={v.coverage:.2f})" for v in views) or "none"),
-            )
-        )
-
-        history: list[float] = []
-        last_agreements: list[float] = []
-        source = "adaptive"
-        if extra and (not views or judge_broken):
-            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float("nan"), "adaptive", [], skipped=True,
-                                         extra=True, rejected=True))
-            emit(QueryProgress(2, -1, l, nc, f"cluster {l}: below delta1 and no usable view, dropped"))
-            continue
-        if not views or judge is None or judge_broken:
-            delta = config.fallback_threshold
-            source = "adaptive-fallback"
-        else:
-            lo_w, hi_w = config.window
-            decisions = 0
-            fallbacks_here = 0
-            delta = config.fallback_threshold
-            for it in range(config.iterations):
-                thresholds = np.linspace(lo_w, hi_w, config.samples)
-                cands = [nb[nb_sim >= t] for t in thresholds]
-                superset = cands[0] if cands[0].size else seed
-                picks: list[float] = []
-                agreements: list[float] = []
-                abstained: list[float] = []
-                abstained_agreements: list[float] = []
-                for v in views:
-                    check()
-                    kf = snapshot.keyframes[v.keyframe_index]
-                    win = crop_window(means[superset], kf, config.render_max_side, config.crop_margin)
-                    if win is None:
-                        continue
-                    t0 = time.perf_counter()
-                    rendered = [render_candidate(g.select(c), kf, win, config.background) for c in cands]
-                    _, seed_alpha = render_candidate(g.select(seed), kf, win, config.background)
-                    timings["render_ms"] += (time.perf_counter() - t0) * 1e3
-                    images = [im for im, _ in rendered]
-                    ctx = JudgeContext(
-                        thresholds=thresholds.copy(),
-                        keyframe=kf,
-                        keyframe_index=v.keyframe_index,
-                        masks=[paste_mask(a > 0.5, win) for _, a in rendered],
-                        seed_mask=paste_mask(seed_alpha > 0.5, win),
-                        crop=(win.x0, win.y0, win.x1, win.y1),
-                        scale=win.scale,
-                        query_embedding=np.asarray(query_embedding, dtype=np.float32),
-                        cluster_index=l,
-                        cluster_centroid=centroid.copy(),
-                        iteration=it,
-                        query_reference=reference,
-                        voxel_size=vs,
-                    )
-                    emit(
-                        QueryProgress(
-                            3,
-                            it,
-                            l,
-                            nc,
-                            f"cluster {l}, iteration {it + 1}: {len(images)} candidates from kf{v.keyframe_index}",
-                            thresholds=[float(x) for x in thresholds],
-                            images=images,
-                            keyframe_index=v.keyframe_index,
-                        )
-                    )
-                    check()
-                    t0 = time.perf_counter()
-                    try:
-                        dec = judge.pick(query, images, ctx)
-                    except JudgeError:
-                        if config.on_judge_error == "raise":
-                            raise
-                        judge_broken = True
-                        break
-                    finally:
-                        timings["judge_ms"] += (time.perf_counter() - t0) * 1e3
-                    judge_calls += 1
-                    decisions += 1
-                    if not 0 <= dec.index < len(images):
-                        raise ValueError(f"judge returned index {dec.index} for {len(images)} candidates")
-                    if dec.fallback:
-                        judge_fallbacks += 1
-                        fallbacks_here += 1
-                    if dec.abstain and config.ignore_abstentions:
-                        abstained.append(float(thresholds[dec.index]))
-                        if dec.agreement is not None:
-                            abstained_agreements.append(float(dec.agreement))
-                    else:
-                        picks.append(float(thresholds[dec.index]))
-                        if dec.agreement is not None:
-                            agreements.append(float(dec.agreement))
-                    emit(
-                        QueryProgress(
-                            4,
-                            it,
-                            l,
-                            nc,
-                            f"cluster {l}, iteration {it + 1}: kf{v.keyframe_index} picked {thresholds[dec.index]:.3f}"
-                            + (" (fallback)" if dec.fallback else ""),
-                            thresholds=[float(x) for x in thresholds],
-                            images=images,
-                            keyframe_index=v.keyframe_index,
-                            chosen_threshold=float(thresholds[dec.index]),
-                        )
-                    )
-                if judge_broken:
-                    break
-                if not picks and abstained and not history:
-                    picks, agreements = abstained, abstained_agreements
-                if not picks:
-                    break
-                delta = float(np.median(picks))
-                history.append(delta)
-                last_agreements = agreements
-                xi = config.xi * config.xi_decay**it
-                lo_w, hi_w = max(min(config.min_threshold, lo_w), delta - xi), min(1.0, delta + xi)
-                emit(
-                    QueryProgress(
-                        4,
-                        it,
-                        l,
-                        nc,
-                        f"cluster {l}, iteration {it + 1}: threshold {delta:.3f}, window [{lo_w:.3f}, {hi_w:.3f}]",
-                        chosen_threshold=delta,
-                    )
-                )
-            if not history:
-                delta, source = config.fallback_threshold, "adaptive-fallback"
-            elif decisions and fallbacks_here == decisions:
-                source = "adaptive-fallback"
-
-        check()
-        agreement = float(np.median(last_agreements)) if last_agreements else None
-        rejected = (agreement is None or agreement <= 0.0 or agreement < config.min_agreement) if extra else (
-            agreement is not None and agreement < config.min_agreement
-        )
-        if rejected:
-            results.append(ClusterResult(l, seed, np.zeros(0, np.int64), float(delta), source, history, skipped=True,
-                                         extra=extra, agreement=agreement, rejected=True))
-            emit(QueryProgress(4, -1, l, nc, f"cluster {l}: judge agreement "
-                               + ("none" if agreement is None else f"{agreement:.2f}") + ", rejected"))
-            continue
-        final = grow_object(
-            means, gaussian_sim >= delta, seed, config.neighbourhood_margin, eps, config.dbscan_min_samples,
-            config.max_growth,
-        )
-        if final.size == 0:
-            final = seed
-        final = final[~claimed[final]]
-        claimed[final] = True
-        results.append(ClusterResult(l, seed, final, float(delta), source, history, extra=extra, agreement=agreement))
-    emit(QueryProgress(0, -1, -1, nc, f"done: {sum(not r.skipped for r in results)} objects"))
-    return AdaptiveOutcome(results, judge_calls, judge_fallbacks, timings)
+        results.append(_adapt_cluster(run, cluster, claimed))
+    run.emit(DONE, f"done: {sum(not r.skipped for r in results)} objects")
+    return AdaptiveOutcome(results, run.judge_calls, run.judge_fallbacks, run.timings)

@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
 from opengs_fusion.map.snapshot import MapSnapshot
-from opengs_fusion.query.adaptive import AdaptiveConfig, QueryCancelled, QueryProgress, is_cancelled, run_adaptive
+from opengs_fusion.query.adaptive import (
+    AdaptiveConfig,
+    AdaptiveOutcome,
+    QueryCancelled,
+    QueryProgress,
+    is_cancelled,
+    run_adaptive,
+)
 from opengs_fusion.query.clustering import dbscan_clusters
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
@@ -23,7 +31,17 @@ from opengs_fusion.query.similarity import (
 )
 from opengs_fusion.semantics.base import TextEncoder, l2_normalize
 
+#: The query modes, the one list of them (the CLI and the viewer offer these): "adaptive" (paper AT-MLLM),
+#: "fixed" (one similarity threshold) and "topk" (the k most similar Gaussians).
 MODES = ("adaptive", "fixed", "topk")
+
+
+@contextlib.contextmanager
+def _stopwatch(timings: dict[str, float], key: str) -> Iterator[None]:
+    """Set ``timings[key]`` to the wall time of the block, milliseconds."""
+    t0 = time.perf_counter()
+    yield
+    timings[key] = (time.perf_counter() - t0) * 1e3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,9 +139,14 @@ class QueryEngine:
     def similarity(self, snapshot: MapSnapshot, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(query embedding float32 [D], voxel similarity float32 [V], Gaussian similarity float32 [N])."""
         q = self._encode(text)
+        return (q, *self._similarity_to(snapshot, q))
+
+    def _similarity_to(self, snapshot: MapSnapshot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(voxel similarity float32 [V], Gaussian similarity float32 [N]) of a normalised query embedding: cosine,
+        min-max normalised over the map's voxels; each Gaussian reads its semantic voxel (0 without one)."""
         unit, rows = self._prepared(snapshot)
         vsim = minmax(cosine_similarity(unit, q))
-        return q, vsim, gaussian_similarity(vsim, rows)
+        return vsim, gaussian_similarity(vsim, rows)
 
     def _encode(self, text: str) -> np.ndarray:
         emb = np.asarray(self.text_encoder.encode_text([text]), dtype=np.float32)
@@ -175,63 +198,24 @@ class QueryEngine:
             JudgeError: the judge is unreachable (and ``on_judge_error == "raise"``).
         """
         t_start = time.perf_counter()
-        text = (text or "").strip()
-        if not text:
-            raise ValueError("empty query text")
-        if mode not in MODES:
-            raise ValueError(f"unknown query mode {mode!r} (expected one of {', '.join(MODES)})")
-        if len(snapshot.gaussians) == 0 or len(snapshot.semantics) == 0:
-            raise ValueError("the map is empty: no Gaussians or no semantic voxels to query yet")
-        if snapshot.semantics.embeddings.shape[1] != self.text_encoder.dim:
-            raise ValueError(
-                f"map embeddings have D={snapshot.semantics.embeddings.shape[1]} but the text encoder has "
-                f"D={self.text_encoder.dim}"
-            )
+        text = self._checked_text(snapshot, text, mode)
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        q = self._encode(text)
-        timings["encode_ms"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        unit, rows = self._prepared(snapshot)
-        vsim = minmax(cosine_similarity(unit, q))
-        gsim = gaussian_similarity(vsim, rows)
-        timings["similarity_ms"] = (time.perf_counter() - t0) * 1e3
+        with _stopwatch(timings, "encode_ms"):
+            q = self._encode(text)
+        with _stopwatch(timings, "similarity_ms"):
+            vsim, gsim = self._similarity_to(snapshot, q)
         if is_cancelled(cancel):
             raise QueryCancelled("query cancelled")
-
-        cfg = self.config
-        means = snapshot.gaussians.means
-        eps = cfg.adaptive.dbscan_eps_voxels * snapshot.voxel_size
-        objects: list[QueryObject] = []
         calls = fallbacks = 0
         if mode == "adaptive":
-            out = run_adaptive(snapshot, gsim, text, q, self.judge, cfg.adaptive, on_progress, cancel)
+            out = run_adaptive(snapshot, gsim, text, q, self.judge, self.config.adaptive, on_progress, cancel)
             timings.update(out.timings)
             calls, fallbacks = out.judge_calls, out.judge_fallbacks
-            for r in out.clusters:
-                if r.skipped or r.indices.size < cfg.min_object_gaussians:
-                    continue
-                objects.append(self._make_object(len(objects), text, snapshot, r.indices, gsim, r.threshold, r.source))
+            objects = self._adaptive_objects(snapshot, text, gsim, out)
         else:
-            if mode == "fixed":
-                thr = cfg.fixed_threshold if threshold is None else float(threshold)
-                if not 0.0 <= thr <= 1.0:
-                    raise ValueError(f"threshold must be in [0, 1], got {thr}")
-                sel = np.flatnonzero(gsim >= thr)
-                source = "fixed"
-            else:
-                kk = cfg.topk if k is None else int(k)
-                if kk < 1:
-                    raise ValueError(f"k must be >= 1, got {kk}")
-                kk = min(kk, gsim.shape[0])
-                sel = np.argpartition(-gsim, kk - 1)[:kk]
-                thr = float(gsim[sel].min())
-                source = "topk"
-            t0 = time.perf_counter()
-            for c in dbscan_clusters(means[sel], eps, cfg.adaptive.dbscan_min_samples):
-                if c.size >= cfg.min_object_gaussians:
-                    objects.append(self._make_object(len(objects), text, snapshot, sel[c], gsim, thr, source))
-            timings["clustering_ms"] = (time.perf_counter() - t0) * 1e3
+            sel, thr, source = self._selection(mode, gsim, threshold, k)
+            with _stopwatch(timings, "clustering_ms"):
+                objects = self._split_objects(snapshot, text, gsim, sel, thr, source)
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(
             query=text,
@@ -244,3 +228,60 @@ class QueryEngine:
             judge_fallbacks=fallbacks,
             snapshot_version=snapshot.version,
         )
+
+    def _checked_text(self, snapshot: MapSnapshot, text: str, mode: str) -> str:
+        """The stripped query text, after checking the text, the mode and that the map can be queried."""
+        text = (text or "").strip()
+        if not text:
+            raise ValueError("empty query text")
+        if mode not in MODES:
+            raise ValueError(f"unknown query mode {mode!r} (expected one of {', '.join(MODES)})")
+        if len(snapshot.gaussians) == 0 or len(snapshot.semantics) == 0:
+            raise ValueError("the map is empty: no Gaussians or no semantic voxels to query yet")
+        if snapshot.semantics.embeddings.shape[1] != self.text_encoder.dim:
+            raise ValueError(
+                f"map embeddings have D={snapshot.semantics.embeddings.shape[1]} but the text encoder has "
+                f"D={self.text_encoder.dim}"
+            )
+        return text
+
+    def _adaptive_objects(
+        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome
+    ) -> list[QueryObject]:
+        """One object per adaptive cluster that was kept and has at least ``min_object_gaussians`` Gaussians."""
+        n_min = self.config.min_object_gaussians
+        kept = [r for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
+        return [
+            self._make_object(i, text, snapshot, r.indices, gsim, r.threshold, r.source) for i, r in enumerate(kept)
+        ]
+
+    def _selection(
+        self, mode: str, gsim: np.ndarray, threshold: float | None, k: int | None
+    ) -> tuple[np.ndarray, float, str]:
+        """Rows selected by mode "fixed" (similarity >= threshold) or "topk" (the k most similar Gaussians).
+
+        Returns:
+            (int64 rows into ``snapshot.gaussians``, the threshold applied (top-k: the lowest selected
+            similarity), the threshold source "fixed" / "topk").
+        """
+        if mode == "fixed":
+            thr = self.config.fixed_threshold if threshold is None else float(threshold)
+            if not 0.0 <= thr <= 1.0:
+                raise ValueError(f"threshold must be in [0, 1], got {thr}")
+            return np.flatnonzero(gsim >= thr), thr, "fixed"
+        kk = self.config.topk if k is None else int(k)
+        if kk < 1:
+            raise ValueError(f"k must be >= 1, got {kk}")
+        kk = min(kk, gsim.shape[0])
+        sel = np.argpartition(-gsim, kk - 1)[:kk]
+        return sel, float(gsim[sel].min()), "topk"
+
+    def _split_objects(
+        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, sel: np.ndarray, thr: float, source: str
+    ) -> list[QueryObject]:
+        """A fixed/top-k selection split into objects: its DBSCAN clusters with >= ``min_object_gaussians``."""
+        cfg = self.config
+        eps = cfg.adaptive.dbscan_eps_voxels * snapshot.voxel_size
+        clusters = dbscan_clusters(snapshot.gaussians.means[sel], eps, cfg.adaptive.dbscan_min_samples)
+        big = [c for c in clusters if c.size >= cfg.min_object_gaussians]
+        return [self._make_object(i, text, snapshot, sel[c], gsim, thr, source) for i, c in enumerate(big)]

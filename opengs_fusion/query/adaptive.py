@@ -79,11 +79,8 @@ class AdaptiveConfig:
         on_judge_error: "raise" (propagate :class:`JudgeError`) or "fallback" (stop calling the judge for this
             query and use ``fallback_threshold``) (assumption: "raise").
         seed_floor: level of the extra "low seed" clusters (components of the Gaussians >= seed_floor without a
-            Stage-1 seed Gaussian; not in the paper); None disables them. Assumption: None. Measured on the
-            segmentation benchmark (3 rooms, oracle ambiguity with context_mix 0.4 and confusion 0.6): 0.6 gave
-            41.87 mIoU with the offline judge and 51.71 with the oracle judge, None 45.15 and 53.49 (fixed 0.6:
-            29.35): the judge vouched for too many wrong low clusters (a bed and floor for "chair"). Requiring an
-            agreement of 0.8 for low seeds gave 43.09.
+            Stage-1 seed Gaussian; not in the paper); None disables them. Assumption: None; 0.6 lowered the
+            segmentation benchmark's mIoU, the judge vouching for wrong low clusters (docs/decisions.md "Query").
         max_extra_clusters: assumption: 8. At most this many low-seed clusters per query (largest first).
         extra_min_gaussians: assumption: 30. Low-seed components smaller than this are ignored.
         min_agreement: assumption: 0.2. Clusters whose judge agreement (median over the views of the last

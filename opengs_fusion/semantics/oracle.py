@@ -1,6 +1,6 @@
 """Label-oracle extractor: ground-truth instance masks as regions, a sentence encoder for CLIP, plus ambiguity.
 
-This is the offline default (DESIGN "Running without a GPU"): it needs a source that carries
+This is the offline default (docs/design.md, "Running without a GPU"): it needs a source that carries
 ``Frame.instance_mask`` and ``Frame.class_mask`` and a ``class_names`` list (index = class id, id 0 = none).
 
 Regions are the ground-truth instances of the frame. Each region's embedding starts from the all-MiniLM-L6-v2
@@ -48,34 +48,9 @@ class OracleConfig:
 
     Defaults are chosen so that the similarity of a fused voxel to its own class text varies with a
     class-dependent spread, and neighbouring / semantically close classes score high too, which leaves a clear gap
-    between the best single global threshold and per-class best thresholds (what adaptive thresholding exploits).
-    Set every strength to 0 (``OracleConfig.exact()``) for clean ground-truth embeddings.
-
-    Defaults measured on the real 3D map (benchmarks/bench_semantics.py protocol: 300-frame 320x240 synthetic
-    rooms, the Mapper's own semantic fusion of every gated keyframe point, GT labels transferred to semantic voxels
-    by majority within one voxel, one class-name query per class with >= 20 labelled voxels, per-query min-max,
-    thresholds 0..1 step 0.01). Gap = mIoU with each class's own best threshold minus mIoU of the best single
-    global threshold, rooms (seeds) 0 / 1 / 2:
-
-    - atypicality 0.4, class_spread 0.6, instance_spread 0.5, confusion 0.6, context_mix 0.3, independent
-      per-class draws (the previous defaults): gap 8.8 / 9.8 / 3.6 (mean 7.4). Room 2 drew weak confusers for
-      most classes and was nearly separable by one threshold.
-    - the same with stratified per-class draws (``stratified``): 10.3 / 8.7 / 4.5 (mean 7.8).
-    - stratified, plus: confusion 0.8 -> mean 10.5 (but then the sofa is closer to "chair" than to "sofa", and
-      the segmentation benchmark's adaptive gain over the fixed threshold fell to 9.2 points); class_spread 0.9
-      -> 7.3; instance_spread 0.8 -> 9.1; context_mix 0.4 -> 9.8; 0.45 -> 11.7; 0.5 -> 12.9 (a bin on the floor
-      then ranks "floor" first in most views).
-    - stratified, context_mix 0.4, instance_spread 0.8: 13.6 / 10.6 / 6.3 (mean 10.2); segmentation benchmark
-      (3 rooms): fixed 0.6 29.4 mIoU, adaptive with the offline judge 44.6, with the oracle judge 53.5. But the
-      strongest-confused class of room 0 (sofa, weight 0.56) was then closer to "chair" than to "sofa".
-    - these defaults (stratified, confusion 0.5, context_mix 0.45, instance_spread 0.8): 18.7 / 10.9 / 6.4 (mean
-      12.0); confusion <= 0.5 keeps every class closer to its own text than to its confuser. Segmentation
-      benchmark: see benchmarks/bench_segmentation.py and the README.
-
-    Context mixing (crops see their surroundings) and class confusion are what make the per-class best
-    thresholds differ; the instance spread widens each class's own distribution, so that classes without a
-    confuser want a lower threshold than classes with one. Large, salient regions keep their own class first
-    (tests/test_semantics.py); small ones next to large ones may not, as with CLIP crops.
+    between the best single global threshold and per-class best thresholds (what adaptive thresholding exploits;
+    measured on the real 3D map, docs/decisions.md "Semantics"). Set every strength to 0 (``OracleConfig.exact()``)
+    for clean ground-truth embeddings.
 
     Attributes:
         seed: master seed; instance offsets use ``(seed, instance_id)``, class spread ``(seed, class_id)`` and the
@@ -83,14 +58,16 @@ class OracleConfig:
         prompt: template applied to the class name (and, by the text encoder, to queries). Default
             ``"a photo of a {}"``.
         atypicality: base norm ``a`` of the per-instance offset relative to the unit class embedding (cosine to the
-            own class text = 1 / sqrt(1 + a^2)). Default 0.4 (measured, see above).
-        class_spread: per-class multiplier on ``atypicality`` drawn in ``[1 - s, 1 + s]``. Default 0.6.
+            own class text = 1 / sqrt(1 + a^2)). Default 0.4 (measured, docs/decisions.md).
+        class_spread: per-class multiplier on ``atypicality`` drawn in ``[1 - s, 1 + s]``. Default 0.6 (0.9 narrowed
+            the threshold gap).
         instance_spread: per-instance multiplier drawn uniformly in ``[1 - s, 1 + s]`` (clipped at 0). Default 0.8
-            (measured, see above).
+            (measured: widens each class's own distribution).
         confusion: maximum weight of the nearest other class's embedding mixed into a class (drawn in
-            ``[0, confusion]`` per class). Default 0.5 (see above).
+            ``[0, confusion]`` per class). Default 0.5 (measured: up to 0.5 every class stays closer to its own
+            text than to its confuser).
         context_mix: mean weight of the neighbour embeddings in a region's embedding (0 = none). Default 0.45
-            (measured, see above).
+            (measured; at 0.5 a bin on the floor ranks "floor" first in most views).
         context_jitter: per-view, per-region relative jitter of ``context_mix`` (uniform in ``[1 - j, 1 + j]``).
             Default 0.5.
         adjacency_px: masks closer than this many pixels (horizontally/vertically) count as touching. Default 2.

@@ -54,16 +54,14 @@ class OfflineJudgeConfig:
         (assumption: 0.3).
     reference_margin: cosine margin below the best region of the whole map (``JudgeContext.query_reference``)
         for a region to count as relevant at all (assumption: 0.12, measured on the synthetic rooms: atypical
-        instances of the queried class stay within it, unrelated surfaces fall outside).
+        instances of the queried class stay within it, unrelated surfaces fall outside; docs/decisions.md).
     tie_tolerance: IoU scores within this of the best are tied; ties go to the lowest threshold (assumption: 0.02;
         a negative value restores exact ties to the highest threshold).
     boundary_voxels: assumption: 1.2. Disagreement within this many voxel edges (projected at the cluster's
         depth, :func:`~opengs_fusion.query.judges.base.boundary_radius_px`) of the target's border is not counted
-        in the score (:func:`~opengs_fusion.query.judges.base.tolerant_iou`; 0 = plain IoU). On 3 synthetic rooms
-        (300 frames, 320x240, about 4 px at 1.4 m) a fixed 4 px tolerance gave 45.63 mIoU vs 44.68 with plain
-        IoU (2 px 44.56, 6 px 45.56); with plain IoU the judge kept choosing the tightest candidate (rug, vase,
-        bin at 0.93) because it overhangs the 2D region least. In voxels (with abstentions ignored by the
-        loop): 0.5 -> 44.85, 0.8 -> 44.69, 1.2 -> 46.59 mIoU (noisy: single picks flip between neighbours).
+        in the score (:func:`~opengs_fusion.query.judges.base.tolerant_iou`; 0 = plain IoU). Best of the values
+        tried on the segmentation benchmark (docs/decisions.md "Query"); with plain IoU the judge kept choosing
+        the tightest candidate because it overhangs the 2D region least.
     """
 
     margin: float = 0.05

@@ -12,6 +12,11 @@ that contain seed Gaussians (searched in the neighbourhood, grown while the comp
 Clusters that merge at lower thresholds do not produce duplicate objects: a cluster whose seed is already mostly
 claimed by an earlier (larger) cluster's object is skipped, and objects are kept disjoint.
 
+Code next to Fig. 3: :func:`run_adaptive` is the driver; ``_stage1_seed_clusters``, ``_stage2_select_views``,
+``_stage3_render_candidates`` and ``_stage4_judge_view`` are the stages; ``_refine_threshold`` iterates Stages 3-4
+(``_judge_round`` per iteration: every chosen view, then the median and ``_shrink_window``); ``_adapt_cluster``
+takes one cluster from Stage 2 to its object (:func:`grow_object`).
+
 Extensions beyond the paper (each a documented config field, "assumption"):
 
 - *Low seeds* (off by default): Stage 1 at delta1 misses instances that the language model finds atypical (their
@@ -25,6 +30,8 @@ Extensions beyond the paper (each a documented config field, "assumption"):
 - *Bounded growth*: the final object may grow beyond the neighbourhood the judge saw (merging seeds), but at most to
   ``max_growth`` times the neighbourhood's object; a small cluster that picked a low threshold cannot swallow the
   room.
+- *Window floor* and *abstentions*: refined windows never reach below ``min_threshold``; views whose judge abstains
+  (all candidates tied) do not vote (``ignore_abstentions``).
 """
 
 from __future__ import annotations
@@ -702,7 +709,7 @@ def run_adaptive(
         run.check()
         cluster = _cluster(run, l, seed, extra=l >= n_main)
         if claimed[seed].mean() >= config.dedupe_overlap:
-            results.append(_no_object(cluster, extra=False))
+            results.append(_no_object(cluster, extra=False))  # a duplicate is not flagged as a low seed
             run.emit(2, f"cluster {l}: merged into an earlier object, skipped", l)
             continue
         results.append(_adapt_cluster(run, cluster, claimed))

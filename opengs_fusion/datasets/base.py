@@ -296,7 +296,7 @@ def warn_skip(source: str, what: str, stacklevel: int = 3) -> None:
 
 # ----------------------------------------------------------------------------------------------------------------
 # Per-frame helpers shared by the real-dataset loaders (replica.py, scannet.py, tum.py, sevenscenes.py), so every
-# loader validates frames the same way. registry.py re-exports the ones it used to define.
+# loader validates frames the same way.
 
 
 @dataclasses.dataclass(frozen=True)

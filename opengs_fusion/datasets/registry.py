@@ -1,47 +1,16 @@
 """Format registry (``open_source``).
 
 The per-frame checks shared by the real-dataset loaders (``require_dir``, ``read_depth_m``, ``read_mask``,
-``check_pose``, ``check_sizes``, ``finish_frame``, ...) live in :mod:`opengs_fusion.datasets.base`; the ones first
-defined here are re-exported so ``from opengs_fusion.datasets.registry import read_depth_m`` keeps working.
+``check_pose``, ``check_sizes``, ``finish_frame``, ...) live in :mod:`opengs_fusion.datasets.base`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from opengs_fusion.datasets.base import (
-    DatasetError,
-    FrameSource,
-    SourceOptions,
-    check_mask_size,
-    check_pose,
-    check_sizes,
-    finish_frame,
-    intrinsics_matrix,
-    pose_is_finite,
-    read_depth_m,
-    read_mask,
-    require_dir,
-    require_file,
-    resize_image,
-)
+from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
 
-__all__ = [
-    "FORMATS",
-    "open_source",
-    # re-exported from base (defined here before they moved)
-    "check_mask_size",
-    "check_pose",
-    "check_sizes",
-    "finish_frame",
-    "intrinsics_matrix",
-    "pose_is_finite",
-    "read_depth_m",
-    "read_mask",
-    "require_dir",
-    "require_file",
-    "resize_image",
-]
+__all__ = ["FORMATS", "open_source"]
 
 FORMATS: tuple[str, ...] = ("synthetic", "replica", "scannet", "tum", "7scenes")
 """Dataset formats :func:`open_source` understands."""

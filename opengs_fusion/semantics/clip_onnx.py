@@ -23,11 +23,9 @@ import numpy as np
 
 from opengs_fusion.semantics.base import ModelError, l2_normalize
 from opengs_fusion.semantics.onnx_utils import (
-    check_io,
     config_json,
     input_meta,
     open_checked_sessions,
-    open_session,
     output_meta,
     read_config_json,
     require_model_folder,
@@ -41,9 +39,6 @@ __all__ = [
     "ClipFolderConfig",
     "ClipOnnx",
     "ClipTokenizer",
-    # re-exported from onnx_utils (defined here before they moved)
-    "check_io",
-    "open_session",
 ]
 
 IMAGE_FILE = "image_encoder.onnx"

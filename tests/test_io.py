@@ -49,11 +49,13 @@ def build_map(seed: int = 0) -> tuple[HybridMap, list[QueryObject]]:
         h.fuse_semantics(vox, rng.normal(size=(40, 16)).astype(np.float32), rng.uniform(0.5, 1, 40))
         objs.append(QueryObject(id=i, query=name, gaussian_ids=ids, voxel_ids=np.unique(vox),
                                 box=fit_oriented_box(m), score=0.9, threshold=0.6, threshold_source="fixed"))
-    g = h.gaussians
-    for k in PARAMS:  # non-trivial optimiser state
-        g.exp_avg[k] = torch.randn_like(g.params[k])
-        g.exp_avg_sq[k] = torch.rand_like(g.params[k])
-    g.adam_steps = 7
+    state = h.gaussians.export_state()  # non-trivial optimiser state, set through the map's own state import
+    for k in PARAMS:
+        state["exp_avg"][k] = torch.randn(state["params"][k].shape).numpy()
+        state["exp_avg_sq"][k] = torch.rand(state["params"][k].shape).numpy()
+    state["adam_steps"] = 7
+    with h.mutate():
+        h.gaussians.import_state(state)
     for f in range(2):
         T = np.eye(4)
         T[0, 3] = 0.1 * f

@@ -4,6 +4,10 @@
 with the label-oracle extractor and the offline judge (what ``make demo`` runs). Both print the URL
 (``server.get_port()``: viser takes the next port when the asked one is busy) and run until Ctrl-C (or, with
 ``--exit-after-mapping``, until the last frame is mapped).
+
+Security settings come from the command line only (see SECURITY.md): ``--host`` other than loopback needs
+``--token`` (or ``OPENGS_VIEWER_TOKEN``) or an explicit ``--no-auth``; the MLLM judge the browser may choose is
+fixed here (``--mllm --base-url --model --api-key-env``), never in the browser.
 """
 
 from __future__ import annotations
@@ -13,9 +17,15 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from opengs_fusion.datasets.base import SourceOptions
+from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
 from opengs_fusion.semantics.factory import SEMANTICS
+
+if TYPE_CHECKING:
+    from app.auth import AccessConfig
+    from opengs_fusion.query.judges.factory import MLLMSettings
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -30,6 +40,24 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters-new", type=int, default=None, help="mapper: iterations on each new keyframe")
     p.add_argument("--iters-window", type=int, default=None, help="mapper: iterations on window keyframes")
     p.add_argument("--device", default="cpu", help="torch device of the Gaussians (cpu, cuda)")
+    _add_security(p)
+
+
+def _add_security(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--token", default=None, help="access token the page asks for once (default: env "
+                   "OPENGS_VIEWER_TOKEN; required with a non-loopback --host unless --no-auth)")
+    p.add_argument("--no-auth", action="store_true", help="serve a non-loopback --host without a token (unsafe)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="extra WebSocket origin to accept, e.g. https://lab.example behind a proxy (repeatable)")
+    p.add_argument("--mllm", action="store_true", help="offer the MLLM judge (--base-url, --model, --api-key-env) "
+                   "in the query panel; the browser can choose it but not change it")
+    p.add_argument("--base-url", default=OpenAIJudgeConfig.base_url, help="MLLM judge: OpenAI-compatible API root")
+    p.add_argument("--model", default=OpenAIJudgeConfig.model, help="MLLM judge: model name")
+    p.add_argument("--api-key-env", default=OpenAIJudgeConfig.api_key_env,
+                   help="MLLM judge: NAME of the environment variable holding the API key (unset -> no key sent)")
+    p.add_argument("--mllm-timeout", type=float, default=OpenAIJudgeConfig.timeout, help="seconds per MLLM request")
+    p.add_argument("--mllm-retries", type=int, default=OpenAIJudgeConfig.max_retries,
+                   help="retries of a failing MLLM request")
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
@@ -63,12 +91,30 @@ def _mapper_overrides(args: argparse.Namespace) -> dict:
     return out
 
 
+def security_settings(args: argparse.Namespace) -> tuple[AccessConfig, MLLMSettings | None]:
+    """Access and judge settings from the flags (warnings to stderr); ValueError for an unsafe or bad choice."""
+    from app.auth import AccessConfig, exposure_warnings, resolve_token
+    from opengs_fusion.query.judges.factory import MLLMSettings, build_judge
+
+    for w in exposure_warnings(args.host, args.no_auth):
+        print(w, file=sys.stderr, flush=True)
+    token = resolve_token(args.host, args.token, args.no_auth)
+    mllm = None
+    if args.mllm:
+        mllm = MLLMSettings(base_url=args.base_url.strip().rstrip("/"), model=args.model.strip(),
+                            api_key_env=args.api_key_env.strip(), timeout=args.mllm_timeout,
+                            max_retries=args.mllm_retries)
+        build_judge("openai", **dataclasses.asdict(mllm))  # range checks now, before a server starts
+    return AccessConfig(token=token, allowed_origins=tuple(o.strip() for o in args.allow_origin)), mllm
+
+
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
     from app.mapping_thread import MappingController
     from app.sources import build_semantics, class_names_of, open_frames, source_factory
     from app.viewer import ViewerApp, ViewerConfig
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 
+    access, mllm = security_settings(args)
     source = open_frames(spec)  # bad input fails here, before a server starts
     fmt = spec.fmt if spec.data is not None else "synthetic"
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
@@ -77,9 +123,10 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
         source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,
         first_source=source,
     )
-    vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir)
+    vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir, access=access, mllm=mllm)
     app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg).start()
-    print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames; Ctrl-C to stop)", flush=True)
+    token_note = "; the page asks for the token" if access.token else ""
+    print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames{token_note}; Ctrl-C to stop)", flush=True)
     if args.open_browser:
         import webbrowser
 

@@ -5,6 +5,10 @@ page stays responsive; adaptive queries report every stage through ``on_progress
 renders as GUI images, chosen thresholds) and can be cancelled. Results: a Turbo heatmap of the similarity on the
 semantic voxels (``/heatmap``), the objects (handed to the objects panel) and a similarity histogram with the
 chosen thresholds.
+
+The browser only chooses among the judges configured when the server started (``MLLMSettings``): it sees the MLLM
+endpoint read-only (credentials stripped) and can change neither the endpoint, the model nor the key variable.
+Every user- or model-supplied string (query text, stage messages, errors) is escaped before it reaches Markdown.
 """
 
 from __future__ import annotations
@@ -19,14 +23,14 @@ import numpy as np
 import viser
 
 from app.colormaps import apply_turbo
+from app.markup import escape_markdown
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.voxels import voxel_centers
 from opengs_fusion.query import QueryCancelled, QueryConfig, QueryEngine, QueryProgress, QueryResult
 from opengs_fusion.query.engine import MODES
-from opengs_fusion.query.judges import OpenAIJudgeConfig
 from opengs_fusion.query.judges.base import Judge
-from opengs_fusion.query.judges.factory import JUDGES, build_judge
+from opengs_fusion.query.judges.factory import MLLMSettings, build_configured_judge, judge_choices, redact_text
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -41,22 +45,20 @@ class QueryRequest:
 
     Attributes:
         text: the query. mode: "adaptive", "fixed" or "topk". threshold: fixed-mode threshold in [0, 1].
-        judge: "offline" or "openai". base_url, model: the OpenAI-compatible endpoint. api_key_env: NAME of the
-        environment variable holding the key (the key itself never passes through the GUI).
+        judge: the NAME of one of the server's configured judges ("offline", or "openai" when the server was
+            started with an MLLM); endpoint settings are not part of a request.
     """
 
     text: str
     mode: str = "adaptive"
     threshold: float = 0.6
     judge: str = "offline"
-    base_url: str = OpenAIJudgeConfig.base_url
-    model: str = OpenAIJudgeConfig.model
-    api_key_env: str = OpenAIJudgeConfig.api_key_env
 
 
-def make_judge(req: QueryRequest) -> Judge:
-    """The request's judge (through ``query.judges.factory``, as ``opengs-fusion query`` builds it)."""
-    return build_judge(req.judge, base_url=req.base_url, model=req.model, api_key_env=req.api_key_env)
+def make_judge(req: QueryRequest, mllm: MLLMSettings | None) -> Judge:
+    """The request's judge among those configured at start (through ``query.judges.factory``); ValueError for a
+    judge the server does not offer."""
+    return build_configured_judge(req.judge, mllm)
 
 
 def similarity_histogram(sim: np.ndarray, thresholds: list[float], bins: int = HIST_BINS) -> tuple[np.ndarray, ...]:
@@ -78,7 +80,9 @@ class QueryWorker:
         text_encoder: query-side text encoder (None without semantics: queries are refused with a message).
         config: query settings.
         on_progress: receives each progress event (worker thread).
-        on_done: receives (request, result or None, error message or "") when a query ends (worker thread).
+        on_done: receives (request, result or None, error message or "") when a query ends (worker thread);
+            the error message has credentials stripped from any URL in it.
+        mllm: the MLLM judge configured at start (None: only the offline judge).
     """
 
     def __init__(
@@ -88,8 +92,10 @@ class QueryWorker:
         config: QueryConfig,
         on_progress: Callable[[QueryProgress], None],
         on_done: Callable[[QueryRequest, QueryResult | None, str], None],
+        mllm: MLLMSettings | None = None,
     ) -> None:
         self.get_map = get_map
+        self.mllm = mllm
         self.text_encoder = text_encoder
         self.config = config
         self.on_progress = on_progress
@@ -138,7 +144,7 @@ class QueryWorker:
             if hm is None:
                 raise ValueError("no map yet")
             snap = hm.snapshot()
-            engine = QueryEngine(self.text_encoder, make_judge(req), self.config)  # type: ignore[arg-type]
+            engine = QueryEngine(self.text_encoder, make_judge(req, self.mllm), self.config)  # type: ignore[arg-type]
             result = engine.query(snap, req.text, mode=req.mode, threshold=req.threshold,
                                   on_progress=self.on_progress, cancel=self.cancel_event)
             self.last_snapshot = snap
@@ -147,8 +153,8 @@ class QueryWorker:
         except QueryCancelled:
             err = "cancelled"
         except Exception as e:  # JudgeError, ValueError, ...: one line in the panel
-            err = error_line(e)
-            log.warning("query %r failed: %s", req.text, err)
+            err = redact_text(error_line(e))
+            log.warning("query %r failed: %s", req.text[:200], err)
         self.last_error = err
         try:
             self.on_done(req, result, err)
@@ -163,6 +169,7 @@ class QueryPanel:
         server: the viser server.
         worker_factory: builds the worker given (on_progress, on_done).
         on_result: receives each successful result (the objects panel shows its objects).
+        mllm: the MLLM judge configured at start (None: the judge list offers "offline" only).
     """
 
     def __init__(
@@ -172,11 +179,13 @@ class QueryPanel:
         text_encoder: TextEncoder | None,
         config: QueryConfig,
         on_result: Callable[[QueryResult], None],
+        mllm: MLLMSettings | None = None,
     ) -> None:
         self.server = server
         self.get_map = get_map
         self.on_result = on_result
-        self.worker = QueryWorker(get_map, text_encoder, config, self._progress, self._done)
+        self.mllm = mllm
+        self.worker = QueryWorker(get_map, text_encoder, config, self._progress, self._done, mllm)
         self._last_image_t = 0.0
         self.progress_events = 0
         gui = server.gui
@@ -186,11 +195,11 @@ class QueryPanel:
                 self.mode = gui.add_dropdown("Mode", MODES, initial_value="adaptive")
                 self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, config.fixed_threshold,
                                                 hint="fixed mode only")
-                self.judge = gui.add_dropdown("Judge", JUDGES, initial_value="offline")
-                self.base_url = gui.add_text("Base URL", QueryRequest.base_url, visible=False)
-                self.model = gui.add_text("Model", QueryRequest.model, visible=False)
-                self.key_env = gui.add_text("API key env var", QueryRequest.api_key_env, visible=False,
-                                            hint="the NAME of the environment variable, never the key")
+                self.judge = gui.add_dropdown("Judge", judge_choices(mllm), initial_value="offline",
+                                              hint="judges configured when the server started")
+                # read-only: the endpoint is fixed at start (serve --mllm --base-url ...), never set from a browser
+                self.judge_md = gui.add_markdown(
+                    f"MLLM judge: {escape_markdown(mllm.describe())}" if mllm is not None else "", visible=False)
                 self.run_btn = gui.add_button("Run query")
             self.cancel_btn = gui.add_button("Cancel query", disabled=True)
             self.heat_cb = gui.add_checkbox("Show heatmap", True)
@@ -234,9 +243,7 @@ class QueryPanel:
 
     # ------------------------------------------------------------------------------------------------------------
     def _on_judge(self, _e: object) -> None:
-        vis = self.judge.value == "openai"
-        for h in (self.base_url, self.model, self.key_env):
-            h.visible = vis
+        self.judge_md.visible = self.judge.value == "openai" and self.mllm is not None
 
     def _on_heat(self, _e: object) -> None:
         if self._heat is not None:
@@ -244,8 +251,7 @@ class QueryPanel:
 
     def request_from_form(self) -> QueryRequest:
         return QueryRequest(text=self.text.value, mode=self.mode.value, threshold=float(self.threshold.value),
-                            judge=self.judge.value, base_url=self.base_url.value, model=self.model.value,
-                            api_key_env=self.key_env.value)
+                            judge=self.judge.value)
 
     def submit_from_form(self) -> bool:
         return self.submit(self.request_from_form())
@@ -260,7 +266,8 @@ class QueryPanel:
             return False
         self.cancel_btn.disabled = True if req.mode != "adaptive" else False
         self.run_btn.disabled = True
-        self.status_md.content = f"running **{req.text}** ({req.mode}, judge {req.judge}) ..."
+        self.status_md.content = (f"running **{escape_markdown(req.text, 200)}** ({escape_markdown(req.mode, 40)}, "
+                                  f"judge {escape_markdown(req.judge, 40)}) ...")
         self.stage_md.content = ""
         for im in self.images:
             im.visible = False
@@ -275,7 +282,7 @@ class QueryPanel:
         self.progress_events += 1
         lines = [f"stage {p.stage}" + (f", iteration {p.iteration + 1}" if p.iteration >= 0 else "")
                  + (f", cluster {p.cluster_index + 1}/{p.num_clusters}" if p.cluster_index >= 0 else ""),
-                 p.message]
+                 escape_markdown(p.message, 500)]
         if p.thresholds:
             lines.append("thresholds: " + ", ".join(f"{t:.2f}" for t in p.thresholds))
         if p.chosen_threshold is not None:
@@ -297,12 +304,12 @@ class QueryPanel:
         self.run_btn.disabled = False
         self.cancel_btn.disabled = True
         if result is None:
-            self.status_md.content = f"**{req.text}**: {err}"
+            self.status_md.content = f"**{escape_markdown(req.text, 200)}**: {escape_markdown(err, 500)}"
             if err != "cancelled":
                 self._notify("query failed", err)
             return
         thr = sorted({round(o.threshold, 3) for o in result.objects})
-        self.status_md.content = (f"**{req.text}**: {len(result.objects)} object(s), thresholds "
+        self.status_md.content = (f"**{escape_markdown(req.text, 200)}**: {len(result.objects)} object(s), thresholds "
                                   f"{', '.join(f'{t:.2f}' for t in thr) or '-'}, "
                                   f"{result.timings.get('total_ms', 0.0) / 1e3:.1f} s, judge calls "
                                   f"{result.judge_calls} ({result.judge_fallbacks} fallbacks)")
@@ -325,5 +332,5 @@ class QueryPanel:
 
     def discard(self, reason: str) -> None:
         """Drop the last result from the scene and say why in the status line."""
-        self.status_md.content = reason
+        self.status_md.content = escape_markdown(reason)
         self.clear()

@@ -1,7 +1,9 @@
 """The viewer application: one viser server, the mapper thread's controls, streaming, query, objects, exports.
 
 State is global (server-side scene nodes and GUI handles shared by every browser), so several browsers see the
-same thing and a reconnecting browser gets the whole scene back.
+same thing and a reconnecting browser gets the whole scene back. Every request passes ``app.auth.AccessGate``
+(Host, Origin, token) before viser sees it, and every user- or model-supplied string is escaped
+(``app.markup``) before it reaches Markdown.
 """
 
 from __future__ import annotations
@@ -16,15 +18,18 @@ from pathlib import Path
 import viser
 from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
 
+from app.auth import AccessConfig, AccessGate, start_gated_server
 from app.colormaps import STATIC_DIR
 from app.editing import SceneEditor
 from app.mapping_thread import MappingController
+from app.markup import escape_code, escape_markdown
 from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
 from app.scene_stream import SceneStreamer
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query import QueryConfig, QueryResult
+from opengs_fusion.query.judges.factory import MLLMSettings
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -49,6 +54,9 @@ class ViewerConfig:
         camera_position, camera_look_at: initial browser camera, world metres (assumption: above and in front of a
             room centred at the origin, as the synthetic room is).
         query: query settings.
+        access: token and extra WebSocket origins (default: no token, the page's own origin only; fine on the
+            default loopback bind, see ``app.auth.resolve_token`` for other hosts).
+        mllm: the MLLM judge offered in the query panel, fixed at start (default None: the offline judge only).
     """
 
     host: str = "127.0.0.1"
@@ -63,6 +71,8 @@ class ViewerConfig:
     camera_position: tuple[float, float, float] = (0.5, -5.5, 5.0)
     camera_look_at: tuple[float, float, float] = (0.0, 0.0, 0.5)
     query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
+    access: AccessConfig = dataclasses.field(default_factory=AccessConfig)
+    mllm: MLLMSettings | None = None
 
 
 def _logo_url() -> str | None:
@@ -105,14 +115,16 @@ class ViewerApp:
         self.callback_latency_ms: list[float] = []
         self.errors: list[str] = []
 
-        self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        self.gate = AccessGate(self.config.access, self.config.host)
+        self.server = start_gated_server(self.gate, host=self.config.host, port=self.config.port, verbose=False)
         self.server.scene.set_up_direction(self.config.up_direction)
         self.server.initial_camera.position = self.config.camera_position
         self.server.initial_camera.look_at = self.config.camera_look_at
         self._theme()
         self.streamer = SceneStreamer(self.server, self.config.chunk_size)
         self._build_mapping_panel()
-        self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result)
+        self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result,
+                                self.config.mllm)
         self.objects = ObjectsPanel(self.server, self.lock, self.editor, self.request_update,
                                     self.streamer.forget_object)
         self._build_export_panel()
@@ -216,7 +228,7 @@ class ViewerApp:
             self.exp_obj = gui.add_button("Objects splats (PLY)")
             self.exp_mesh = gui.add_button("TSDF mesh (PLY)")
             self.exp_json = gui.add_button("Objects (JSON)")
-            self.export_md = gui.add_markdown(f"files go to `{self.config.export_dir}`")
+            self.export_md = gui.add_markdown(f"files go to {escape_code(self.config.export_dir)}")
         for btn, what in ((self.exp_map, "map"), (self.exp_obj, "objects"), (self.exp_mesh, "mesh"),
                           (self.exp_json, "json")):
             btn.on_click(lambda e, w=what: self._export_clicked(e, w))
@@ -226,9 +238,9 @@ class ViewerApp:
             paths = self.export(what)
         except Exception as e:
             msg = error_line(e)
-            self.export_md.content = f"**export failed:** {msg}"
+            self.export_md.content = f"**export failed:** {escape_markdown(msg, 500)}"
             return
-        self.export_md.content = "wrote " + ", ".join(f"`{p}`" for p in paths)
+        self.export_md.content = "wrote " + ", ".join(escape_code(p) for p in paths)
         client = event.client
         if client is None:
             return
@@ -307,9 +319,9 @@ class ViewerApp:
                 self._mesh_version = -1
                 self.streamer.push_mesh(None, False)
         self.progress.value = float(st.progress)
-        err = f"  \n**error:** {st.error}" if st.error else ""
+        err = f"  \n**error:** {escape_markdown(st.error, 500)}" if st.error else ""
         self.stats_md.content = (
-            f"**{st.state}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
+            f"**{escape_markdown(st.state)}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
             f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
         )

@@ -127,6 +127,8 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
     app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg).start()
     token_note = "; the page asks for the token" if access.token else ""
     print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames{token_note}; Ctrl-C to stop)", flush=True)
+    if mllm is not None:
+        print(f"MLLM judge offered in the query panel: {mllm.describe()}", flush=True)
     if args.open_browser:
         import webbrowser
 

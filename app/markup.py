@@ -41,9 +41,17 @@ def escape_markdown(text: object, max_chars: int | None = None) -> str:
 
 
 def escape_code(text: object, max_chars: int | None = None) -> str:
-    """``text`` as an inline code span (e.g. a path) that renders as exactly that text: escaped, not in backticks
-    (a backtick inside the text cannot close it), wrapped in ``<code>``."""
-    return f"<code>{escape_markdown(text, max_chars)}</code>"
+    """``text`` (e.g. a path) as an inline code span that renders as exactly that text, on one line.
+
+    Nothing inside a CommonMark code span is interpreted (no HTML, no emphasis); the fence is one backtick longer
+    than the longest backtick run in the text, with spaces inside, so the text cannot close it.
+    """
+    s = _CONTROL.sub(" ", str(text)).replace("\r", " ").replace("\n", " ")
+    if max_chars is not None and len(s) > max_chars:
+        s = s[: max(0, max_chars - 3)] + "..."
+    longest = max((len(m) for m in re.findall(r"`+", s)), default=0)
+    fence = "`" * (longest + 1)
+    return f"{fence} {s} {fence}"
 
 
 def escape_label(text: object, max_chars: int = MAX_LABEL_CHARS) -> str:

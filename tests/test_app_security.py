@@ -28,7 +28,7 @@ from app.auth import (
     resolve_token,
     start_gated_server,
 )
-from app.markup import escape_label, escape_markdown
+from app.markup import escape_code, escape_label, escape_markdown
 from app.query_panel import QueryPanel, QueryRequest, make_judge
 from opengs_fusion.query import QueryConfig
 from opengs_fusion.query.judges.factory import MLLMSettings, judge_choices, redact_text, redact_url
@@ -46,6 +46,7 @@ def test_escape_markdown_leaves_no_markup() -> None:
     assert "&lt;img" in out and "\\#" in out and "\\*bold\\*" in out and "\\[link\\]" in out and "\\`" in out
     assert escape_markdown("x" * 50, max_chars=10) == "xxxxxxx\\.\\.\\."
     assert escape_label("a\nb\x00c" + "d" * 200) == ("a b c" + "d" * 200)[:77] + "..."
+    assert escape_code("a``b<i>") == "``` a``b<i> ```" and escape_code("x\ny") == "` x y `"
 
 
 def test_redact_url_strips_credentials_and_secret_parameters() -> None:

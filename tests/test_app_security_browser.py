@@ -19,6 +19,7 @@ from browser_utils import QUERY_INPUT, chromium_available, launch, node_names, w
 
 from app.auth import AccessConfig
 from app.mapping_thread import MappingController
+from app.markup import escape_code
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig
@@ -177,6 +178,10 @@ def test_query_with_html_is_shown_as_text_and_runs_nothing(viewer: ViewerApp, pa
     wait_until(lambda: page.get_by_text(INJECTION, exact=False).count() > 0, 30, "the replayed query text")
     time.sleep(1.0)
     assert page.locator("#pwned").count() == 0 and page.locator("img[src='x']").count() == 0
+    # the code-span form (paths in the export panel) renders as the same literal text
+    viewer.query.stage_md.content = "path " + escape_code(INJECTION + "`x`")
+    wait_until(lambda: page.get_by_text(INJECTION + "`x`", exact=False).count() > 0, 30, "the code span")
+    assert page.locator("#pwned").count() == 0
     assert dialogs == []
 
 

@@ -124,12 +124,31 @@ class JitExtension:
         key = self.key()
         out = self.build_dir()
         out.mkdir(parents=True, exist_ok=True)
+        src = self._stage_sources(out / "src")
         return cpp_extension.load(
             name=f"{self.module_name}_{key}",
-            sources=[str(self.csrc / self.sources[0])],
+            sources=[str(src / self.sources[0])],
             extra_cflags=list(self.cflags),
             extra_ldflags=list(self.ldflags),
-            extra_include_paths=[str(self.csrc)] if self.include_csrc else None,
+            extra_include_paths=[str(src)] if self.include_csrc else None,
             build_directory=str(out),
             verbose=False,
         )
+
+    def _stage_sources(self, dst: Path) -> Path:
+        """Copy the sources into the cache folder and build from there.
+
+        torch's JIT rebuilds whenever the source paths in the build command change, so two checkouts of the same
+        sources (a clone for CI, a second worktree) would rebuild over each other's cache; building from one copy per
+        key keeps the command identical. Each file is replaced atomically, and only when its bytes differ.
+        """
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in self.sources:
+            data = (self.csrc / name).read_bytes()
+            target = dst / name
+            if target.is_file() and target.read_bytes() == data:
+                continue
+            tmp = target.with_name(f".{name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
+        return dst

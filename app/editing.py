@@ -3,19 +3,30 @@
 A gizmo release becomes ``rotate`` (about the box centre) + ``translate`` ops on ``object <id>`` applied as one
 undoable step, so x' = R_d (x - c_old) + c_old + (c_new - c_old) with R_d = R_new R_old^T; scale, delete and
 language instructions are ops too. Undo / redo restore the map exactly (the edit module records the rows).
+
+An instruction's object phrase that no shown object matches ("delete the bins" before any query) is found by a
+query (:func:`query_finder`: the query panel's current mode, threshold and judge, as the ``query`` command would
+run it); a plural phrase edits every object found, a singular one the most confident
+(``opengs_fusion.edit.registry.ground_targets``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from app.query_panel import QueryRequest, make_judge
 from opengs_fusion.edit import EditOp, Editor, HistoryEntry, ObjectRegistry, parse_instruction
+from opengs_fusion.edit.registry import Finder, Grounded, ground_targets
 from opengs_fusion.map.hybrid import HybridMap
+from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult
 from opengs_fusion.query.objects import QueryObject
+from opengs_fusion.semantics.base import TextEncoder
 
 
 def pose_ops(oid: int, c_old: np.ndarray, R_old: np.ndarray, c_new: np.ndarray, R_new: np.ndarray,
@@ -32,6 +43,29 @@ def pose_ops(oid: int, c_old: np.ndarray, R_old: np.ndarray, c_new: np.ndarray, 
     if float(np.linalg.norm(t)) > eps_m:
         ops.append(EditOp("translate", target, vector=tuple(t)))
     return ops
+
+
+def query_finder(
+    get_map: Callable[[], HybridMap | None],
+    text_encoder: TextEncoder | None,
+    config: QueryConfig,
+    request: Callable[[], QueryRequest],
+) -> Finder:
+    """A finder for :func:`~opengs_fusion.edit.registry.ground_targets`: text -> the query's result on the current
+    map, with the mode, threshold and judge of ``request()`` (an ``app.query_panel.QueryRequest``, e.g. the
+    query form's current values)."""
+    def find(text: str) -> QueryResult:
+        if text_encoder is None:
+            raise ValueError("this map has no semantics (--semantics none): objects cannot be found by name")
+        hm = get_map()
+        if hm is None:
+            raise ValueError("no map yet")
+        req = dataclasses.replace(request(), text=text)
+        judge = make_judge(req) if req.mode == "adaptive" else None
+        return QueryEngine(text_encoder, judge, config).query(hm.snapshot(), text, mode=req.mode,
+                                                              threshold=req.threshold)
+
+    return find
 
 
 class SceneEditor:
@@ -66,6 +100,19 @@ class SceneEditor:
         """Parse with the built-in grammar (camera-frame directions when a viewer pose is given) and apply."""
         ops = parse_instruction(text, "camera" if camera_T_wc is not None else "world")
         return self.apply(ops, text, camera_T_wc)
+
+    def ground(self, text: str, camera_T_wc: np.ndarray | None, find: Finder) -> tuple[list[EditOp], list[Grounded]]:
+        """Parse an instruction and find the objects no stored one matches by a query (``find``; added to the
+        registry). Returns (ops ready for :meth:`apply`, what each query chose); roll back with :meth:`discard`.
+        The query runs under this editor's lock only, not the app's edit lock."""
+        ops = parse_instruction(text, "camera" if camera_T_wc is not None else "world")
+        with self._lock:
+            return ground_targets(self.registry, ops, find)
+
+    def discard(self, grounded: list[Grounded]) -> None:
+        """Drop the objects :meth:`ground` added (the edit using them failed)."""
+        with self._lock:
+            self.registry.discard(o.id for g in grounded for o in g.objects)
 
     def undo(self) -> HistoryEntry:
         with self._lock:

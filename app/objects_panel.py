@@ -6,11 +6,16 @@ object's frame; the map chunks hide them). One gizmo ``/gizmo`` sits on the sele
 only the object's frame pose is updated (a small pose message; its children follow), and on release ("end") the
 move is committed to the map as one undoable edit x' = R_new R_old^T (x - c_old) + c_new (see ``app.editing``).
 The edit module's ObjectRegistry is the source of truth: after every edit, undo or redo the scene is synced to it.
+
+The object list is sorted by confidence (``QueryObject.confidence`` in [0, 1], else ``score``) and each 3D label
+shows it ("#3 chair 0.87"); a query without objects says "no <query> found" (with the engine's reason) instead of
+showing boxes. Query and model text is HTML-escaped before it goes into Markdown or a label.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import html
 import logging
 import threading
 from collections.abc import Callable
@@ -22,12 +27,19 @@ from app.editing import SceneEditor, pose_ops
 from app.scene_stream import ObjectSplats, matrix_from_wxyz, wxyz_from_matrix
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.edit import EditOp, HistoryEntry
+from opengs_fusion.edit.registry import Finder, Grounded, confidence_of
 from opengs_fusion.query.engine import QueryResult
 from opengs_fusion.query.objects import QueryObject
 
 log = logging.getLogger(__name__)
 
 NONE = "(none)"
+NO_OBJECTS = "No objects yet: run a query."
+
+
+def esc(text: object) -> str:
+    """User- or model-supplied text made safe for viser Markdown and labels."""
+    return html.escape(str(text))
 
 
 @dataclasses.dataclass
@@ -39,6 +51,7 @@ class ViewObject:
         center: float64 [3] box centre (world, metres). R: float64 [3, 3] box-to-world rotation.
         size: float64 [3] box extents along R's columns, metres.
         score: mean similarity. threshold: the threshold that selected it. source: how it was chosen.
+        confidence: in [0, 1], how sure the query is that this is the object (the list is sorted by it).
     """
 
     id: int
@@ -50,6 +63,7 @@ class ViewObject:
     score: float
     threshold: float
     source: str
+    confidence: float = 0.0
 
     @staticmethod
     def of(o: QueryObject) -> ViewObject:
@@ -57,7 +71,7 @@ class ViewObject:
             id=int(o.id), query=o.query, ids=np.asarray(o.gaussian_ids, np.int64).copy(),
             center=np.asarray(o.box.center, np.float64).copy(), R=np.asarray(o.box.rotation, np.float64).copy(),
             size=np.asarray(o.box.size, np.float64).copy(), score=float(o.score), threshold=float(o.threshold),
-            source=o.threshold_source,
+            source=o.threshold_source, confidence=confidence_of(o),
         )
 
     @property
@@ -75,6 +89,8 @@ class ObjectsPanel:
         editor: returns the scene editor of the current map (None while no map exists).
         on_change: called after any change that should be streamed soon (the map or the objects changed).
         on_forget: called with an object's node name when its subtree is removed from the scene.
+        find: looks up an instruction's object phrase that no shown object matches (text -> query result, e.g.
+            :func:`app.editing.query_finder`); None: instructions only edit the shown objects.
     """
 
     def __init__(
@@ -84,8 +100,11 @@ class ObjectsPanel:
         editor: Callable[[], SceneEditor | None],
         on_change: Callable[[], None],
         on_forget: Callable[[str], None],
+        find: Finder | None = None,
     ) -> None:
         self.server = server
+        self.find = find
+        self._empty_note = NO_OBJECTS
         self.lock = lock
         self._editor = editor
         self._on_change = on_change
@@ -98,7 +117,7 @@ class ObjectsPanel:
         self.commits = 0
         gui = server.gui
         with gui.add_folder("Objects"):
-            self.list_md = gui.add_markdown("No objects yet: run a query.")
+            self.list_md = gui.add_markdown(NO_OBJECTS)
             self.select_dd = gui.add_dropdown("Object", (NONE,), initial_value=NONE)
             self.scale_in = gui.add_vector3("Scale", (1.0, 1.0, 1.0), step=0.05, hint="scale along the box axes")
             self.scale_btn = gui.add_button("Apply scale")
@@ -125,7 +144,7 @@ class ObjectsPanel:
         except Exception as e:  # shown in the panel, never a dead callback
             msg = error_line(e)
             log.warning("edit failed: %s", msg)
-            self.status_md.content = f"**error:** {msg}"
+            self.status_md.content = f"**error:** {esc(msg)}"
 
     def _ed(self) -> SceneEditor:
         ed = self._editor()
@@ -134,8 +153,14 @@ class ObjectsPanel:
         return ed
 
     def set_result(self, result: QueryResult) -> None:
-        """Show the objects of a query result (earlier objects go back into the map chunks)."""
+        """Show the objects of a query result (earlier objects go back into the map chunks); a result without
+        objects shows "no <query> found" and the engine's reason (``QueryResult.reason``) instead."""
         with self.lock:
+            self._empty_note = NO_OBJECTS
+            if not result.objects:
+                reason = str(getattr(result, "reason", "") or "")
+                self._empty_note = f"no **{esc(result.query)}** found in this map" + (
+                    f": {esc(reason)}" if reason else "")
             self._ed().replace_objects(list(result.objects))
             self.sync()
         self._on_change()
@@ -179,12 +204,13 @@ class ObjectsPanel:
         return [ObjectSplats(vo.name, vo.ids, vo.R.copy(), vo.center.copy()) for vo in self.objects.values()]
 
     def live(self) -> list[ViewObject]:
+        """The shown objects, most confident first."""
         with self.lock:
-            return list(self.objects.values())
+            return sorted(self.objects.values(), key=lambda vo: (-vo.confidence, vo.id))
 
     # ------------------------------------------------------------------------------------------------------------
     def _label_text(self, vo: ViewObject) -> str:
-        return f"{vo.id}: {vo.query} ({vo.score:.2f})"
+        return f"#{vo.id} {esc(vo.query)} {vo.confidence:.2f}"
 
     def _add_nodes(self, vo: ViewObject) -> None:
         sc = self.server.scene
@@ -215,12 +241,13 @@ class ObjectsPanel:
                                             position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
 
     def _refresh_gui(self) -> None:
-        live = list(self.objects.values())
+        live = sorted(self.objects.values(), key=lambda vo: (-vo.confidence, vo.id))
         if not live:
-            self.list_md.content = "No objects yet: run a query."
+            self.list_md.content = self._empty_note
         else:
-            rows = ["| id | query | Gaussians | score | thr |", "|---|---|---|---|---|"]
-            rows += [f"| {vo.id} | {vo.query} | {len(vo.ids)} | {vo.score:.2f} | {vo.threshold:.2f} |" for vo in live]
+            rows = ["| id | query | confidence | Gaussians | thr |", "|---|---|---|---|---|"]
+            rows += [f"| {vo.id} | {esc(vo.query)} | {vo.confidence:.2f} | {len(vo.ids)} | {vo.threshold:.2f} |"
+                     for vo in live]
             self.list_md.content = "\n".join(rows)
         opts = (NONE, *[str(vo.id) for vo in live])
         sel = str(self.selected) if self.selected is not None and str(self.selected) in opts else NONE
@@ -286,7 +313,7 @@ class ObjectsPanel:
             entry = fn(self._ed())
             self.commits += 1
             self.sync()
-            self.status_md.content = what.format(entry=entry)
+            self.status_md.content = what.format(entry=_Escaped(entry))
         self._on_change()
         return entry
 
@@ -328,11 +355,22 @@ class ObjectsPanel:
         return self._apply(lambda ed: ed.redo(), "redid: {entry.instruction}")
 
     def apply_instruction(self, text: str, camera_T_wc: np.ndarray | None = None) -> HistoryEntry:
-        """A language instruction ("move the chair 1 m to the left") through the edit module's grammar;
-        directions are world axes, or the viewer's own when ``camera_T_wc`` (camera-to-world) is given."""
+        """A language instruction ("move the chair 1 m to the left", "delete the bins") through the edit
+        module's grammar; directions are world axes, or the viewer's own when ``camera_T_wc`` (camera-to-world) is
+        given. A phrase no shown object matches is found by a query (``find``); the status line says which objects
+        were chosen. Raises (nothing changed) when the query finds nothing: "no bins found in this map"."""
         if not (text or "").strip():
             raise ValueError("empty instruction")
-        return self._apply(lambda ed: ed.instruction(text, camera_T_wc), "applied: {entry.instruction}")
+        if self.find is None:
+            return self._apply(lambda ed: ed.instruction(text, camera_T_wc), "applied: {entry.instruction}")
+        ed = self._ed()
+        ops, grounded = ed.ground(text, camera_T_wc, self.find)  # the query runs outside the app's edit lock
+        try:
+            return self._apply(lambda e: e.apply(ops, text, camera_T_wc),
+                               "applied: {entry.instruction}" + _chosen_note(grounded))
+        except BaseException:
+            ed.discard(grounded)
+            raise
 
     def _instruction_from_form(self, event: object) -> None:
         T = None
@@ -342,3 +380,16 @@ class ObjectsPanel:
             T[:3, :3] = matrix_from_wxyz(np.asarray(client.camera.wxyz))
             T[:3, 3] = np.asarray(client.camera.position)
         self.apply_instruction(self.instr_text.value, T)
+
+
+class _Escaped:
+    """A history entry whose instruction is HTML-escaped (for ``str.format`` into the status Markdown)."""
+
+    def __init__(self, entry: HistoryEntry) -> None:
+        self.instruction = esc(entry.instruction)
+
+
+def _chosen_note(grounded: list[Grounded]) -> str:
+    """Status-line text naming the objects a query chose for an instruction (escaped, braces doubled)."""
+    lines = [f"  \nfound {esc(g.describe())}" for g in grounded]
+    return "".join(lines).replace("{", "{{").replace("}", "}}")

@@ -17,7 +17,7 @@ import viser
 from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
 
 from app.colormaps import STATIC_DIR
-from app.editing import SceneEditor
+from app.editing import SceneEditor, query_finder
 from app.mapping_thread import MappingController
 from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
@@ -114,7 +114,9 @@ class ViewerApp:
         self._build_mapping_panel()
         self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result)
         self.objects = ObjectsPanel(self.server, self.lock, self.editor, self.request_update,
-                                    self.streamer.forget_object)
+                                    self.streamer.forget_object,
+                                    query_finder(self.current_map, text_encoder, self.config.query,
+                                                 self.query.request_from_form))
         self._build_export_panel()
         with self.server.gui.add_folder("Help", expand_by_default=False):
             self.server.gui.add_markdown(_help_text())

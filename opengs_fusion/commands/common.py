@@ -1,8 +1,17 @@
-"""Rules shared by the command-line commands and the viewer: "WxH" sizes and one-line error messages."""
+"""Rules shared by the command-line commands and the viewer: "WxH" sizes, one-line error messages, and the MAP
+argument (the folder that ``opengs-fusion map --out`` wrote, or the checkpoint file inside it)."""
 
 from __future__ import annotations
 
 import re
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the checkpoint module imports torch: loaded only by load_map
+    from opengs_fusion.io.checkpoint import Checkpoint
+
+#: The checkpoint file that ``opengs-fusion map --out DIR`` writes into DIR.
+CHECKPOINT_NAME = "map.ckpt"
 
 _SIZE = re.compile(r"\s*(\d+)\s*[xX]\s*(\d+)\s*")
 
@@ -37,4 +46,40 @@ def error_line(e: BaseException, default: str | None = None) -> str:
     return text.splitlines()[0]
 
 
-__all__ = ["parse_size", "error_line"]
+def resolve_map_path(text: str) -> Path:
+    """The MAP argument of every command -> the checkpoint file.
+
+    Accepts a checkpoint file (any name) or a folder holding :data:`CHECKPOINT_NAME` (what ``map --out`` wrote).
+    Raises:
+        ValueError naming the argument and what was looked for.
+    """
+    p = Path(text)
+    if p.is_dir():
+        if not (p / CHECKPOINT_NAME).is_file():
+            raise ValueError(f"{text}: folder has no {CHECKPOINT_NAME} (MAP is the folder written by "
+                             f"`opengs-fusion map --out` or the checkpoint file inside it)")
+        return p / CHECKPOINT_NAME
+    if not p.exists():
+        raise ValueError(f"{text}: no such map (MAP is the folder written by `opengs-fusion map --out` or the "
+                         f"{CHECKPOINT_NAME} checkpoint file inside it)")
+    return p
+
+
+def load_map(text: str) -> tuple[Path, Checkpoint]:
+    """Resolve the MAP argument (:func:`resolve_map_path`) and load it: (checkpoint path, checkpoint).
+
+    Raises:
+        ValueError: no such map, or the file cannot be read (one line; CheckpointError is a ValueError too).
+    """
+    from opengs_fusion.io.checkpoint import CheckpointError, load_checkpoint
+
+    path = resolve_map_path(text)
+    try:
+        return path, load_checkpoint(path)
+    except CheckpointError:
+        raise
+    except (OSError, EOFError) as e:
+        raise ValueError(f"{path}: cannot read the map checkpoint ({type(e).__name__})") from None
+
+
+__all__ = ["CHECKPOINT_NAME", "parse_size", "error_line", "resolve_map_path", "load_map"]

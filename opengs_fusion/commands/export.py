@@ -1,19 +1,23 @@
-"""``opengs-fusion export MAP --what {splats,mesh,objects} --out PATH [--object ID]``."""
+"""``opengs-fusion export MAP --what {splats,mesh,objects} --out PATH [--object ID]``.
+
+MAP is the folder written by ``opengs-fusion map --out`` or the checkpoint file inside it.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from opengs_fusion.commands.common import load_map
 from opengs_fusion.edit.registry import ObjectRegistry
-from opengs_fusion.io.checkpoint import Checkpoint, load_checkpoint
+from opengs_fusion.io.checkpoint import Checkpoint
 from opengs_fusion.io.mesh import export_mesh
 from opengs_fusion.io.objects_json import write_objects_json
 from opengs_fusion.io.ply import write_object_ply, write_splats_ply
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("map", help="map checkpoint (written by 'opengs-fusion map')")
+    parser.add_argument("map", help="the folder written by `opengs-fusion map --out`, or its map.ckpt")
     parser.add_argument("--what", required=True, choices=("splats", "mesh", "objects"),
                         help="splats: 3DGS PLY; mesh: TSDF mesh (PLY/OBJ/GLB by extension); objects: JSON boxes")
     parser.add_argument("--out", required=True, help="output file")
@@ -35,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.object is not None and args.what != "splats":
         raise ValueError("--object only applies to --what splats")
-    ckpt = load_checkpoint(args.map)
+    path, ckpt = load_map(args.map)
     hmap = ckpt.hmap
     if args.what == "splats":
         g = hmap.snapshot(semantics=False, keyframes=False).gaussians
@@ -43,11 +47,11 @@ def run(args: argparse.Namespace) -> int:
             reg = registry_of(ckpt)
             if args.object not in reg:
                 known = ", ".join(str(o.id) for o in reg) or "none"
-                raise ValueError(f"no object {args.object} in {args.map} (object ids: {known})")
+                raise ValueError(f"no object {args.object} in {path} (object ids: {known})")
             n = write_object_ply(out, g, reg.get(args.object).gaussian_ids)
         else:
             if len(g) == 0:
-                raise ValueError(f"{args.map} has no Gaussians to export")
+                raise ValueError(f"{path} has no Gaussians to export")
             n = write_splats_ply(out, g)
         print(f"wrote {n} Gaussians to {out}")
     elif args.what == "mesh":
@@ -55,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote mesh with {nv} vertices and {nt} triangles to {out}")
     else:
         reg = registry_of(ckpt)
-        n = write_objects_json(out, list(reg), metadata={"map": str(args.map), "voxel_size": hmap.voxel_size,
+        n = write_objects_json(out, list(reg), metadata={"map": str(path), "voxel_size": hmap.voxel_size,
                                                          "map_version": hmap.version})
         print(f"wrote {n} objects to {out}")
     return 0

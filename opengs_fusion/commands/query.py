@@ -1,10 +1,14 @@
 """``opengs-fusion query MAP "text" [--mode adaptive|fixed|topk] [--judge offline|openai] [--save]``.
 
-MAP is a checkpoint written by ``opengs-fusion map`` (``OUT/map.ckpt``) or the folder that holds ``map.ckpt``.
+MAP is the folder written by ``opengs-fusion map --out`` or the checkpoint file inside it (``OUT/map.ckpt``).
 Prints one JSON object on stdout::
 
     {"query": "chair", "mode": "adaptive", "objects": [{"id", "query", "center": [x, y, z], "size": [l, w, h],
-     "rotation_rpy": [r, p, y], "num_gaussians", "threshold", "score", "threshold_source"}], "judge_calls": ...}
+     "rotation_rpy": [r, p, y], "num_gaussians", "threshold", "score", "confidence", "threshold_source"}],
+     "reason": "", "judge_calls": ...}
+
+When the query finds no object, ``objects`` is empty, ``reason`` says why (where the engine gives one) and stderr
+says "no <query> found in this map" -- no boxes for what is not there; the exit status is still 0.
 
 Boxes are in the world frame (metres, radians). ``--save`` adds the objects to the checkpoint's object registry
 (re-running a query replaces that query's earlier objects) and rewrites the checkpoint atomically, so
@@ -25,9 +29,9 @@ import logging
 import sys
 from pathlib import Path
 
-from opengs_fusion.commands.common import error_line
-from opengs_fusion.io.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from opengs_fusion.query.engine import MODES
+from opengs_fusion.commands.common import error_line, load_map
+from opengs_fusion.io.checkpoint import Checkpoint, save_checkpoint
+from opengs_fusion.query.engine import MODES, QueryResult
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.judges.factory import JUDGES, build_judge
 from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
@@ -35,12 +39,17 @@ from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "map.ckpt"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("map", help="map checkpoint (OUT/map.ckpt) or the folder holding map.ckpt")
+    parser.add_argument("map", help="the folder written by `opengs-fusion map --out`, or its map.ckpt")
     parser.add_argument("text", help='the object to find, e.g. "chair", "trash bin"')
+    add_query_options(parser)
+    parser.add_argument("--save", action="store_true", help="add the objects to MAP's object registry (atomic)")
+
+
+def add_query_options(parser: argparse._ActionsContainer) -> None:
+    """The options of how objects are found (shared by ``query`` and ``edit``, so both find the same objects)."""
     parser.add_argument("--mode", choices=MODES, default="adaptive",
                         help="adaptive (MLLM-assisted thresholds, default), fixed (--threshold) or topk (--k)")
     parser.add_argument("--judge", choices=JUDGES, default="offline",
@@ -57,20 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mllm-retries", type=int, default=OpenAIJudgeConfig.max_retries,
                         help="retries of a failing MLLM request")
     parser.add_argument("--clip-dir", default=None, help="CLIP model location (overrides the one recorded in MAP)")
-    parser.add_argument("--save", action="store_true", help="add the objects to MAP's object registry (atomic)")
-
-
-def resolve_map_path(text: str) -> Path:
-    """MAP argument -> checkpoint file; ValueError naming the path when it does not exist."""
-    p = Path(text)
-    if p.is_dir():
-        p = p / CHECKPOINT_NAME
-        if not p.is_file():
-            raise ValueError(f"{text}: folder has no {CHECKPOINT_NAME} (write one with `opengs-fusion map`)")
-        return p
-    if not p.exists():
-        raise ValueError(f"{text}: no such map checkpoint or folder")
-    return p
 
 
 def semantics_record(ckpt: Checkpoint) -> dict:
@@ -113,21 +108,16 @@ def judge_of(args: argparse.Namespace) -> Judge:
                        timeout=args.mllm_timeout, max_retries=args.mllm_retries)
 
 
-def run(args: argparse.Namespace) -> int:
-    from opengs_fusion.commands.export import registry_of
+def run_query(ckpt: Checkpoint, path: Path, text: str, args: argparse.Namespace) -> QueryResult:
+    """Run one query on a loaded map with the options of :func:`add_query_options` (mode, judge, encoder).
+
+    Raises:
+        ValueError: a map without semantic voxels or Gaussians, an encoder of another dimension, a failing judge
+            (one line naming ``path``).
+    """
     from opengs_fusion.query.engine import QueryEngine
     from opengs_fusion.query.judges import JudgeError
 
-    text = (args.text or "").strip()
-    if not text:
-        raise ValueError("empty query text")
-    path = resolve_map_path(args.map)
-    try:
-        ckpt = load_checkpoint(path)
-    except CheckpointError:
-        raise
-    except (OSError, EOFError) as e:
-        raise ValueError(f"{path}: cannot read the map checkpoint ({type(e).__name__})") from None
     snap = ckpt.hmap.snapshot()
     if len(snap.semantics) == 0:
         raise ValueError(f"{path}: the map has no semantic voxels (mapped with --semantics none?): nothing to query")
@@ -140,12 +130,45 @@ def run(args: argparse.Namespace) -> int:
                          f"({semantics_record(ckpt)['kind']}) has D={encoder.dim}; map and query need the same model")
     engine = QueryEngine(encoder, judge=judge_of(args) if args.mode == "adaptive" else None)
     try:
-        result = engine.query(snap, text, mode=args.mode, threshold=args.threshold, k=args.k)
+        return engine.query(snap, text, mode=args.mode, threshold=args.threshold, k=args.k)
     except JudgeError as e:
         raise ValueError(f"judge failed: {error_line(e, 'unreachable')}") from None
+
+
+def result_reason(result: QueryResult) -> str:
+    """The engine's reason for what it returned (``QueryResult.reason``; "" where it gives none)."""
+    return str(getattr(result, "reason", "") or "")
+
+
+def not_found_message(text: str, result: QueryResult) -> str:
+    """The message for a result without objects: "no <text> found in this map", plus the engine's reason."""
+    reason = result_reason(result)
+    return f"no {text} found in this map" + (f" ({reason})" if reason else "")
+
+
+def result_json(result: QueryResult) -> dict:
+    """The result's JSON (see the module docstring): each object with its threshold source and confidence."""
+    from opengs_fusion.edit.registry import confidence_of
+
     out = result.to_json()
     for o, j in zip(result.objects, out["objects"]):
         j["threshold_source"] = o.threshold_source
+        j["confidence"] = confidence_of(o)
+    out["reason"] = result_reason(result)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from opengs_fusion.commands.export import registry_of
+
+    text = (args.text or "").strip()
+    if not text:
+        raise ValueError("empty query text")
+    path, ckpt = load_map(args.map)
+    result = run_query(ckpt, path, text, args)
+    out = result_json(result)
+    if not result.objects:
+        print(not_found_message(text, result), file=sys.stderr)
     if args.save:
         registry = registry_of(ckpt)
         ids = registry.add_result(result.objects)
@@ -158,4 +181,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "run", "resolve_map_path", "semantics_record", "build_query_encoder", "judge_of"]
+__all__ = ["add_arguments", "add_query_options", "run", "run_query", "result_json", "result_reason",
+           "not_found_message", "semantics_record", "build_query_encoder", "judge_of"]

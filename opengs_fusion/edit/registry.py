@@ -10,17 +10,29 @@ An object's name is its query text ("chair", "office chair"). A target phrase re
 - singular phrase with several matches -> :class:`EditError` (ambiguous, nothing changes); plural -> all matches;
   no match -> :class:`EditError` listing the known names.
 
-Synonyms are the query engine's business (run a query for "couch" and add its objects); the registry is lexical.
+Synonyms are the query engine's business; the registry is lexical. When no stored object matches a phrase,
+:func:`ground_targets` asks the query engine (through a ``find`` callable: text -> objects) for the phrase's
+name -- articles and quantifiers dropped, last word singularised ("the bins" -> "bin") -- and stores what it
+chose:
+
+- plural phrase ("the bins", "all chairs") -> every object the query returned;
+- singular phrase ("the chair") -> the one with the highest confidence (``QueryObject.confidence``, or ``score``
+  where a result carries none), not an "ambiguous" error: the user named one object and the query ranked them;
+- nothing returned -> :class:`EditError` "no <phrase> found in this map", and the registry is unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
-from opengs_fusion.edit.operations import EditError
+from opengs_fusion.edit.operations import EditError, EditOp
+from opengs_fusion.query.engine import QueryResult
 from opengs_fusion.query.objects import QueryObject
+
+#: text -> what a query found: a QueryResult (its ``reason`` is quoted when it found nothing) or its objects.
+Finder = Callable[[str], "QueryResult | Sequence[QueryObject]"]
 
 _ARTICLES = {"the", "a", "an", "this", "that", "my", "our"}
 _PLURAL_QUANT = {"all", "every", "each", "both", "these", "those"}
@@ -45,6 +57,11 @@ def singular(word: str) -> str:
     if len(w) > 2 and w.endswith("s") and not re.search(r"(ss|us|is)$", w):
         return w[:-1]
     return w
+
+
+def confidence_of(obj: QueryObject) -> float:
+    """The object's confidence in [0, 1] (``QueryObject.confidence``; its ``score`` where it has none)."""
+    return float(getattr(obj, "confidence", obj.score))
 
 
 def _words(text: str) -> list[str]:
@@ -115,6 +132,11 @@ class ObjectRegistry:
         del self._objects[int(oid)]
         return obj
 
+    def discard(self, ids: Iterable[int]) -> None:
+        """Remove these ids where present (roll back objects added for an edit that then failed)."""
+        for oid in ids:
+            self._objects.pop(int(oid), None)
+
     # ------------------------------------------------------------------------------------------------------------
     def find(self, text: str) -> tuple[list[QueryObject], bool]:
         """(matching objects sorted by id, whether the phrase is plural). See the module docstring."""
@@ -170,3 +192,100 @@ class ObjectRegistry:
             reg.put(o)
         reg.next_id = max(reg.next_id, int(state["next_id"]))
         return reg
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Phrases the registry does not know: ask the query engine
+
+
+def target_query(text: str) -> tuple[str, str, bool] | None:
+    """How an object phrase is looked up by a query: (phrase as said, query text, plural), or None for an id
+    phrase ("object 3") or a phrase without content words.
+
+    "the bins" -> ("bins", "bin", True); "the office chair" -> ("office chair", "office chair", False);
+    "all chairs" -> ("chairs", "chair", True).
+    """
+    t = text.strip().lower()
+    if _ID_RE.match(t):
+        return None
+    words = _words(t)
+    content = [w for w in words if w not in _ARTICLES and w not in _PLURAL_QUANT]
+    if not content:
+        return None
+    plural = any(w in _PLURAL_QUANT for w in words) or singular(content[-1]) != content[-1]
+    return " ".join(content), " ".join(normalize_name(" ".join(content))), plural
+
+
+@dataclasses.dataclass
+class Grounded:
+    """Objects a query found for one target phrase of an edit.
+
+    Attributes:
+        target: the op's target as written ("the bins"). query: the query text that was run ("bin").
+        plural: whether the phrase means every match. found: how many objects the query returned.
+        objects: the chosen objects, with their new registry ids (all for a plural phrase, the most confident
+            one for a singular phrase).
+    """
+
+    target: str
+    query: str
+    plural: bool
+    found: int
+    objects: list[QueryObject]
+
+    def describe(self) -> str:
+        """One line: which objects were chosen (ids, names, confidences, box centres in world metres)."""
+        parts = [f"object {o.id} {o.query} {confidence_of(o):.2f} at "
+                 f"({', '.join(f'{x:.2f}' for x in o.box.center)})" for o in self.objects]
+        how = "all" if self.plural else f"the most confident of {self.found}"
+        return f"{self.target!r}: query {self.query!r} found {self.found}; using {how}: " + "; ".join(parts)
+
+
+def ground_targets(
+    registry: ObjectRegistry, ops: Sequence[EditOp], find: Finder
+) -> tuple[list[EditOp], list[Grounded]]:
+    """Make every op's target resolvable: phrases no stored object matches are looked up with ``find`` (see the
+    module docstring); the chosen objects are added to ``registry``.
+
+    Args:
+        registry: the scene's objects (the chosen objects are added to it).
+        ops: the parsed edit.
+        find: query text -> the query's result (``QueryEngine.query``) or its objects, any order.
+    Returns:
+        (ops, groundings): the ops, a singular phrase's target rewritten to ``object <id>`` of the chosen object;
+        one :class:`Grounded` per looked-up phrase. Call ``registry.discard`` on their objects' ids to roll back.
+    Raises:
+        EditError: "no <phrase> found in this map" (and the result's ``reason``, if any) when a query returns
+            nothing; ``registry`` is then unchanged.
+    """
+    out: list[EditOp] = []
+    done: dict[str, Grounded] = {}
+    try:
+        for op in ops:
+            key = op.target.strip().lower()
+            spec = target_query(op.target)
+            if key not in done and (spec is None or registry.find(op.target)[0]):
+                out.append(op)
+                continue
+            if key not in done:
+                done[key] = _ground_one(registry, op.target, spec, find)  # type: ignore[arg-type]
+            g = done[key]
+            out.append(op if g.plural else dataclasses.replace(op, target=f"object {g.objects[0].id}"))
+    except BaseException:
+        registry.discard(o.id for g in done.values() for o in g.objects)
+        raise
+    return out, list(done.values())
+
+
+def _ground_one(registry: ObjectRegistry, target: str, spec: tuple[str, str, bool], find: Finder) -> Grounded:
+    said, query, plural = spec
+    answer = find(query)
+    objects = answer.objects if isinstance(answer, QueryResult) else answer
+    found = sorted(objects, key=confidence_of, reverse=True)
+    if not found:
+        reason = str(getattr(answer, "reason", "") or "")
+        raise EditError(f"no {said} found in this map" + (f" ({reason})" if reason else ""))
+    chosen = found if plural else found[:1]
+    ids = registry.add_result(chosen, replace=False)
+    return Grounded(target=target.strip(), query=query, plural=plural, found=len(found),
+                    objects=[registry.get(i) for i in ids])

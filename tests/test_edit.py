@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -15,6 +16,7 @@ import torch
 from opengs_fusion.cli import main
 from opengs_fusion.edit import EditError, EditOp, Editor, LLMEditConfig, LLMEditor, ObjectRegistry, parse_instruction
 from opengs_fusion.edit.operations import frame_basis
+from opengs_fusion.edit.registry import ground_targets, target_query
 from opengs_fusion.io.checkpoint import load_checkpoint, save_checkpoint
 from opengs_fusion.map.gaussians import PARAMS, quat_to_rotmat
 from opengs_fusion.map.hybrid import HybridMap
@@ -179,6 +181,79 @@ def test_registry_resolution_and_no_change_on_errors():
     assert [o.id for o in reg.resolve("the bins")] == [5, 6]
     assert [o.id for o in reg.resolve("object 2")] == [2]
     assert [o.id for o in reg.resolve("the lamp")] == [4]
+
+
+@pytest.mark.parametrize("phrase, expect", [
+    ("the bins", ("bins", "bin", True)),
+    ("all chairs", ("chairs", "chair", True)),
+    ("every chair", ("chair", "chair", True)),
+    ("the chair", ("chair", "chair", False)),
+    ("the office chair", ("office chair", "office chair", False)),
+    ("the shelves", ("shelves", "shelf", True)),
+    ("object 3", None),
+    ("the", None),
+])
+def test_target_query_strips_articles_and_plurals(phrase, expect):
+    assert target_query(phrase) == expect
+
+
+def _scene_and_catalogue() -> tuple[HybridMap, ObjectRegistry, list[QueryObject]]:
+    """The scene with only the lamp stored; the chairs (confidence 0.6, 0.9, 0.7, 0.5) and bins as what a query
+    by name returns."""
+    h, reg = build_scene()
+    found = []
+    for o, conf in zip(list(reg), (0.6, 0.9, 0.7, 0.5, None, 0.8, 0.75)):
+        if o.query != "lamp":
+            found.append(dataclasses.replace(o, score=conf))
+            reg.remove(o.id)
+    return h, reg, found
+
+
+def test_unknown_phrase_is_found_by_a_query_plural_all_singular_best():
+    h, reg, found = _scene_and_catalogue()
+    queries: list[str] = []
+
+    def find(text: str) -> list[QueryObject]:
+        queries.append(text)
+        return [o for o in found if o.query == text]
+
+    ed = Editor(h, reg)
+    n0 = len(h.gaussians)
+    ops, grounded = ground_targets(reg, parse_instruction("delete the bins"), find)
+    assert queries == ["bin"] and [g.found for g in grounded] == [2] and grounded[0].plural
+    assert "query 'bin' found 2; using all" in grounded[0].describe()
+    entry = ed.apply(ops, "delete the bins")
+    bins = [o for o in found if o.query == "bin"]
+    assert len(entry.edits) == 2 and len(h.gaussians) == n0 - sum(len(o.gaussian_ids) for o in bins)
+    assert reg.names() == ["lamp"]
+    # singular: the most confident chair (confidence 0.9, the second), kept in the registry
+    ops, grounded = ground_targets(reg, parse_instruction("move the chair 1 m to the left"), find)
+    (chosen,) = grounded[0].objects
+    assert chosen.score == 0.9 and ops[0].target == f"object {chosen.id}"
+    assert "the most confident of 4" in grounded[0].describe()
+    ed.apply(ops)
+    np.testing.assert_allclose(reg.get(chosen.id).box.center, found[1].box.center + [-1, 0, 0])
+    assert sorted(reg.names()) == ["chair", "lamp"]
+    # the stored chair now answers "the chair" without a query
+    queries.clear()
+    ops, grounded = ground_targets(reg, parse_instruction("move the chair 1 m up"), find)
+    assert queries == [] and grounded == [] and ops[0].target == "the chair"
+
+
+def test_phrase_the_query_cannot_find_changes_nothing():
+    h, reg, found = _scene_and_catalogue()
+    s0, ids0 = state(h), [o.id for o in reg]
+
+    def find(text: str) -> list[QueryObject]:
+        return [o for o in found if o.query == text]
+
+    with pytest.raises(EditError, match="^no sofa found in this map$"):
+        ground_targets(reg, parse_instruction("delete the sofa"), find)
+    # the bins were found before the sofa was not: they are rolled back too
+    with pytest.raises(EditError, match="no sofas found in this map"):
+        ground_targets(reg, parse_instruction("move the bins 1 m up and delete all sofas"), find)
+    assert [o.id for o in reg] == ids0 and reg.names() == ["lamp"]
+    assert_state_equal(s0, state(h))
 
 
 def test_transforms_move_gaussians_and_boxes():

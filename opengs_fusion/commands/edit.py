@@ -23,7 +23,7 @@ import numpy as np
 
 from opengs_fusion.commands.common import load_map
 from opengs_fusion.commands.export import registry_of
-from opengs_fusion.commands.query import add_query_options, run_query
+from opengs_fusion.commands.query import add_query_options, query_map
 from opengs_fusion.edit.grammar import parse_instruction
 from opengs_fusion.edit.history import EditHistory, Editor, HistoryEntry
 from opengs_fusion.edit.llm import LLMEditConfig, LLMEditor
@@ -77,7 +77,7 @@ def apply_instruction(args: argparse.Namespace, path: Path, ckpt: Checkpoint, ed
     text = args.instruction.strip()
     camera = camera_pose(args, ckpt)
     ops = parse_ops(args, text, editor.registry)
-    ops, grounded = ground_targets(editor.registry, ops, lambda query: run_query(ckpt, path, query, args))
+    ops, grounded = ground_targets(editor.registry, ops, lambda query: query_map(ckpt, path, query, args))
     for g in grounded:
         print(f"found {g.describe()}")
     try:

@@ -108,7 +108,7 @@ def judge_of(args: argparse.Namespace) -> Judge:
                        timeout=args.mllm_timeout, max_retries=args.mllm_retries)
 
 
-def run_query(ckpt: Checkpoint, path: Path, text: str, args: argparse.Namespace) -> QueryResult:
+def query_map(ckpt: Checkpoint, path: Path, text: str, args: argparse.Namespace) -> QueryResult:
     """Run one query on a loaded map with the options of :func:`add_query_options` (mode, judge, encoder).
 
     Raises:
@@ -165,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     if not text:
         raise ValueError("empty query text")
     path, ckpt = load_map(args.map)
-    result = run_query(ckpt, path, text, args)
+    result = query_map(ckpt, path, text, args)
     out = result_json(result)
     if not result.objects:
         print(not_found_message(text, result), file=sys.stderr)
@@ -181,5 +181,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "add_query_options", "run", "run_query", "result_json", "result_reason",
+__all__ = ["add_arguments", "add_query_options", "run", "query_map", "result_json", "result_reason",
            "not_found_message", "semantics_record", "build_query_encoder", "judge_of"]

@@ -25,9 +25,11 @@ from browser_utils import (
 from scipy.spatial.transform import Rotation
 
 from app.mapping_thread import MappingController
+from app.query_panel import QueryRequest
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.query.engine import QueryResult
 
 pytestmark = [
     pytest.mark.browser,
@@ -157,3 +159,48 @@ def test_two_pages_agree(viewer: ViewerApp, browser, page) -> None:
         np.testing.assert_allclose(p1, vo.center, atol=1e-3)
     finally:
         page2.close()
+
+
+def test_instruction_box_finds_the_bins_itself_and_a_new_query_finds_none(viewer: ViewerApp, page) -> None:
+    # the shown objects are the chair query's: "the bins" is found by a query from the instruction box
+    assert "bin" not in {vo.query for vo in viewer.objects.live()}
+    n0 = viewer.current_map().stats()["gaussians"]
+    box = page.locator(QUERY_INPUT.format(label="Instruction"))
+    box.click()
+    box.fill("delete the bins")
+    box.press("Enter")
+    wait_until(lambda: "delete the bins" in viewer.objects.status_md.content, 120, "the instruction to apply")
+    status = viewer.objects.status_md.content
+    assert "found &#x27;the bins&#x27;: query &#x27;bin&#x27; found" in status and "using all" in status
+    edits = viewer.editor().editor.history.entries[-1].edits
+    assert edits and all(e.op.kind == "delete" and e.before.query == "bin" for e in edits)
+    gone = np.concatenate([e.before.gaussian_ids for e in edits])
+    snap = viewer.current_map().snapshot(semantics=False, keyframes=False)
+    assert not np.isin(snap.gaussians.ids, gone).any() and len(snap.gaussians) == n0 - len(gone)
+    # the same query now finds nothing, and the panel says so instead of showing boxes
+    q = page.locator(QUERY_INPUT.format(label="Query"))
+    done = viewer.query.worker.completed
+    q.click()
+    q.fill("bin")
+    q.press("Enter")
+    wait_until(lambda: viewer.query.worker.completed > done and not viewer.query.worker.busy, 120, "the bin query")
+    assert viewer.query.worker.last_error == "" and viewer.query.worker.last_result.objects == []
+    wait_until(lambda: viewer.objects.list_md.content.startswith("no **bin** found in this map"), 30,
+               "the 'no bin found' note")
+    wait_until(lambda: node_names(page, "/objects/") == [], 30, "no object boxes in the page")
+
+
+def test_object_list_sorted_by_confidence_and_text_escaped(viewer: ViewerApp) -> None:
+    done = viewer.query.worker.completed
+    assert viewer.query.submit(QueryRequest("chair", mode="fixed", threshold=0.6))
+    wait_until(lambda: viewer.query.worker.completed > done and not viewer.query.worker.busy, 120, "the chair query")
+    live = viewer.objects.live()
+    assert live and [vo.confidence for vo in live] == sorted((vo.confidence for vo in live), reverse=True)
+    assert all(0.0 <= vo.confidence <= 1.0 for vo in live)
+    assert viewer.objects._label_text(live[0]) == f"#{live[0].id} chair {live[0].confidence:.2f}"
+    rows = viewer.objects.list_md.content.splitlines()[2:]
+    assert [int(r.split("|")[1]) for r in rows] == [vo.id for vo in live]
+    empty = QueryResult("<img src=x onerror=alert(1)>", "fixed", [], np.zeros(0, np.float32),
+                        np.zeros(0, np.float32), {})
+    viewer.objects.set_result(empty)
+    assert "<img" not in viewer.objects.list_md.content and "&lt;img" in viewer.objects.list_md.content

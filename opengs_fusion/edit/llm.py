@@ -86,17 +86,20 @@ SYSTEM_PROMPT = (
     "right, forward and up are the components of 'vector' and 'axis' (left = negative right, back = negative "
     "forward, down = negative up); distances in metres; rotations in degrees, counterclockwise seen from above is "
     "positive; scale factors multiply the object's length, width and height (20% bigger = 1.2). Use a plural "
-    "target ('all chairs') only when the instruction means every such object. Known objects: {objects}."
+    "target ('all chairs') only when the instruction means every such object. Objects already in the scene's "
+    "list: {objects}. Any other object may be named too, by what it is ('the bins', 'the sofa'): it is found by an "
+    "open-vocabulary search of the map."
 )
 
 
 def build_messages(instruction: str, object_names: list[str], frame: str = "world") -> list[dict]:
-    """System prompt (schema, conventions, known objects) and the user's instruction."""
+    """System prompt (schema, conventions, the registry's object names) and the user's instruction. Names not in
+    the list are allowed: ``opengs-fusion edit`` finds them by a query (``edit.registry.ground_targets``)."""
     frame_txt = "world (x right, y forward, z up)" if frame == "world" else "viewer camera (horizontal)"
     system = SYSTEM_PROMPT.format(
         schema=json.dumps(OPERATION_SCHEMA, separators=(",", ":")),
         frame=frame_txt,
-        objects=", ".join(object_names) if object_names else "(none listed)",
+        objects=", ".join(object_names) if object_names else "(none yet)",
     )
     return [{"role": "system", "content": system}, {"role": "user", "content": instruction}]
 

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from app.query_panel import QueryRequest, make_judge
 from opengs_fusion.edit import EditOp, Editor, HistoryEntry, ObjectRegistry, parse_instruction
-from opengs_fusion.edit.registry import Finder, Grounded, ground_targets
+from opengs_fusion.edit.registry import Finder, Grounded, ground_targets, target_query
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult
 from opengs_fusion.query.objects import QueryObject
@@ -104,10 +104,13 @@ class SceneEditor:
     def ground(self, text: str, camera_T_wc: np.ndarray | None, find: Finder) -> tuple[list[EditOp], list[Grounded]]:
         """Parse an instruction and find the objects no stored one matches by a query (``find``; added to the
         registry). Returns (ops ready for :meth:`apply`, what each query chose); roll back with :meth:`discard`.
-        The query runs under this editor's lock only, not the app's edit lock."""
+        The queries run before this editor's lock is taken (and never under the app's edit lock)."""
         ops = parse_instruction(text, "camera" if camera_T_wc is not None else "world")
         with self._lock:
-            return ground_targets(self.registry, ops, find)
+            specs = [target_query(op.target) for op in ops if not self.registry.find(op.target)[0]]
+        answers = {spec[1]: find(spec[1]) for spec in specs if spec is not None}
+        with self._lock:
+            return ground_targets(self.registry, ops, lambda q: answers[q] if q in answers else find(q))
 
     def discard(self, grounded: list[Grounded]) -> None:
         """Drop the objects :meth:`ground` added (the edit using them failed)."""

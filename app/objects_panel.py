@@ -7,9 +7,10 @@ only the object's frame pose is updated (a small pose message; its children foll
 move is committed to the map as one undoable edit x' = R_new R_old^T (x - c_old) + c_new (see ``app.editing``).
 The edit module's ObjectRegistry is the source of truth: after every edit, undo or redo the scene is synced to it.
 
-The object list is sorted by confidence (``QueryObject.confidence`` in [0, 1], else ``score``) and each 3D label
-shows it ("#3 chair 0.87"); a query without objects says "no <query> found" (with the engine's reason) instead of
-showing boxes. Query and model text is HTML-escaped before it goes into Markdown or a label.
+The object list and the object dropdown are sorted by confidence (``QueryObject.confidence`` in [0, 1], else
+``score``) and each 3D label shows it ("#3 chair 0.87"); a query without objects says "no <query> found" (with the
+engine's reason) instead of showing boxes. Query and model text is HTML-escaped before it goes into Markdown or a
+label.
 """
 
 from __future__ import annotations
@@ -204,7 +205,12 @@ class ObjectsPanel:
         return [ObjectSplats(vo.name, vo.ids, vo.R.copy(), vo.center.copy()) for vo in self.objects.values()]
 
     def live(self) -> list[ViewObject]:
-        """The shown objects, most confident first."""
+        """The shown objects in registry order (the query result's order)."""
+        with self.lock:
+            return list(self.objects.values())
+
+    def ranked(self) -> list[ViewObject]:
+        """The shown objects as the list shows them: most confident first (ties by id)."""
         with self.lock:
             return sorted(self.objects.values(), key=lambda vo: (-vo.confidence, vo.id))
 
@@ -241,7 +247,7 @@ class ObjectsPanel:
                                             position=(0.0, 0.0, float(vo.size[2]) / 2 + 0.05))
 
     def _refresh_gui(self) -> None:
-        live = sorted(self.objects.values(), key=lambda vo: (-vo.confidence, vo.id))
+        live = self.ranked()
         if not live:
             self.list_md.content = self._empty_note
         else:

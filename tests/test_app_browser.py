@@ -194,12 +194,14 @@ def test_object_list_sorted_by_confidence_and_text_escaped(viewer: ViewerApp) ->
     done = viewer.query.worker.completed
     assert viewer.query.submit(QueryRequest("chair", mode="fixed", threshold=0.6))
     wait_until(lambda: viewer.query.worker.completed > done and not viewer.query.worker.busy, 120, "the chair query")
-    live = viewer.objects.live()
-    assert live and [vo.confidence for vo in live] == sorted((vo.confidence for vo in live), reverse=True)
-    assert all(0.0 <= vo.confidence <= 1.0 for vo in live)
-    assert viewer.objects._label_text(live[0]) == f"#{live[0].id} chair {live[0].confidence:.2f}"
-    rows = viewer.objects.list_md.content.splitlines()[2:]
-    assert [int(r.split("|")[1]) for r in rows] == [vo.id for vo in live]
+    ranked = viewer.objects.ranked()
+    assert ranked and [vo.confidence for vo in ranked] == sorted((vo.confidence for vo in ranked), reverse=True)
+    assert {vo.id for vo in ranked} == {vo.id for vo in viewer.objects.live()}
+    assert all(0.0 <= vo.confidence <= 1.0 for vo in ranked)
+    assert viewer.objects._label_text(ranked[0]) == f"#{ranked[0].id} chair {ranked[0].confidence:.2f}"
+    rows = viewer.objects.list_md.content.splitlines()[2:]  # the list, most confident first
+    assert [int(r.split("|")[1]) for r in rows] == [vo.id for vo in ranked]
+    assert viewer.objects.select_dd.options[1:] == tuple(str(vo.id) for vo in ranked)
     empty = QueryResult("<img src=x onerror=alert(1)>", "fixed", [], np.zeros(0, np.float32),
                         np.zeros(0, np.float32), {})
     viewer.objects.set_result(empty)

@@ -25,6 +25,7 @@ from opengs_fusion.edit import EditOp, Editor, HistoryEntry, ObjectRegistry, par
 from opengs_fusion.edit.registry import Finder, Grounded, ground_targets, target_query
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult
+from opengs_fusion.query.judges.factory import MLLMSettings
 from opengs_fusion.query.objects import QueryObject
 from opengs_fusion.semantics.base import TextEncoder
 
@@ -50,10 +51,11 @@ def query_finder(
     text_encoder: TextEncoder | None,
     config: QueryConfig,
     request: Callable[[], QueryRequest],
+    mllm: MLLMSettings | None = None,
 ) -> Finder:
     """A finder for :func:`~opengs_fusion.edit.registry.ground_targets`: text -> the query's result on the current
     map, with the mode, threshold and judge of ``request()`` (an ``app.query_panel.QueryRequest``, e.g. the
-    query form's current values)."""
+    query form's current values; ``mllm``: the server's configured MLLM judge, as the query panel has it)."""
     def find(text: str) -> QueryResult:
         if text_encoder is None:
             raise ValueError("this map has no semantics (--semantics none): objects cannot be found by name")
@@ -61,7 +63,7 @@ def query_finder(
         if hm is None:
             raise ValueError("no map yet")
         req = dataclasses.replace(request(), text=text)
-        judge = make_judge(req) if req.mode == "adaptive" else None
+        judge = make_judge(req, mllm) if req.mode == "adaptive" else None
         return QueryEngine(text_encoder, judge, config).query(hm.snapshot(), text, mode=req.mode,
                                                               threshold=req.threshold)
 

@@ -9,14 +9,13 @@ The edit module's ObjectRegistry is the source of truth: after every edit, undo 
 
 The object list and the object dropdown are sorted by confidence (``QueryObject.confidence`` in [0, 1], else
 ``score``) and each 3D label shows it ("#3 chair 0.87"); a query without objects says "no <query> found" (with the
-engine's reason) instead of showing boxes. Query and model text is HTML-escaped before it goes into Markdown or a
-label.
+engine's reason) instead of showing boxes. Query, instruction and error text is escaped (``app.markup``) before it
+goes into Markdown or a label.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import html
 import logging
 import threading
 from collections.abc import Callable
@@ -25,6 +24,7 @@ import numpy as np
 import viser
 
 from app.editing import SceneEditor, pose_ops
+from app.markup import escape_label, escape_markdown
 from app.scene_stream import ObjectSplats, matrix_from_wxyz, wxyz_from_matrix
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.edit import EditOp, HistoryEntry
@@ -36,11 +36,6 @@ log = logging.getLogger(__name__)
 
 NONE = "(none)"
 NO_OBJECTS = "No objects yet: run a query."
-
-
-def esc(text: object) -> str:
-    """User- or model-supplied text made safe for viser Markdown and labels."""
-    return html.escape(str(text))
 
 
 @dataclasses.dataclass
@@ -145,7 +140,7 @@ class ObjectsPanel:
         except Exception as e:  # shown in the panel, never a dead callback
             msg = error_line(e)
             log.warning("edit failed: %s", msg)
-            self.status_md.content = f"**error:** {esc(msg)}"
+            self.status_md.content = f"**error:** {escape_markdown(msg)}"
 
     def _ed(self) -> SceneEditor:
         ed = self._editor()
@@ -160,8 +155,8 @@ class ObjectsPanel:
             self._empty_note = NO_OBJECTS
             if not result.objects:
                 reason = str(getattr(result, "reason", "") or "")
-                self._empty_note = f"no **{esc(result.query)}** found in this map" + (
-                    f": {esc(reason)}" if reason else "")
+                self._empty_note = f"no **{escape_markdown(result.query, 200)}** found in this map" + (
+                    f": {escape_markdown(reason)}" if reason else "")
             self._ed().replace_objects(list(result.objects))
             self.sync()
         self._on_change()
@@ -216,7 +211,7 @@ class ObjectsPanel:
 
     # ------------------------------------------------------------------------------------------------------------
     def _label_text(self, vo: ViewObject) -> str:
-        return f"#{vo.id} {esc(vo.query)} {vo.confidence:.2f}"
+        return escape_label(f"#{vo.id} {vo.query} {vo.confidence:.2f}")
 
     def _add_nodes(self, vo: ViewObject) -> None:
         sc = self.server.scene
@@ -252,8 +247,8 @@ class ObjectsPanel:
             self.list_md.content = self._empty_note
         else:
             rows = ["| id | query | confidence | Gaussians | thr |", "|---|---|---|---|---|"]
-            rows += [f"| {vo.id} | {esc(vo.query)} | {vo.confidence:.2f} | {len(vo.ids)} | {vo.threshold:.2f} |"
-                     for vo in live]
+            rows += [f"| {vo.id} | {escape_markdown(vo.query, 80)} | {vo.confidence:.2f} | {len(vo.ids)} "
+                     f"| {vo.threshold:.2f} |" for vo in live]
             self.list_md.content = "\n".join(rows)
         opts = (NONE, *[str(vo.id) for vo in live])
         sel = str(self.selected) if self.selected is not None and str(self.selected) in opts else NONE
@@ -389,13 +384,13 @@ class ObjectsPanel:
 
 
 class _Escaped:
-    """A history entry whose instruction is HTML-escaped (for ``str.format`` into the status Markdown)."""
+    """A history entry whose instruction is escaped (for ``str.format`` into the status Markdown)."""
 
     def __init__(self, entry: HistoryEntry) -> None:
-        self.instruction = esc(entry.instruction)
+        self.instruction = escape_markdown(entry.instruction, 200)
 
 
 def _chosen_note(grounded: list[Grounded]) -> str:
     """Status-line text naming the objects a query chose for an instruction (escaped, braces doubled)."""
-    lines = [f"  \nfound {esc(g.describe())}" for g in grounded]
+    lines = [f"  \nfound {escape_markdown(g.describe(), 400)}" for g in grounded]
     return "".join(lines).replace("{", "{{").replace("}", "}}")

@@ -171,7 +171,7 @@ def test_instruction_box_finds_the_bins_itself_and_a_new_query_finds_none(viewer
     box.press("Enter")
     wait_until(lambda: "delete the bins" in viewer.objects.status_md.content, 120, "the instruction to apply")
     status = viewer.objects.status_md.content
-    assert "found &#x27;the bins&#x27;: query &#x27;bin&#x27; found" in status and "using all" in status
+    assert "found &#39;the bins&#39;\\: query &#39;bin&#39; found" in status and "using all" in status
     edits = viewer.editor().editor.history.entries[-1].edits
     assert edits and all(e.op.kind == "delete" and e.before.query == "bin" for e in edits)
     gone = np.concatenate([e.before.gaussian_ids for e in edits])

@@ -20,7 +20,7 @@ from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
 
 from app.auth import AccessConfig, AccessGate, start_gated_server
 from app.colormaps import STATIC_DIR
-from app.editing import SceneEditor
+from app.editing import SceneEditor, query_finder
 from app.mapping_thread import MappingController
 from app.markup import escape_code, escape_markdown
 from app.objects_panel import ObjectsPanel
@@ -126,7 +126,9 @@ class ViewerApp:
         self.query = QueryPanel(self.server, self.current_map, text_encoder, self.config.query, self._on_result,
                                 self.config.mllm)
         self.objects = ObjectsPanel(self.server, self.lock, self.editor, self.request_update,
-                                    self.streamer.forget_object)
+                                    self.streamer.forget_object,
+                                    query_finder(self.current_map, text_encoder, self.config.query,
+                                                 self.query.request_from_form, self.config.mllm))
         self._build_export_panel()
         with self.server.gui.add_folder("Help", expand_by_default=False):
             self.server.gui.add_markdown(_help_text())

@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=int, default=None, help="optimisation iterations per keyframe (new + window)")
     p.add_argument("--refine", type=int, default=0, help="global refinement iterations after the last frame")
     p.add_argument("--no-gating", action="store_true", help="disable TSDF gating of new Gaussians (ablation)")
-    p.add_argument("--resume", default=None, help="continue from a checkpoint written by an earlier run")
+    p.add_argument("--resume", default=None, help="continue from an earlier run: its --out folder or its map.ckpt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -89,9 +89,9 @@ def build_mapper(args: argparse.Namespace, semantics: RegionExtractor | None) ->
 
     if not args.resume:
         return Mapper(MapperConfig.for_format(args.format, **config_overrides(args)), semantics=semantics)
-    from opengs_fusion.io.checkpoint import load_checkpoint
+    from opengs_fusion.commands.common import load_map
 
-    ck = load_checkpoint(args.resume)
+    _, ck = load_map(args.resume)
     cfg = ck.mapper_config or MapperConfig.for_format(args.format)
     mapper = Mapper(cfg, semantics=semantics, hybrid_map=ck.hmap)
     if ck.mapper_state:

@@ -24,7 +24,10 @@ Covered:
 - clauses joined by "and", "then", ",", ";" when the next clause starts with a verb; "it" / "them" / "that" /
   "those" refer to the previous clause's target.
 
-Unparseable text raises :class:`EditError` naming the clause.
+Unparseable text raises :class:`EditError` naming the clause. Bounded work: an instruction longer than
+``MAX_INSTRUCTION_CHARS`` or with more than ``MAX_OPERATIONS`` clauses is refused with an EditError before any
+parsing, and every pattern here runs in time linear in the text (the trailing punctuation is stripped with
+``str.rstrip``, not a ``[...]+$`` regex, which backtracks quadratically on a long run of "!" not at the end).
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ import re
 from opengs_fusion.edit.operations import EditError, EditOp
 
 DEFAULT_STEP = 0.2  # comparative without an amount ("bigger"): 20 % (assumption)
+MAX_INSTRUCTION_CHARS = 1000  # assumption: ten times a long spoken instruction; the GUI and LLM mode share it
+MAX_OPERATIONS = 20  # assumption: clauses per instruction; one undo step holds a copy of every touched row
 
 _DELETE = r"delete|remove|erase|discard|get rid of|take away|throw away|throw out"
 _ROTATE = r"rotate|turn|spin|twist"
@@ -78,7 +83,7 @@ _BOX_AXES = {"x": 0, "length": 0, "l": 0, "y": 1, "width": 1, "w": 1, "z": 2, "h
 def _normalize(text: str) -> str:
     t = text.lower().replace("°", " degrees ").replace("%", " percent ")
     t = re.sub(r"\b(?:please|can you|could you|would you|kindly)\b", " ", t)
-    t = re.sub(r"[!?.]+$", "", t.strip())
+    t = t.strip().rstrip("!?.")
     t = re.sub(r"(\d)\s*x\b", r"\1 times", t)  # "2x bigger"
     t = re.sub(r"\bx\s*(\d)", r"\1 times", t) if re.search(r"\bby\s+x\s*\d", t) else t
     return re.sub(r"\s+", " ", t).strip()
@@ -286,16 +291,27 @@ def _scale(verb: str, rest: str, clause: str) -> tuple[EditOp, str]:
     return _scale_by(verb, rest, axis, clause)
 
 
+def check_instruction_length(text: str) -> None:
+    """Raise EditError when ``text`` is longer than ``MAX_INSTRUCTION_CHARS`` characters."""
+    if len(text) > MAX_INSTRUCTION_CHARS:
+        raise EditError(f"instruction too long ({len(text)} characters; at most {MAX_INSTRUCTION_CHARS})")
+
+
 def parse_instruction(text: str, frame: str = "world") -> list[EditOp]:
     """Instruction text -> edit ops (see the module docstring). Raises EditError when a clause is not understood."""
     if frame not in ("world", "camera"):
         raise EditError(f"unknown frame {frame!r} (expected 'world' or 'camera')")
+    check_instruction_length(text)
     t = _normalize(text)
     if not t:
         raise EditError("empty instruction")
     ops: list[EditOp] = []
     previous: str | None = None
-    for clause in _SPLIT.split(t):
+    clauses = _SPLIT.split(t)
+    if len(clauses) > MAX_OPERATIONS:
+        raise EditError(f"too many operations in one instruction ({len(clauses)}; at most {MAX_OPERATIONS}): "
+                        f"split it into several instructions")
+    for clause in clauses:
         clause = clause.strip(" ,;")
         if not clause:
             continue

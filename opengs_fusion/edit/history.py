@@ -12,6 +12,7 @@ import dataclasses
 
 import numpy as np
 
+from opengs_fusion.edit.grammar import MAX_OPERATIONS, check_instruction_length
 from opengs_fusion.edit.operations import AppliedEdit, EditError, EditOp, apply_to_object, redo_edit, undo_edit
 from opengs_fusion.edit.registry import ObjectRegistry
 from opengs_fusion.map.hybrid import HybridMap
@@ -86,11 +87,16 @@ class Editor:
         """Apply ops as one undoable step; returns it.
 
         Raises:
-            EditError: an unknown/ambiguous target, an op on an object deleted earlier in the same list, or a
-                camera-frame op without ``camera_T_wc``; the map and registry are unchanged.
+            EditError: an unknown/ambiguous target, an op on an object deleted earlier in the same list, a
+                camera-frame op without ``camera_T_wc``, more than ``grammar.MAX_OPERATIONS`` ops (from the grammar
+                or an LLM answer alike) or an instruction over ``grammar.MAX_INSTRUCTION_CHARS``; the map and
+                registry are unchanged.
         """
         if not ops:
             raise EditError("no edit operations")
+        if len(ops) > MAX_OPERATIONS:
+            raise EditError(f"too many operations in one instruction ({len(ops)}; at most {MAX_OPERATIONS})")
+        check_instruction_length(instruction)
         plan: list[tuple[EditOp, list[int]]] = []
         deleted: set[int] = set()
         for op in ops:

@@ -17,6 +17,10 @@ object's Gaussians, the semantic voxels involved, the object boxes), so undo res
 deliberate rather than applying a numerically inverted transform: the Gaussian update re-factorises each covariance
 by an SVD (which re-orders the scale axes) and semantic voxels are re-keyed by rounding, so an inverse transform
 restores the geometry only up to float error and voxel quantisation. Redo re-applies the recorded world transform.
+
+Every edited Gaussian is frozen in the map (``HybridMap.freeze_gaussians``): a mapper still running neither
+optimises it back towards the pre-edit views nor prunes it, so the recorded rows stay valid for undo and redo
+however long the mapper runs after the edit.
 """
 
 from __future__ import annotations
@@ -196,6 +200,7 @@ def apply_to_object(
     """Apply ``op`` to one object (its Gaussians through HybridMap, its box); returns the undo/redo record."""
     with hmap.mutate():
         saved = hmap.capture_rows(obj.gaussian_ids)
+        hmap.freeze_gaussians(saved.ids)
         vox = np.unique(saved.voxel_ids)
         if op.kind == "delete":
             A, t, pivot = np.eye(3), np.zeros(3), np.asarray(obj.box.center, np.float64)

@@ -6,6 +6,13 @@ lock and returns frozen numpy arrays. A caller that needs several reads to agree
 voxel links) groups them in ``with hmap.read():``; a group of writes that must appear as one change goes in
 ``with hmap.mutate():`` (one ``version`` bump at the end).
 
+Edited Gaussians are frozen (:meth:`HybridMap.freeze_gaussians`): the mapper keeps optimising against the views
+it saw before the edit, which would pull a moved object back to where it was and prune a deleted-then-undone one.
+So :meth:`adam_step` leaves frozen rows (parameters and Adam moments) exactly as they were, and
+:meth:`keep_gaussians` never drops them; the edit history can then undo and redo bit-for-bit at any time, even
+after the mapper has pruned and densified around them. (Chosen over pausing the mapper during an edit: a pause
+only covers the edit itself, not the many iterations after it.) Freezing is kept in checkpoints.
+
 Lock order (outermost first): the viewer's edit lock (app) -> the :class:`~opengs_fusion.edit.history.Editor`
 (which takes no lock of its own, so its callers serialise it) -> the map lock. The map lock is re-entrant and
 innermost: code holding it takes no other lock and makes no callbacks (rendering and the loss inside an
@@ -44,6 +51,7 @@ class HybridMap:
         self.keyframes: list[KeyframeInfo] = []
         self._lock = threading.RLock()
         self._mutating = 0  # depth of nested mutate() groups (under the lock)
+        self._frozen = np.zeros(0, np.int64)  # sorted stable ids the mapper must not change (edited Gaussians)
         self.version = 0
 
     @property
@@ -116,6 +124,9 @@ class HybridMap:
         Row order is only stable while the lock is held: compute ``keep`` and call this inside one ``mutate()``.
         """
         with self.mutate():
+            if len(self._frozen):
+                keep = torch.as_tensor(keep, device=self.gaussians.device).clone()
+                keep[self.gaussians.rows_of(self._frozen)] = True
             return self.gaussians.keep(keep)
 
     def trainable_gaussians(self) -> dict[str, torch.Tensor]:
@@ -129,7 +140,22 @@ class HybridMap:
     def adam_step(self, config: AdamConfig) -> None:
         """One Adam step on the Gaussians' raw parameters from their gradients (clears them)."""
         with self.mutate():
+            frozen = self.gaussians.capture_rows(self._frozen) if len(self._frozen) else None
             self.gaussians.adam_step(config)
+            if frozen is not None:
+                self.gaussians.restore_rows(frozen)
+
+    def freeze_gaussians(self, ids: np.ndarray) -> None:
+        """Exclude the Gaussians with these stable ids from optimisation and pruning from now on (see the module
+        docstring); ids of absent Gaussians are kept, so a Gaussian re-added by an undo stays frozen."""
+        with self.mutate():
+            self._frozen = np.union1d(self._frozen, np.asarray(ids, np.int64).reshape(-1))
+
+    @property
+    def frozen_ids(self) -> np.ndarray:
+        """int64 [F] sorted stable ids of the frozen Gaussians (a copy)."""
+        with self._lock:
+            return self._frozen.copy()
 
     # ------------------------------------------------------------------------------------------------------------
     # Edits on Gaussians by stable id
@@ -226,10 +252,12 @@ class HybridMap:
                 "semantics": self.semantics.export_state(),
                 "gaussians": self.gaussians.export_state(),
                 "keyframes": list(self.keyframes),
+                "frozen": self._frozen.copy(),
             }
 
     def load_state(self, state: dict) -> None:
-        """Replace the contents with an :meth:`export_state` dict (``version`` included). The map must have been
+        """Replace the contents with an :meth:`export_state` dict (``version`` included; ``frozen`` optional: older
+        checkpoints have none). The map must have been
         built with ``state["tsdf_config"]``; the Gaussians go to this map's device.
 
         Raises:
@@ -244,6 +272,7 @@ class HybridMap:
             self.semantics.import_state(state["semantics"])
             self.gaussians.import_state(state["gaussians"])
             self.keyframes = kfs
+            self._frozen = np.unique(np.asarray(state.get("frozen", np.zeros(0)), np.int64).reshape(-1))
             self.version = int(state["version"])
 
     # ------------------------------------------------------------------------------------------------------------

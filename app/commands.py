@@ -3,7 +3,8 @@
 ``serve`` maps a dataset folder; ``demo`` maps the synthetic room (``SyntheticSource`` with its default config)
 with the label-oracle extractor and the offline judge (what ``make demo`` runs). Both print the URL
 (``server.get_port()``: viser takes the next port when the asked one is busy) and run until Ctrl-C (or, with
-``--exit-after-mapping``, until the last frame is mapped).
+``--exit-after-mapping``, until the last frame is mapped). The map is autosaved as a checkpoint (``--checkpoint``,
+every ``--autosave-s`` seconds, on Ctrl-C / SIGTERM and at exit; see ``app.autosave``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters-new", type=int, default=None, help="mapper: iterations on each new keyframe")
     p.add_argument("--iters-window", type=int, default=None, help="mapper: iterations on window keyframes")
     p.add_argument("--device", default="cpu", help="torch device of the Gaussians (cpu, cuda)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="autosave checkpoint file (default EXPORT_DIR/map.ckpt; map --resume, query, edit read it)")
+    p.add_argument("--autosave-s", type=float, default=60.0,
+                   help="seconds between autosaves (default 60; 0 = only on Ctrl-C / SIGTERM / exit)")
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,6 +46,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
     p.add_argument("--sam-dir", type=Path, default=None, help="SAM ONNX model folder (onnx / open_clip)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    p.add_argument("--resize", default=None, help="resize frames to WxH (as map --resize; e.g. 320x240 for "
+                   "640x480 data at a usable rate in the viewer)")
     _add_common(p)
 
 
@@ -78,26 +85,62 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
         first_source=source,
     )
     vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir)
-    app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg).start()
+    app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg)
+    saver = make_autosaver(args, controller, {"semantics": {"kind": semantics, "clip_dir": clip_dir,
+                                                            "sam_dir": sam_dir}, "format": fmt, "data": spec.data})
+    saver.add_gui(app.server)
+    app.start()
     print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames; Ctrl-C to stop)", flush=True)
     if args.open_browser:
         import webbrowser
 
         webbrowser.open(app.url)
+    return serve_until_stopped(app, saver, args.exit_after_mapping)
+
+
+def make_autosaver(args: argparse.Namespace, controller, extra: dict):  # type: ignore[no-untyped-def]
+    """The Autosaver of ``--checkpoint`` / ``--autosave-s`` (``extra``: metadata stored with the checkpoint)."""
+    from app.autosave import AutosaveConfig, Autosaver
+
+    if args.autosave_s < 0:
+        raise ValueError("--autosave-s must be >= 0")
+    path = args.checkpoint if args.checkpoint is not None else Path(args.export_dir) / "map.ckpt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    extra = {k: (str(v) if isinstance(v, Path) else v) for k, v in extra.items()}
+    extra["semantics"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in extra["semantics"].items()}
+    return Autosaver(controller, AutosaveConfig(path=path, period_s=args.autosave_s, extra=extra))
+
+
+def serve_until_stopped(app, saver, exit_after_mapping: bool = False) -> int:  # type: ignore[no-untyped-def]
+    """Run until Ctrl-C / SIGTERM (or the last frame with ``exit_after_mapping``), autosaving; then save the map
+    once more (the browser's last edits included) and stop the server. Returns the exit code (130 on a signal)."""
+    from opengs_fusion.commands.signals import StopSignals
+
+    code = 0
     try:
-        while True:
-            time.sleep(0.5)
-            st = controller.status()
-            if args.exit_after_mapping and st.state in ("done", "error"):
-                time.sleep(1.0 / vcfg.update_hz + 0.5)  # let the last frame stream
-                print(f"mapping {st.state}: {st.frames_done}/{st.total} frames, {st.gaussians} Gaussians, "
-                      f"{st.mean_fps:.2f} FPS", flush=True)
-                return 0 if st.state == "done" else 2
-    except KeyboardInterrupt:
+        with StopSignals() as stop:
+            while not stop.event.wait(0.5):
+                saver.tick()
+                st = app.controller.status()
+                if exit_after_mapping and st.state in ("done", "error"):
+                    time.sleep(1.0 / app.config.update_hz + 0.5)  # let the last frame stream
+                    print(f"mapping {st.state}: {st.frames_done}/{st.total} frames, {st.gaussians} Gaussians, "
+                          f"{st.mean_fps:.2f} FPS", flush=True)
+                    code = 0 if st.state == "done" else 2
+                    break
+            if stop.received is not None:
+                print(f"{stop.name}: saving the map and stopping", file=sys.stderr, flush=True)
+                code = 130
+            app.query.cancel()
+            path = saver.save_logged("exit")
+            if path is not None:
+                print(f"map saved to {path}", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:  # a second Ctrl-C during the save: stop at once (the last checkpoint is intact)
         print("stopping", file=sys.stderr)
-        return 0
+        code = 130
     finally:
         app.stop()
+    return code
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -105,8 +148,11 @@ def run_serve(args: argparse.Namespace) -> int:
 
     if args.stride < 1:
         raise ValueError("--stride must be >= 1")
+    from opengs_fusion.commands.common import parse_size
+
+    resize = None if args.resize is None else parse_size(args.resize, "--resize")
     spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(stride=args.stride,
-                                                                          max_frames=args.max_frames))
+                                                                          max_frames=args.max_frames, resize=resize))
     return _run(args, spec, args.semantics, args.clip_dir, args.sam_dir)
 
 

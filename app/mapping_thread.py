@@ -7,6 +7,7 @@ copy small values under a lock: the mapper is never waiting for the viewer.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -106,6 +107,7 @@ class MappingController:
         self.max_frames = max_frames
         self.refine_at_end = refine_at_end
         self._cond = threading.Condition()
+        self._step_lock = threading.Lock()  # held by the thread while it (re)builds or steps; see between_frames
         self._paused = start_paused
         self._steps = 0
         self._stop = False
@@ -164,6 +166,14 @@ class MappingController:
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
 
+    @contextlib.contextmanager
+    def between_frames(self) -> Iterator[Mapper | None]:
+        """Hold the mapper between two frames (the thread waits before its next step); yields the current mapper.
+        A checkpoint taken inside sees a map and a mapper state (``frames_seen``) that agree, so ``--resume``
+        continues exactly. Lock order: this, then the map lock."""
+        with self._step_lock:
+            yield self.mapper
+
     # ------------------------------------------------------------------------------------------------------------
     # Reads (any thread)
     @property
@@ -206,9 +216,13 @@ class MappingController:
             return self._camera
 
     def status(self) -> MappingStatus:
+        """A copy of the progress; a thread that died is "error" (with its message), whatever it last said."""
         with self._cond:
             m = self._mapper
             state, gen, done, total = self._state, self._generation, self._frames_done, self._total
+            if self._thread.ident is not None and not self._thread.is_alive() and state not in ("error", "stopped"):
+                state = self._state = "error"
+                self._error = self._error or "the mapping thread ended unexpectedly"
             times = list(self._times)
             busy, err, info = self._busy_s, self._error, self._last_info
         st = m.map.stats() if m is not None else {}
@@ -262,14 +276,28 @@ class MappingController:
 
     def _fail(self, e: BaseException) -> None:
         msg = error_line(e)
-        log.error("mapping stopped: %s", msg)
+        log.error("mapping stopped: %s", msg, exc_info=e)
         with self._cond:
             self._state = "error"
             self._error = msg
 
     def _worker(self) -> None:
+        """The thread's body: whatever ends it (an exception anywhere, even a BaseException in the bookkeeping)
+        leaves the state "error" or "stopped", never "running"."""
         try:
-            self._begin()
+            self._work()
+        except BaseException as e:  # noqa: BLE001 -- the thread dies here: say so in the status and the log
+            self._fail(e)
+        finally:
+            with self._cond:
+                if self._state not in ("error", "stopped"):
+                    self._state = "stopped" if self._stop else "error"
+                    self._error = self._error or "the mapping thread ended unexpectedly"
+
+    def _work(self) -> None:
+        try:
+            with self._step_lock:
+                self._begin()
         except Exception as e:  # bad data or model: shown in the viewer, the server stays up
             self._fail(e)
         while True:
@@ -294,20 +322,23 @@ class MappingController:
                 mapper, it = self._mapper, self._iter
             if restart:
                 try:
-                    self._begin()
+                    with self._step_lock:
+                        self._begin()
                 except Exception as e:
                     self._fail(e)
                 continue
             assert mapper is not None and it is not None
             try:
-                if self._frames_done >= self._total:
-                    raise StopIteration
-                frame = next(it)
-                t0 = time.perf_counter()
-                info = mapper.step(frame)
-                dt = time.perf_counter() - t0
+                with self._step_lock:
+                    if self._frames_done >= self._total:
+                        raise StopIteration
+                    frame = next(it)
+                    t0 = time.perf_counter()
+                    info = mapper.step(frame)
+                    dt = time.perf_counter() - t0
             except StopIteration:
-                self._finish(mapper)
+                with self._step_lock:
+                    self._finish(mapper)
                 continue
             except Exception as e:
                 self._fail(e)

@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 
 MAX_IMAGES = 5
 HIST_BINS = 40
+MAX_QUERY_CHARS = 200  # assumption: an object description, not a document; the text encoder truncates far sooner
+NO_SEMANTICS = "this map has no semantics (--semantics none): queries are unavailable"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +135,7 @@ class QueryWorker:
         err = ""
         try:
             if self.text_encoder is None:
-                raise ValueError("this map has no semantics (--semantics none): queries are unavailable")
+                raise ValueError(NO_SEMANTICS)
             hm = self.get_map()
             if hm is None:
                 raise ValueError("no map yet")
@@ -152,6 +154,8 @@ class QueryWorker:
         self.last_error = err
         try:
             self.on_done(req, result, err)
+        except Exception:  # a failing GUI update must not hide the end of the query: the log has it
+            log.exception("query %r: updating the panel failed", req.text)
         finally:
             self.completed += 1
 
@@ -212,6 +216,8 @@ class QueryPanel:
         self.cancel_btn.on_click(lambda _e: self.cancel())
         self.heat_cb.on_update(self._on_heat)
         self._heat: viser.PointCloudHandle | None = None
+        if text_encoder is None:  # say so before anyone types
+            self.status_md.content = NO_SEMANTICS
 
     @property
     def busy(self) -> bool:
@@ -255,15 +261,23 @@ class QueryPanel:
         if not req.text.strip():
             self.status_md.content = "type a query first"
             return False
-        if not self.worker.submit(req):
+        if len(req.text) > MAX_QUERY_CHARS:
+            self.status_md.content = f"query too long ({len(req.text)} characters; at most {MAX_QUERY_CHARS})"
+            return False
+        if self.worker.busy:
             self._notify("a query is already running", "wait for it or press Cancel")
             return False
+        # mark the panel running before the worker starts: a query that fails at once then ends in _done
+        # (error shown, form given back) instead of being overwritten by "running ..." after it finished
         self.cancel_btn.disabled = True if req.mode != "adaptive" else False
         self.run_btn.disabled = True
         self.status_md.content = f"running **{req.text}** ({req.mode}, judge {req.judge}) ..."
         self.stage_md.content = ""
         for im in self.images:
             im.visible = False
+        if not self.worker.submit(req):  # another submit won the race meanwhile: its _done gives the form back
+            self._notify("a query is already running", "wait for it or press Cancel")
+            return False
         return True
 
     def _notify(self, title: str, body: str) -> None:
@@ -296,6 +310,13 @@ class QueryPanel:
     def _done(self, req: QueryRequest, result: QueryResult | None, err: str) -> None:
         self.run_btn.disabled = False
         self.cancel_btn.disabled = True
+        try:
+            self._show_result(req, result, err)
+        except Exception as e:  # the form is already given back; say what went wrong
+            self.status_md.content = f"**{req.text}**: showing the result failed: {error_line(e)}"
+            raise
+
+    def _show_result(self, req: QueryRequest, result: QueryResult | None, err: str) -> None:
         if result is None:
             self.status_md.content = f"**{req.text}**: {err}"
             if err != "cancelled":

@@ -16,6 +16,7 @@ from pathlib import Path
 import viser
 from viser.theme import TitlebarButton, TitlebarConfig, TitlebarImage
 
+from app.bounded import BoundedList
 from app.colormaps import STATIC_DIR
 from app.editing import SceneEditor
 from app.mapping_thread import MappingController
@@ -28,6 +29,8 @@ from opengs_fusion.query import QueryConfig, QueryResult
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
+
+MAX_RECORDS = 1000  # latencies and errors kept (assumption: enough for the benchmarks' percentiles; bounded memory)
 
 
 @dataclasses.dataclass
@@ -102,8 +105,10 @@ class ViewerApp:
         self._mesh_t = 0.0
         self._mesh_version = -1
         self.tick_count = 0
-        self.callback_latency_ms: list[float] = []
-        self.errors: list[str] = []
+        self.callback_latency_ms: BoundedList[float] = BoundedList(MAX_RECORDS)
+        self.errors: BoundedList[str] = BoundedList(MAX_RECORDS)
+        self._export_lock = threading.Lock()  # one export at a time
+        self._notified = ""  # the last error notified (a failure repeating every tick is notified once)
 
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
         self.server.scene.set_up_direction(self.config.up_direction)
@@ -178,10 +183,27 @@ class ViewerApp:
         try:
             fn(*a)
         except Exception as e:
-            msg = error_line(e)
-            self.errors.append(msg)
-            log.warning("action failed: %s", msg)
+            self.report_error("action failed", e)
         self.callback_latency_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def report_error(self, what: str, e: BaseException) -> str:
+        """An exception in a GUI callback or the update loop: kept in ``errors`` (bounded), logged with its
+        traceback, shown as a notification in every browser; returns the one-line message."""
+        msg = error_line(e)
+        self.errors.append(f"{what}: {msg}")
+        log.error("%s: %s", what, msg, exc_info=e)
+        self._notify_error(what, msg)
+        return msg
+
+    def _notify_error(self, what: str, msg: str) -> None:
+        if f"{what}: {msg}" == self._notified:
+            return
+        self._notified = f"{what}: {msg}"
+        try:
+            for client in self.server.get_clients().values():
+                client.add_notification(what, msg, auto_close_seconds=8.0, color="red")
+        except Exception:  # a client that left meanwhile: the log has it
+            log.debug("notification failed", exc_info=True)
 
     def _build_mapping_panel(self) -> None:
         gui = self.server.gui
@@ -222,12 +244,17 @@ class ViewerApp:
             btn.on_click(lambda e, w=what: self._export_clicked(e, w))
 
     def _export_clicked(self, event: viser.GuiEvent, what: str) -> None:
+        if not self._export_lock.acquire(blocking=False):
+            self.export_md.content = "an export is running: wait for it"
+            return
         try:
             paths = self.export(what)
         except Exception as e:
             msg = error_line(e)
             self.export_md.content = f"**export failed:** {msg}"
             return
+        finally:
+            self._export_lock.release()
         self.export_md.content = "wrote " + ", ".join(f"`{p}`" for p in paths)
         client = event.client
         if client is None:
@@ -260,6 +287,8 @@ class ViewerApp:
             raise ValueError("no objects: run a query first")
         if what == "objects":
             g = hm.snapshot(semantics=False, keyframes=False).gaussians
+            for old in out.glob("object_*.ply"):  # replace the last object export, do not pile files up
+                old.unlink(missing_ok=True)
             paths = []
             for vo in live:
                 p = out / f"object_{vo.id}_{_slug(vo.query)}.ply"
@@ -308,6 +337,10 @@ class ViewerApp:
                 self.streamer.push_mesh(None, False)
         self.progress.value = float(st.progress)
         err = f"  \n**error:** {st.error}" if st.error else ""
+        if st.state == "error":
+            self._notify_error("mapping stopped", st.error)
+        if self.errors:
+            err += f"  \n**last app error:** {self.errors[-1]}"
         self.stats_md.content = (
             f"**{st.state}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
@@ -321,10 +354,8 @@ class ViewerApp:
             t0 = time.monotonic()
             try:
                 self.tick()
-            except Exception as e:  # keep streaming; the error is visible in the log and in self.errors
-                msg = f"{type(e).__name__}: {e}"
-                self.errors.append(msg)
-                log.exception("viewer update failed")
+            except Exception as e:  # keep streaming; the error is in the log, in self.errors and in the GUI
+                self.report_error("viewer update failed", e)
             self._wake.wait(max(0.0, period - (time.monotonic() - t0)))
             self._wake.clear()
 

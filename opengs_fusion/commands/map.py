@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from opengs_fusion.commands.common import parse_size
+from opengs_fusion.commands.signals import StopSignals
 from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
 
 if TYPE_CHECKING:
@@ -45,16 +46,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+class MappingInterrupted(Exception):
+    """Ctrl-C / SIGTERM stopped the mapping loop (between frames); what was mapped is saved like after a bad
+    frame."""
+
+
 @dataclasses.dataclass
 class MappingRun:
     """What :func:`map_frames` did: ``frames`` stepped in this run (after the ``skipped`` frames a resumed map had
-    already seen), wall ``seconds`` of the stepping, and the read error that ``stopped`` it early (None: the whole
-    source was mapped)."""
+    already seen), wall ``seconds`` of the stepping, and the read error or interruption that ``stopped`` it early
+    (None: the whole source was mapped)."""
 
     frames: int
     skipped: int
     seconds: float
-    stopped: DatasetError | None
+    stopped: DatasetError | MappingInterrupted | None
 
 
 def open_frames(args: argparse.Namespace) -> FrameSource:
@@ -100,11 +106,13 @@ def build_mapper(args: argparse.Namespace, semantics: RegionExtractor | None) ->
     return mapper
 
 
-def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True) -> MappingRun:
+def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True,
+               stop: StopSignals | None = None) -> MappingRun:
     """Step the mapper over the source (skipping the frames a resumed mapper has seen) with a progress bar.
 
-    A frame that cannot be read mid-sequence stops the loop; the error is returned (not raised) so the frames
-    mapped before it can still be saved.
+    A frame that cannot be read mid-sequence, a signal caught by ``stop`` (checked after each frame) or a
+    KeyboardInterrupt stops the loop; the reason is returned (not raised) so the frames mapped before it can still
+    be saved.
     """
     from tqdm import tqdm
 
@@ -123,8 +131,13 @@ def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True) -> Ma
             if info.keyframe:
                 st = mapper.map.stats()
                 bar.set_postfix(kf=st["keyframes"], gaussians=st["gaussians"], sem=st["semantic_voxels"])
-    except DatasetError as e:
-        # a frame that cannot be read mid-sequence: keep what was mapped (saved by the caller, resumable)
+            if stop is not None and stop.received is not None:
+                raise MappingInterrupted(f"interrupted by {stop.name}")
+    except KeyboardInterrupt:  # no handler installed (not the main thread) or a second Ctrl-C mid-frame
+        stopped = MappingInterrupted("interrupted")
+        log.error("interrupted after %d frames", skip + n)
+    except (DatasetError, MappingInterrupted) as e:
+        # a frame that cannot be read mid-sequence or a stop request: keep what was mapped (saved, resumable)
         stopped = e
         log.error("stopped after %d frames: %s", skip + n, e)
     bar.close()
@@ -183,7 +196,7 @@ def summary_line(summary: dict, seconds: float, out: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Open the frames, build extractor and mapper, map the frames, refine, save; a read error mid-sequence is
-    raised after the frames before it are saved."""
+    raised after the frames before it are saved. Ctrl-C / SIGTERM while mapping saves the same way and exits 130."""
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
     source = open_frames(args)
@@ -192,10 +205,15 @@ def run(args: argparse.Namespace) -> int:
     mapper = build_mapper(args, semantics)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    mapped = map_frames(mapper, source, progress=not args.no_progress)
-    refine_loss = mapper.refine() if args.refine and mapped.stopped is None else None
-    summary = save_outputs(args, mapper, source, mapped, refine_loss)
+    with StopSignals() as stop:
+        mapped = map_frames(mapper, source, progress=not args.no_progress, stop=stop)
+        refine_loss = mapper.refine() if args.refine and mapped.stopped is None else None
+        summary = save_outputs(args, mapper, source, mapped, refine_loss)
     print(summary_line(summary, mapped.seconds, out))
+    if isinstance(mapped.stopped, MappingInterrupted):
+        print(f"{mapped.stopped}: the {mapped.skipped + mapped.frames} frames mapped are saved in "
+              f"{out / 'map.ckpt'} (continue with --resume)", flush=True)
+        return 130
     if mapped.stopped is not None:
         raise DatasetError(f"{mapped.stopped}; the {mapped.skipped + mapped.frames} frames before it are saved in "
                            f"{out / 'map.ckpt'} (fix the frame, then map again with --resume)")
@@ -203,4 +221,4 @@ def run(args: argparse.Namespace) -> int:
 
 
 __all__ = ["add_arguments", "run", "open_frames", "config_overrides", "build_mapper", "map_frames", "save_outputs",
-           "summary_line", "MappingRun"]
+           "summary_line", "MappingRun", "MappingInterrupted"]

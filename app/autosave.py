@@ -1,0 +1,115 @@
+"""Nothing lost in ``serve``: the map as a checkpoint (atomic), every ``period_s`` seconds, on Ctrl-C / SIGTERM and
+from a Save button.
+
+The checkpoint is the one ``opengs-fusion map`` writes (``query``, ``export``, ``edit`` and ``map --resume`` read
+it). Edits made in the browser are changes of the map's Gaussians and semantic voxels (through ``HybridMap``), so
+the checkpoint holds them. A save runs between two mapper frames (:meth:`MappingController.between_frames`), so
+the map and the mapper's frame count agree; saves are serialised (one at a time, a Save click during an autosave
+waits for it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from pathlib import Path
+
+import viser
+
+from app.mapping_thread import MappingController
+from opengs_fusion.commands.common import error_line
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class AutosaveConfig:
+    """Autosave settings.
+
+    Attributes:
+        path: the checkpoint file (replaced atomically on every save).
+        period_s: seconds between periodic saves; 0 = only on exit and from the button (assumption: 60 s, a lost
+            minute of mapping is cheap, a save of a room-sized map takes about a second on 2 cores).
+        extra: JSON-able metadata stored with the checkpoint (format, data folder, semantics).
+    """
+
+    path: Path
+    period_s: float = 60.0
+    extra: dict = dataclasses.field(default_factory=dict)
+
+
+class Autosaver:
+    """Saves the controller's current map.
+
+    Args:
+        controller: the mapper thread (its current map and mapper state are saved).
+        config: where and how often.
+    """
+
+    def __init__(self, controller: MappingController, config: AutosaveConfig) -> None:
+        self.controller = controller
+        self.config = config
+        self._lock = threading.Lock()
+        self._saved_key: tuple[int, int] | None = None  # (id of the map, its version) of the last save
+        self._last_t = time.monotonic()
+        self.saves = 0
+        self.last_error = ""
+        self._md: viser.GuiMarkdownHandle | None = None
+
+    def save(self, reason: str = "manual", force: bool = False) -> Path | None:
+        """Write the checkpoint now (unless the map is unchanged since the last save and not ``force``); returns
+        the path, or None when there was nothing (new) to save. Raises what the writer raises."""
+        from opengs_fusion.io.checkpoint import save_checkpoint
+
+        with self._lock:
+            self._last_t = time.monotonic()
+            with self.controller.between_frames() as mapper:
+                if mapper is None:
+                    return None
+                key = (id(mapper.map), mapper.map.stats()["version"])
+                if key == self._saved_key and not force:
+                    return None
+                t0 = time.perf_counter()
+                save_checkpoint(self.config.path, mapper.map, mapper_config=mapper.config,
+                                mapper_state=mapper.state(), extra=dict(self.config.extra))
+            self._saved_key = key
+            self.saves += 1
+            st = self.controller.status()
+            msg = (f"saved `{self.config.path.name}` ({reason}, frame {st.frames_done}, "
+                   f"{time.perf_counter() - t0:.1f} s)")
+            log.info("checkpoint %s: %s", self.config.path, msg)
+            self._show(msg)
+            return self.config.path
+
+    def tick(self) -> None:
+        """A periodic save when ``period_s`` has passed (call often; errors are logged and shown, not raised)."""
+        if self.config.period_s <= 0 or time.monotonic() - self._last_t < self.config.period_s:
+            return
+        self.save_logged("autosave")
+
+    def save_logged(self, reason: str) -> Path | None:
+        """:meth:`save`, with a failure logged (traceback) and shown instead of raised."""
+        try:
+            return self.save(reason)
+        except Exception as e:
+            self.last_error = error_line(e)
+            log.error("checkpoint %s failed: %s", self.config.path, self.last_error, exc_info=e)
+            self._show(f"**save failed:** {self.last_error}")
+            return None
+
+    # ------------------------------------------------------------------------------------------------------------
+    def add_gui(self, server: viser.ViserServer) -> viser.GuiButtonHandle:
+        """A "Checkpoint" folder with a Save button and the last save's line; returns the button."""
+        with server.gui.add_folder("Checkpoint", expand_by_default=False):
+            btn = server.gui.add_button("Save map now")
+            self._md = server.gui.add_markdown(f"autosave every {self.config.period_s:g} s to "
+                                               f"`{self.config.path.name}`" if self.config.period_s > 0 else
+                                               f"saved on exit to `{self.config.path.name}`")
+        btn.on_click(lambda _e: self.save_logged("Save button"))
+        return btn
+
+    def _show(self, text: str) -> None:
+        if self._md is not None:
+            self._md.content = text

@@ -27,6 +27,7 @@ from opengs_fusion.query.engine import MODES
 from opengs_fusion.query.judges import OpenAIJudgeConfig
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.judges.factory import JUDGES, build_judge
+from opengs_fusion.query.judges.openai import OpenAIJudge
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -140,7 +141,10 @@ class QueryWorker:
             if hm is None:
                 raise ValueError("no map yet")
             snap = hm.snapshot()
-            engine = QueryEngine(self.text_encoder, make_judge(req), self.config)  # type: ignore[arg-type]
+            judge = make_judge(req)
+            if isinstance(judge, OpenAIJudge):  # Cancel also stops its retries
+                judge.cancel = self.cancel_event
+            engine = QueryEngine(self.text_encoder, judge, self.config)  # type: ignore[arg-type]
             result = engine.query(snap, req.text, mode=req.mode, threshold=req.threshold,
                                   on_progress=self.on_progress, cancel=self.cancel_event)
             self.last_snapshot = snap

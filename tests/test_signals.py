@@ -118,9 +118,9 @@ def test_sigint_during_serve_keeps_the_last_edit(tmp_path: Path) -> None:
     g = ctl.hybrid_map.snapshot(semantics=False, keyframes=False).gaussians
     ids = g.ids[:30]
     ed = app.editor()
-    (oid,) = ed.replace_objects([QueryObject(id=0, query="thing", gaussian_ids=ids, voxel_ids=np.unique(g.voxel_ids[:30]),
-                                             box=fit_oriented_box(g.means[:30]), score=1.0, threshold=0.5,
-                                             threshold_source="fixed")])
+    obj = QueryObject(id=0, query="thing", gaussian_ids=ids, voxel_ids=np.unique(g.voxel_ids[:30]),
+                      box=fit_oriented_box(g.means[:30]), score=1.0, threshold=0.5, threshold_source="fixed")
+    (oid,) = ed.replace_objects([obj])
     ed.apply([EditOp("translate", f"object {oid}", vector=(0.0, 0.0, 0.5))])
     edited = ctl.hybrid_map.capture_rows(ids).params["means"]
     np.testing.assert_allclose(edited, g.means[:30] + [0, 0, 0.5], atol=1e-5)

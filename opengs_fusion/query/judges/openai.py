@@ -4,6 +4,12 @@ The API key is read from the environment variable *named* in the config at call 
 object, never logged and never placed in exception messages (errors from httpx are reduced to their class name
 and status code, and are raised ``from None`` so no request object with headers travels with the exception).
 Without a key no Authorization header is sent (fine for local servers).
+
+Bounded work: one judge object serves one query, and all its requests (retries and slow bodies included) share the
+``deadline_s`` budget from its first request; a body is read in chunks and refused beyond ``max_response_bytes``
+or past the deadline (so a server trickling bytes cannot hold a query), and the ``cancel`` flag is checked before
+every attempt and during the backoff. The answer parser falls back (the middle candidate), never raises, on any
+text: huge digit runs, deeply nested or malformed JSON.
 """
 
 from __future__ import annotations
@@ -11,10 +17,13 @@ from __future__ import annotations
 import base64
 import dataclasses
 import io
+import json
 import logging
 import os
 import re
+import threading
 import time
+from collections.abc import Callable
 
 import httpx
 import numpy as np
@@ -49,6 +58,10 @@ class OpenAIJudgeConfig:
         max_backoff: cap of one delay, seconds (assumption: 30).
         temperature: sampling temperature (assumption: 0, deterministic answers).
         max_tokens: answer budget (assumption: 16; the answer is one integer).
+        deadline_s: wall-clock budget of all requests of one judge object (= one query), retries, backoff and
+            body reads included, from its first request (assumption: 180 s, three slow attempts).
+        max_response_bytes: larger bodies are refused (assumption: 1 MiB; a chat completion of 16 tokens is under
+            4 KiB).
     """
 
     base_url: str = "https://api.openai.com/v1"
@@ -60,6 +73,8 @@ class OpenAIJudgeConfig:
     max_backoff: float = 30.0
     temperature: float = 0.0
     max_tokens: int = 16
+    deadline_s: float = 180.0
+    max_response_bytes: int = 1 << 20
 
 
 def png_data_url(image: np.ndarray) -> str:
@@ -81,14 +96,28 @@ def build_messages(query: str, images: list[np.ndarray]) -> list[dict]:
     return [{"role": "user", "content": content}]
 
 
+_INDEX = re.compile(r"(?<!\d)\d{1,9}(?!\d)")  # digit runs of 10+ (no index) are skipped, never int()-ed
+
+
 def parse_index(answer: str | None, n: int) -> tuple[int, bool]:
-    """First integer in 1..n in the answer -> (0-based index, False); else (middle candidate, True)."""
-    if answer:
-        for m in re.finditer(r"\d+", answer):
+    """First integer in 1..n in the answer -> (0-based index, False); else (middle candidate, True). Never raises:
+    digit runs longer than 9 are no index (``int()`` of a 5000-digit run raises in Python >= 3.11)."""
+    if isinstance(answer, str) and answer:
+        for m in _INDEX.finditer(answer[:100_000]):
             k = int(m.group())
             if 1 <= k <= n:
                 return k - 1, False
     return middle_index(n), True
+
+
+def _parse_body(raw: bytes) -> str | None:
+    """The answer text of a response body: the chat completion's content, or the body itself when it is not JSON
+    (or nested too deeply for the JSON parser); None for an empty body."""
+    text = raw.decode("utf-8", errors="replace")
+    try:
+        return _answer_text(json.loads(text))
+    except (ValueError, RecursionError):
+        return text or None
 
 
 def _answer_text(payload: object) -> str | None:
@@ -106,9 +135,12 @@ def _answer_text(payload: object) -> str | None:
 class OpenAIJudge:
     """Judge backed by an OpenAI-compatible vision chat model."""
 
-    def __init__(self, config: OpenAIJudgeConfig | None = None, transport: httpx.BaseTransport | None = None) -> None:
+    def __init__(self, config: OpenAIJudgeConfig | None = None, transport: httpx.BaseTransport | None = None,
+                 cancel: threading.Event | Callable[[], bool] | None = None) -> None:
         self.config = config or OpenAIJudgeConfig()
         self._transport = transport
+        self.cancel = cancel  # checked before every attempt and during backoff (raises QueryCancelled)
+        self._deadline: float | None = None  # monotonic end of this judge's budget, set by the first request
 
     def __repr__(self) -> str:
         c = self.config
@@ -122,40 +154,83 @@ class OpenAIJudge:
         return headers
 
     def complete(self, messages: list[dict]) -> str | None:
-        """POST the messages; return the answer text (None if the body is not a chat completion).
+        """POST the messages; return the answer text (None if the body is empty).
 
         Raises:
-            JudgeError: non-retryable HTTP error, or still failing after ``max_retries`` retries.
+            JudgeError: non-retryable HTTP error, still failing after ``max_retries`` retries, the deadline passed
+                or the body over ``max_response_bytes``.
+            QueryCancelled: the cancel flag was set.
         """
         c = self.config
         url = c.base_url.rstrip("/") + "/chat/completions"
         body = {"model": c.model, "messages": messages, "temperature": c.temperature, "max_tokens": c.max_tokens}
+        if self._deadline is None:
+            self._deadline = time.monotonic() + c.deadline_s
         last = "no attempt"
-        with httpx.Client(timeout=c.timeout, transport=self._transport) as client:
+        with httpx.Client(transport=self._transport) as client:
             for attempt in range(c.max_retries + 1):
                 if attempt:
-                    time.sleep(min(c.max_backoff, c.backoff * 2 ** (attempt - 1)))
-                try:
-                    resp = client.post(url, json=body, headers=self._headers())
-                except httpx.TimeoutException as e:
-                    last = f"timeout after {c.timeout:g} s ({type(e).__name__})"
+                    self._sleep(min(c.max_backoff, c.backoff * 2 ** (attempt - 1)))
+                self._check_cancel()
+                status, raw, last = self._attempt(client, url, body)
+                if raw is None:
                     log.debug("judge attempt %d: %s", attempt + 1, last)
                     continue
-                except httpx.TransportError as e:
-                    last = f"cannot connect ({type(e).__name__})"
-                    log.debug("judge attempt %d: %s", attempt + 1, last)
-                    continue
-                if resp.status_code == 429 or resp.status_code >= 500:
-                    last = f"HTTP {resp.status_code}"
-                    log.debug("judge attempt %d: %s, retrying", attempt + 1, last)
-                    continue
-                if resp.status_code >= 400:
-                    raise JudgeError(f"MLLM endpoint {url} refused the request: HTTP {resp.status_code}") from None
-                try:
-                    return _answer_text(resp.json())
-                except ValueError:
-                    return resp.text or None
+                if status >= 400:
+                    raise JudgeError(f"MLLM endpoint {url} refused the request: HTTP {status}") from None
+                return _parse_body(raw)
         raise JudgeError(f"MLLM endpoint {url} unavailable after {c.max_retries + 1} attempts: {last}") from None
+
+    def _remaining(self) -> float:
+        left = (self._deadline or time.monotonic()) - time.monotonic()
+        if left <= 0:
+            raise JudgeError(f"MLLM judge deadline of {self.config.deadline_s:g} s passed") from None
+        return left
+
+    def _check_cancel(self) -> None:
+        from opengs_fusion.query.adaptive import QueryCancelled, is_cancelled
+
+        if is_cancelled(self.cancel):
+            raise QueryCancelled("query cancelled")
+
+    def _sleep(self, seconds: float) -> None:
+        """Backoff in short steps (cancel and deadline checked in between)."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self._check_cancel()
+            time.sleep(min(0.1, left, self._remaining()))
+
+    def _attempt(self, client: httpx.Client, url: str, body: dict) -> tuple[int, bytes | None, str]:
+        """One request: (status, body bytes, "") or (status, None, reason to retry). Non-retryable outcomes are
+        raised as JudgeError."""
+        c = self.config
+        timeout = min(c.timeout, self._remaining())
+        try:
+            with client.stream("POST", url, json=body, headers=self._headers(), timeout=timeout) as resp:
+                if resp.status_code == 429 or resp.status_code >= 500:
+                    return resp.status_code, None, f"HTTP {resp.status_code}"
+                if resp.status_code >= 400:
+                    return resp.status_code, b"", ""
+                return resp.status_code, self._read_body(resp, url), ""
+        except httpx.TimeoutException as e:
+            return 0, None, f"timeout after {timeout:g} s ({type(e).__name__})"
+        except httpx.TransportError as e:
+            return 0, None, f"cannot connect ({type(e).__name__})"
+
+    def _read_body(self, resp: httpx.Response, url: str) -> bytes:
+        """The body in chunks, within ``max_response_bytes`` and the deadline."""
+        c = self.config
+        declared = resp.headers.get("content-length", "")
+        if declared.isdigit() and int(declared) > c.max_response_bytes:
+            raise JudgeError(f"MLLM endpoint {url} answered {declared} bytes (at most {c.max_response_bytes})")
+        buf = bytearray()
+        for chunk in resp.iter_bytes():
+            buf += chunk
+            if len(buf) > c.max_response_bytes:
+                raise JudgeError(f"MLLM endpoint {url} answered over {c.max_response_bytes} bytes") from None
+            self._remaining()
+            self._check_cancel()
+        return bytes(buf)
 
     def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
         """Ask the MLLM for the index; unparseable answers fall back to the middle candidate (fallback=True)."""

@@ -2,10 +2,11 @@
 
 The app as ``serve`` runs it (MappingController + ViewerApp + Autosaver, loopback only) maps the synthetic room
 while two websocket clients (viser's subprotocol, no rendering) stay connected, and a driver thread issues
-fixed-threshold queries and edits (a move of the first object found, undone every other time) spread over the run.
+top-k queries and edits (a move of the first object found, undone the next time) spread over the run.
 Prints one JSON line last:
 
-- ``rss_start_mb`` / ``rss_end_mb``: resident memory after the first frame and after the last, MiB.
+- ``rss_start_mb`` / ``rss_end_mb``: resident memory after the first frame and a warm-up query, and after the last
+  frame, MiB.
 - ``map_start_mb`` / ``map_end_mb``: the map's own arrays (Gaussians with Adam moments, TSDF blocks, semantic
   voxels, keyframe images), MiB.
 - ``growth_per_100_frames_mb``: RSS growth per 100 frames; ``growth_beyond_map_per_100_frames_mb``: the same minus
@@ -92,6 +93,8 @@ class Driver:
     query_s: list[float] = dataclasses.field(default_factory=list)
     errors: list[str] = dataclasses.field(default_factory=list)
     done_edits: int = 0
+    skipped_edits: int = 0
+    _applied: bool = False
     stop: threading.Event = dataclasses.field(default_factory=threading.Event)
 
     def run(self) -> None:
@@ -115,7 +118,7 @@ class Driver:
         q = self.app.query
         n = q.worker.completed
         t0 = time.perf_counter()
-        if not q.submit(QueryRequest("chair", mode="fixed", threshold=0.5)):
+        if not q.submit(QueryRequest("chair", mode="topk")):  # top-k: objects at any stage of the map
             self.errors.append("query refused")
             return
         if not q.worker.wait(300) or q.worker.completed != n + 1:
@@ -126,19 +129,36 @@ class Driver:
             self.errors.append(f"query: {q.worker.last_error}")
 
     def _edit(self) -> None:
+        """Move the first object 5 cm up, or undo the previous move; no object yet (an early map): skipped."""
         ed = self.app.editor()
         try:
-            objs = ed.objects() if ed is not None else []
-            if not objs:
-                self.errors.append("edit: no object to edit")
-            elif self.done_edits % 2:
+            if ed is not None and self._applied:
                 ed.undo()
+                self._applied = False
+            elif ed is not None and ed.objects():
+                ed.apply([EditOp("translate", f"object {ed.objects()[0].id}", vector=(0.0, 0.0, 0.05))])
+                self._applied = True
             else:
-                ed.apply([EditOp("translate", f"object {objs[0].id}", vector=(0.0, 0.0, 0.05))])
+                self.skipped_edits += 1
+                return
             self.app.request_update()
         except Exception as e:  # counted, the run goes on
             self.errors.append(f"edit: {type(e).__name__}: {e}")
         self.done_edits += 1
+
+
+def wait_done(ctl: MappingController, driver: Driver, timeout: float):  # type: ignore[no-untyped-def]
+    """Wait for the mapper to finish, with a progress line on stderr every 30 s."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return ctl.wait_for(lambda s: s.state in ("done", "error"), min(30.0, max(0.1, end - time.monotonic())))
+        except TimeoutError:
+            if time.monotonic() >= end:
+                raise
+            st = ctl.status()
+            print(f"soak: frame {st.frames_done}/{st.total}, {len(driver.query_s)} queries, {driver.done_edits} "
+                  f"edits, {len(driver.errors)} errors", file=sys.stderr, flush=True)
 
 
 def main() -> None:
@@ -164,10 +184,12 @@ def main() -> None:
     t0 = time.perf_counter()
     try:
         ctl.wait_for(lambda s: s.frames_done >= 1 or s.state == "error", 600)
-        rss0, map0 = proc.memory_info().rss, map_bytes(ctl.hybrid_map)
+        driver._query()  # warm-up (render buffers, encoder caches): not counted, before the start figures
+        driver.query_s.clear()
+        rss0, map0, f0 = proc.memory_info().rss, map_bytes(ctl.hybrid_map), ctl.status().frames_done
         dthread = threading.Thread(target=driver.run, daemon=True)
         dthread.start()
-        st = ctl.wait_for(lambda s: s.state in ("done", "error"), 6 * 3600)
+        st = wait_done(ctl, driver, 6 * 3600)
         dthread.join(900)
         saver.tick()
         rss1, map1 = proc.memory_info().rss, map_bytes(ctl.hybrid_map)
@@ -178,11 +200,12 @@ def main() -> None:
             c.join(5)
         app.stop()
     errors = list(app.errors) + driver.errors + ([st.error] if st.error else [])
-    frames = max(1, st.frames_done - 1)
+    frames = max(1, st.frames_done - f0)
     mb = 2.0**20
     qs = np.asarray(driver.query_s) if driver.query_s else np.zeros(1)
     print(json.dumps({
         "frames": st.frames_done, "queries": len(driver.query_s), "edits": driver.done_edits,
+        "edit_slots_without_objects": driver.skipped_edits,
         "seconds": round(time.perf_counter() - t0, 1),
         "rss_start_mb": round(rss0 / mb, 1), "rss_end_mb": round(rss1 / mb, 1),
         "map_start_mb": round(map0 / mb, 1), "map_end_mb": round(map1 / mb, 1),

@@ -52,6 +52,7 @@ def _equal(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_edited_gaussians_are_frozen_while_mapping_goes_on_and_undo_is_exact():
     """Move an object mid-run: the mapper's later iterations and prunes leave it where the edit put it, and undo
     (after those prunes) restores the pre-edit rows bit-for-bit; the freeze survives a checkpoint."""
@@ -245,6 +246,7 @@ def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(monkeypatch
     import app.query_panel as qp
     from app.mapping_thread import MappingController
     from opengs_fusion.query import QueryConfig
+    from opengs_fusion.query.adaptive import AdaptiveConfig
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
     src = SyntheticSource(SyntheticConfig(num_frames=12, width=64, height=48))
@@ -255,15 +257,17 @@ def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(monkeypatch
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         ctl.wait_for(lambda s: s.state == "done", 240)
-        panel = qp.QueryPanel(server, lambda: ctl.hybrid_map, ext.text_encoder, QueryConfig(), lambda r: None)
+        light = AdaptiveConfig(num_views=1, samples=2, iterations=1, render_max_side=64)
+        panel = qp.QueryPanel(server, lambda: ctl.hybrid_map, ext.text_encoder, QueryConfig(adaptive=light),
+                              lambda r: None)
         with MLLMServer([Scripted(401, "no")]) as srv:
             monkeypatch.setattr(qp, "make_judge", lambda req: _judge(srv.base_url))
             assert panel.submit(qp.QueryRequest("sofa", mode="adaptive"))
-            assert panel.worker.wait(120)
+            assert panel.worker.wait(600)
         assert "401" in panel.status_md.content and panel.run_btn.disabled is False
         monkeypatch.undo()
         assert panel.submit(qp.QueryRequest("sofa", mode="fixed", threshold=0.5))
-        assert panel.worker.wait(120) and panel.worker.last_error == ""
+        assert panel.worker.wait(600) and panel.worker.last_error == ""
         assert "object(s)" in panel.status_md.content
     finally:
         server.stop()

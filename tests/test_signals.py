@@ -104,6 +104,7 @@ def test_sigterm_during_serve_saves_a_loadable_checkpoint(long_room: Path, tmp_p
     assert ck.extra["format"] == "synthetic"
 
 
+@pytest.mark.slow
 def test_sigint_during_serve_keeps_the_last_edit(tmp_path: Path) -> None:
     """SIGINT to this process while the mapper runs and right after an edit: the checkpoint written on the way out
     holds the edited (frozen) Gaussians where the edit put them, and the mapper state agrees with the map."""

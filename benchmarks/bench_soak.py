@@ -169,7 +169,8 @@ def main() -> None:
     ext = build_semantics("oracle", class_names_of(src))
     cfg = MapperConfig(keyframe_every=10, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=3,
                        iters_window=2)  # fmt: skip
-    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), first_source=src, refine_at_end=False)
+    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), first_source=src, refine_at_end=False,
+                            start_paused=True)  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="soak_"))
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(host="127.0.0.1", port=0, update_hz=2.0, export_dir=tmp))
     saver = Autosaver(ctl, AutosaveConfig(path=tmp / "map.ckpt", period_s=30.0))
@@ -183,10 +184,12 @@ def main() -> None:
     driver = Driver(app, n_q, n_e, every=max(1, n_frames // max(n_q, n_e)))
     t0 = time.perf_counter()
     try:
+        ctl.step(1)
         ctl.wait_for(lambda s: s.frames_done >= 1 or s.state == "error", 600)
-        driver._query()  # warm-up (render buffers, encoder caches): not counted, before the start figures
+        driver._query()  # warm-up (render buffers, encoder caches) on the paused map: before the start figures
         driver.query_s.clear()
         rss0, map0, f0 = proc.memory_info().rss, map_bytes(ctl.hybrid_map), ctl.status().frames_done
+        ctl.resume()
         dthread = threading.Thread(target=driver.run, daemon=True)
         dthread.start()
         st = wait_done(ctl, driver, 6 * 3600)

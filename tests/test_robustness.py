@@ -235,43 +235,48 @@ def test_a_failing_query_shows_its_error_and_the_next_query_runs():
         server.stop()
 
 
+def _hand_room_map(snap):  # type: ignore[no-untyped-def]
+    """The hand-built query room (a MapSnapshot) as a HybridMap, written through its own methods."""
+    from opengs_fusion.map.hybrid import HybridMap
+    from opengs_fusion.map.tsdf import TSDFConfig
+
+    h = HybridMap(TSDFConfig(voxel_size=snap.voxel_size))
+    g = snap.gaussians
+    h.add_gaussians(g.means, g.quats, g.scales, g.opacities, g.colors, g.voxel_ids, g.keyframes)
+    s = snap.semantics
+    h.fuse_semantics(s.voxel_ids, s.embeddings.astype(np.float32), s.confidences)
+    for kf in snap.keyframes:
+        h.add_keyframe(kf)
+    return h
+
+
 @pytest.mark.slow
-def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(monkeypatch: pytest.MonkeyPatch):
-    """A mapped room with semantics and an MLLM endpoint that refuses (HTTP 401): the query ends with the error in
-    the panel and a notification-worthy message, the form is given back, and the next (fixed-threshold) query
-    finds objects."""
+def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(query_room, monkeypatch: pytest.MonkeyPatch):
+    """A map with semantics (the hand-built room) and an MLLM endpoint that refuses (HTTP 401): the adaptive query
+    ends with the error in the panel, the form is given back, and the next (fixed-threshold) query finds the
+    chair."""
     import viser
+    from hand_room import FakeTextEncoder
     from mllm_server import MLLMServer, Scripted
 
     import app.query_panel as qp
-    from app.mapping_thread import MappingController
     from opengs_fusion.query import QueryConfig
-    from opengs_fusion.query.adaptive import AdaptiveConfig
-    from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
-    src = SyntheticSource(SyntheticConfig(num_frames=12, width=64, height=48))
-    ext = build_semantics("oracle", class_names_of(src))
-    cfg = MapperConfig(keyframe_every=3, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=2,
-                       iters_window=1)  # fmt: skip
-    ctl = MappingController(lambda: src, lambda: Mapper(cfg, ext)).start()
+    hm = _hand_room_map(query_room[0])
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        ctl.wait_for(lambda s: s.state == "done", 240)
-        light = AdaptiveConfig(num_views=1, samples=2, iterations=1, render_max_side=64)
-        panel = qp.QueryPanel(server, lambda: ctl.hybrid_map, ext.text_encoder, QueryConfig(adaptive=light),
-                              lambda r: None)
+        panel = qp.QueryPanel(server, lambda: hm, FakeTextEncoder(), QueryConfig(), lambda r: None)
         with MLLMServer([Scripted(401, "no")]) as srv:
             monkeypatch.setattr(qp, "make_judge", lambda req: _judge(srv.base_url))
-            assert panel.submit(qp.QueryRequest("sofa", mode="adaptive"))
-            assert panel.worker.wait(600)
+            assert panel.submit(qp.QueryRequest("chair", mode="adaptive"))
+            assert panel.worker.wait(300)
         assert "401" in panel.status_md.content and panel.run_btn.disabled is False
         monkeypatch.undo()
-        assert panel.submit(qp.QueryRequest("sofa", mode="fixed", threshold=0.5))
-        assert panel.worker.wait(600) and panel.worker.last_error == ""
-        assert "object(s)" in panel.status_md.content
+        assert panel.submit(qp.QueryRequest("chair", mode="fixed", threshold=0.6))
+        assert panel.worker.wait(300) and panel.worker.last_error == ""
+        assert len(panel.worker.last_result.objects) >= 1
     finally:
         server.stop()
-        ctl.stop()
 
 
 def test_the_mapping_state_never_stays_running_after_its_thread_died():

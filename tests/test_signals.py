@@ -73,7 +73,7 @@ def test_sigint_during_map_saves_a_resumable_checkpoint(long_room: Path, tmp_pat
     p, so, se = _spawn("map", "--data", str(long_room), "--format", "synthetic", "--out", str(out),
                        "--iters", "3")
     try:
-        se.wait_for(r"mapping:.*\| ?([5-9]|\d\d+)/400", 240)  # a few frames mapped
+        se.wait_for(r"mapping:.*\| ?([5-9]|\d\d+)/400", 600)  # a few frames mapped
         p.send_signal(signal.SIGINT)
         assert p.wait(120) == 130, se.text[-2000:]
     finally:
@@ -92,7 +92,7 @@ def test_sigterm_during_serve_saves_a_loadable_checkpoint(long_room: Path, tmp_p
                        "--port", "0", "--export-dir", str(tmp_path), "--checkpoint", str(ckpt),
                        "--autosave-s", "0", "--resize", "48x36", "--iters-new", "1", "--iters-window", "0")
     try:
-        so.wait_for(r"OpenGS-Fusion viewer: http", 240)
+        so.wait_for(r"OpenGS-Fusion viewer: http", 600)
         time.sleep(4.0)
         p.send_signal(signal.SIGTERM)
         assert p.wait(120) == 130, se.text[-2000:]

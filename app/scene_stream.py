@@ -119,6 +119,12 @@ class SceneStreamer:
 
     def _set_splats(self, handles: dict[str, viser.GaussianSplatHandle], name: str, data: SplatData) -> None:
         h = handles.get(name)
+        if h is not None and h._impl.removed and not name.startswith("/map/"):
+            # the objects panel removed this object (a new result) between the tick's read of the objects and
+            # now: it is gone, do not resurrect it (found by benchmarks/bench_soak.py)
+            handles.pop(name, None)
+            self._object_digests.pop(name, None)
+            return
         if len(data) == 0:
             if h is not None:
                 h.remove()

@@ -26,7 +26,6 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import asyncio  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
@@ -37,8 +36,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
-import viser  # noqa: E402
-import websockets  # noqa: E402
+from viewer_clients import hold_client  # noqa: E402
 
 from app.autosave import AutosaveConfig, Autosaver  # noqa: E402
 from app.mapping_thread import MappingController  # noqa: E402
@@ -48,21 +46,6 @@ from app.viewer import ViewerApp, ViewerConfig  # noqa: E402
 from opengs_fusion.edit import EditOp  # noqa: E402
 from opengs_fusion.map.hybrid import HybridMap  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
-
-
-def hold_client(port: int, stop: threading.Event) -> None:
-    """A browser stand-in: a websocket client on loopback that receives (and drops) the scene until ``stop``."""
-
-    async def run() -> None:
-        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None) as ws:
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), timeout=0.2)
-                except asyncio.TimeoutError:
-                    pass
-
-    asyncio.run(run())
 
 
 def map_bytes(hm: HybridMap) -> int:

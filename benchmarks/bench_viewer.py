@@ -32,6 +32,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import viser  # noqa: E402
 import websockets  # noqa: E402
+from viewer_clients import hold_client  # noqa: E402
 
 from app.mapping_thread import MappingController  # noqa: E402
 from app.query_panel import QueryRequest  # noqa: E402
@@ -99,19 +100,6 @@ def fast_config() -> MapperConfig:
                         iters_window=1, downsample=4)
 
 
-def _hold_client(port: int, stop: threading.Event) -> None:
-    async def run() -> None:
-        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None) as ws:
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), timeout=0.2)
-                except asyncio.TimeoutError:
-                    pass
-
-    asyncio.run(run())
-
-
 def loop_latencies(server: viser.ViserServer, while_fn, period: float = 0.02) -> list[float]:  # type: ignore[no-untyped-def]
     loop = server.get_event_loop()
     out: list[float] = []
@@ -148,7 +136,7 @@ def bench_app(light: bool = False) -> dict:
     ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), start_paused=True)
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0)).start()
     stop = threading.Event()
-    th = threading.Thread(target=_hold_client, args=(app.port, stop), daemon=True)
+    th = threading.Thread(target=hold_client, args=(app.port, stop), daemon=True)
     th.start()
     try:
         ctl.wait_for(lambda s: s.state == "paused", 60)

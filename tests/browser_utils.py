@@ -1,6 +1,6 @@
 """Helpers for the real-browser tests: headless Debian Chromium driven by playwright-python (no `playwright install`).
 
-Launch recipe from docs/VISER_NOTES.md: a persistent context in a fresh user-data dir, new headless mode, software
+Launch recipe from docs/viser_notes.md: a persistent context in a fresh user-data dir, new headless mode, software
 WebGL (SwiftShader), an 800x600 viewport.
 """
 
@@ -77,3 +77,12 @@ def canvas_variance(page: object) -> float:
     png = page.locator("canvas").first.screenshot()  # type: ignore[attr-defined]
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), np.float64)
     return float(img.var())
+
+
+def fast_mapper_config():  # type: ignore[no-untyped-def]
+    """A MapperConfig light enough for a browser test to map a small room in seconds (keyframe every 4 frames,
+    2 + 1 iterations)."""
+    from opengs_fusion.mapping.mapper import MapperConfig
+
+    return MapperConfig(keyframe_every=4, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=2,
+                        iters_window=1, downsample=4)

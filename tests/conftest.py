@@ -51,3 +51,15 @@ class TinyModelFolders(dict[str, Path]):
 def tiny_model_folders(tmp_path_factory: pytest.TempPathFactory) -> TinyModelFolders:
     """The tiny CLIP / SAM folders of tests/tiny_models.py, shared by the session, built lazily per model."""
     return TinyModelFolders(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """A real headless Chromium context (browser_utils.launch) in a fresh profile, one per test module."""
+    from browser_utils import launch
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        ctx = launch(p, tmp_path_factory.mktemp("chromium-profile"))
+        yield ctx
+        ctx.close()

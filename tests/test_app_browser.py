@@ -17,7 +17,7 @@ from browser_utils import (
     QUERY_INPUT,
     canvas_variance,
     chromium_available,
-    launch,
+    fast_mapper_config,
     node_names,
     node_position,
     wait_until,
@@ -28,7 +28,7 @@ from app.mapping_thread import MappingController
 from app.query_panel import QueryRequest
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
-from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.mapping.mapper import Mapper
 from opengs_fusion.query.engine import QueryResult
 
 pytestmark = [
@@ -44,22 +44,11 @@ def viewer():
     spec = SourceSpec(synthetic=dict(width=160, height=120, num_frames=40))
     src = open_frames(spec)
     ext = build_semantics("oracle", class_names_of(src))
-    cfg = MapperConfig(keyframe_every=4, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=2,
-                       iters_window=1, downsample=4)
+    cfg = fast_mapper_config()
     ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), start_paused=True, first_source=src)
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0, update_hz=2.0)).start()
     yield app
     app.stop()
-
-
-@pytest.fixture(scope="module")
-def browser(tmp_path_factory):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        ctx = launch(p, tmp_path_factory.mktemp("chromium-profile"))
-        yield ctx
-        ctx.close()
 
 
 @pytest.fixture(scope="module")

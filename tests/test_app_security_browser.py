@@ -15,14 +15,14 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 import viser
-from browser_utils import QUERY_INPUT, chromium_available, launch, node_names, wait_until
+from browser_utils import QUERY_INPUT, chromium_available, fast_mapper_config, node_names, wait_until
 
 from app.auth import AccessConfig
 from app.mapping_thread import MappingController
 from app.markup import escape_code
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
-from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.mapping.mapper import Mapper
 from opengs_fusion.query.judges.factory import MLLMSettings
 
 pytestmark = [
@@ -49,8 +49,7 @@ def viewer():
     spec = SourceSpec(synthetic=dict(width=160, height=120, num_frames=16))
     src = open_frames(spec)
     ext = build_semantics("oracle", class_names_of(src))
-    cfg = MapperConfig(keyframe_every=4, keyframe_translation=100.0, keyframe_rotation_deg=360.0, iters_new=2,
-                       iters_window=1, downsample=4)
+    cfg = fast_mapper_config()
     ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, ext), first_source=src)
     vcfg = ViewerConfig(port=0, update_hz=2.0, access=AccessConfig(token=TOKEN),
                         mllm=MLLMSettings(base_url=MLLM_URL, model="test-vlm", api_key_env=KEY_ENV))
@@ -58,16 +57,6 @@ def viewer():
     ctl.wait_for(lambda s: s.state == "done", 300)
     yield app
     app.stop()
-
-
-@pytest.fixture(scope="module")
-def browser(tmp_path_factory):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        ctx = launch(p, tmp_path_factory.mktemp("chromium-profile"))
-        yield ctx
-        ctx.close()
 
 
 @pytest.fixture(scope="module")

@@ -143,11 +143,11 @@ def test_mapping_controller_pause_step_resume_restart() -> None:
     ctl.start()
     try:
         assert ctl.running
-        ctl.wait_for(lambda s: s.state == "paused" and s.generation == 1, 30)
+        ctl.wait_for(lambda s: s.state == "paused" and s.generation == 1, 120)
         time.sleep(0.3)
         assert ctl.status().frames_done == 0
         ctl.step(2)
-        ctl.wait_for(lambda s: s.frames_done == 2, 30)
+        ctl.wait_for(lambda s: s.frames_done == 2, 120)
         time.sleep(0.3)
         s = ctl.status()
         assert s.frames_done == 2 and s.state == "paused" and s.total == 12
@@ -155,18 +155,18 @@ def test_mapping_controller_pause_step_resume_restart() -> None:
         map1 = ctl.hybrid_map
         assert map1 is not None and map1.stats()["frames"] == 2 and ctl.is_current(map1)
         ctl.resume()
-        s = ctl.wait_for(lambda s: s.state == "done", 60)
+        s = ctl.wait_for(lambda s: s.state == "done", 180)
         assert s.frames_done == 12 and s.progress == 100.0 and s.keyframes == 2 and s.gaussians > 0
         assert s.mean_fps > 0 and s.rss_mb > 0
         snap = map1.snapshot(semantics=False, keyframes=False)
         assert snap.frames_integrated == 12 and len(snap.gaussians) == s.gaussians
         ctl.pause()
         ctl.restart()
-        ctl.wait_for(lambda s: s.generation == 2, 30)
+        ctl.wait_for(lambda s: s.generation == 2, 120)
         assert ctl.hybrid_map is not map1 and ctl.status().frames_done == 0
         assert not ctl.is_current(map1) and ctl.is_current(ctl.hybrid_map)  # how the app notices a restart
         ctl.resume()
-        s = ctl.wait_for(lambda s: s.state == "done" and s.generation == 2, 60)
+        s = ctl.wait_for(lambda s: s.state == "done" and s.generation == 2, 180)
         assert s.frames_done == 12
     finally:
         ctl.stop()

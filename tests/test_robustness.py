@@ -267,7 +267,7 @@ def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(query_room,
     try:
         panel = qp.QueryPanel(server, lambda: hm, FakeTextEncoder(), QueryConfig(), lambda r: None)
         with MLLMServer([Scripted(401, "no")]) as srv:
-            monkeypatch.setattr(qp, "make_judge", lambda req: _judge(srv.base_url))
+            monkeypatch.setattr(qp, "make_judge", lambda req, *_: _judge(srv.base_url))
             assert panel.submit(qp.QueryRequest("chair", mode="adaptive"))
             assert panel.worker.wait(300)
         assert "401" in panel.status_md.content and panel.run_btn.disabled is False

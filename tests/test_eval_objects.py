@@ -128,6 +128,7 @@ def test_average_precision_of_boxes_rewards_ranking_the_true_object_first():
     # the wrong box ranked first: points (r, p) = (1, 1/2), (0, 0), (0, 1) with widths 0.5, 0.5, 0 -> 0.25
     assert average_precision(np.array([0.2, 0.9]), [good, bad], gt) == pytest.approx(0.25)
     assert average_precision(np.array([0.9]), [good], []) is None
+    assert average_precision(np.zeros(0), [], gt) == 0.0
     with pytest.raises(ValueError):
         average_precision(np.array([0.9, 0.1]), [good], gt)
 

@@ -235,6 +235,8 @@ def ranked_true_positives(confidences: np.ndarray, iou: np.ndarray, iou_threshol
         (order int64 [P] indices by descending confidence (stable), tp bool [P] in that order).
     """
     conf = np.asarray(confidences, dtype=np.float64).reshape(-1)
+    if conf.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, bool)
     iou = np.asarray(iou, dtype=np.float64).reshape(conf.shape[0], -1)
     order = np.argsort(-conf, kind="stable")
     taken = np.zeros(iou.shape[1], dtype=bool)

@@ -33,7 +33,8 @@ from opengs_fusion.eval.segmentation import PointLink, evaluate_predictions, lin
 from opengs_fusion.map.snapshot import MapSnapshot  # noqa: E402
 from opengs_fusion.map.tsdf import TSDFConfig  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
-from opengs_fusion.query import OfflineJudge, OracleJudge, QueryEngine  # noqa: E402
+from opengs_fusion.query import QueryEngine  # noqa: E402
+from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
 from opengs_fusion.query.judges.base import JudgeContext  # noqa: E402
 from opengs_fusion.query.similarity import cosine_similarity, minmax, normalized_embeddings  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402
@@ -118,7 +119,10 @@ def main() -> None:
     ap.add_argument("--iters-new", type=int, default=2)
     ap.add_argument("--iters-window", type=int, default=2)
     ap.add_argument("--no-ablation", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="room 0 only, 150 frames, no ablation (a before/after check)")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.frames, args.no_ablation = "0", 150, True
     cfg = dataclasses.replace(MapperConfig(), iters_new=args.iters_new, iters_window=args.iters_window)
 
     rows = []

@@ -1,4 +1,4 @@
-"""The online mapper: ``Mapper.step(frame)`` (paper Sec. III-C; DESIGN.md pipeline steps 2-6).
+"""The online mapper: ``Mapper.step(frame)`` (paper Sec. III-C; docs/design.md pipeline steps 2-6).
 
 Per frame: TSDF fusion. Per keyframe: 2D regions (when a semantic extractor is set), densification from the
 downsampled depth with G-ICP covariances, TSDF gating and overlap rejection, semantic fusion (eq. 4) of every gated
@@ -20,11 +20,12 @@ import numpy as np
 import torch
 
 from opengs_fusion.datasets.base import Frame
-from opengs_fusion.map.gaussians import AdamConfig
+from opengs_fusion.map.gaussians import AdamConfig, GaussianMap
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.snapshot import KeyframeInfo
-from opengs_fusion.map.tsdf import TSDFConfig
+from opengs_fusion.map.tsdf import TSDFConfig, VoxelLookup
 from opengs_fusion.mapping.densify import (
+    SampledPoints,
     backproject,
     count_in,
     gicp_covariances,
@@ -34,111 +35,74 @@ from opengs_fusion.mapping.densify import (
 )
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.render.api import Camera, RasterSettings
-from opengs_fusion.semantics.base import RegionExtractor
+from opengs_fusion.semantics.base import RegionExtractor, RegionSet
 
 log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
 class MapperConfig:
-    """Mapper settings.
+    """Mapper settings (the measurements behind the assumed defaults: docs/decisions.md, "Mapping").
 
     Attributes:
         tsdf: TSDF settings (paper: voxel 0.05 m, truncation 0.07 m).
         keyframe_every: a keyframe every N frames (paper: 10 on Replica-like data, 8 on ScanNet-like data).
-        keyframe_translation: also a keyframe when the camera moved this far (metres) since the last one
-            (assumption: 0.5; 0.3 made 57 instead of 36 keyframes on the synthetic room for +0.3 dB at 1.6x the
-            cost).
+        keyframe_translation: also a keyframe when the camera moved this far since the last one (metres;
+            assumption: 0.5; 0.3 gave +0.3 dB at 1.6x the cost).
         keyframe_rotation_deg: ... or turned this much (degrees; assumption: 30).
-        downsample: densify from every k-th pixel (DESIGN: 8-10; assumption: 4, which 320x240 input needs for
-            detail: 8 gave 29.0 dB vs 30.2 dB at 4 on the synthetic room).
-        knn: neighbours for the G-ICP covariance (10).
-        knn_radius: only neighbours within this many sampling footprints (z x stride / fx) shape a Gaussian
-            (assumption: 2.5; None = plain kNN as GS-ICP, whose far denser clouds rarely reach across a gap). At a
-            silhouette the nearest samples of a sparse grid may lie on the surface behind, and a plain kNN stretches
-            the foreground Gaussian across the depth gap. Measured on the synthetic room: +0.18 dB (32.32 vs
-            32.14), and 6.8 vs 8.6 cm depth L1 before any optimisation.
-        edge_step: sample every ``edge_step``-th pixel (instead of every ``downsample``-th) within a band around
-            depth discontinuities, so that silhouettes get smaller Gaussians (assumption: 2; None = off). A Gaussian
-            blends foreground and background depth over about its own width, and at 320x240 the depth edges
-            carried half of the depth error. Measured on the synthetic room (with the defaults below): depth L1
-            1.82 -> 1.48 cm and PSNR 32.11 -> 32.85 dB for 20 % more Gaussians; a stride of 1 gave 1.46 cm and
-            33.17 dB for 70 % more.
+        downsample: densify from every k-th pixel (docs/design.md: 8-10; assumption: 4, which 320x240 input needs
+            for detail).
+        knn: neighbours for the G-ICP covariance (GS-ICP: 10).
+        knn_radius: only neighbours within this many sampling footprints (z x stride / fx) shape a Gaussian, so a
+            silhouette Gaussian is not stretched across a depth gap (assumption: 2.5; None = plain kNN as GS-ICP).
+        edge_step: sample every ``edge_step``-th pixel within a band around depth discontinuities, so silhouettes
+            get smaller Gaussians (assumption: 2; None = off).
         edge_threshold: a jump between neighbouring pixels above this is a depth discontinuity (metres;
             assumption: 0.05 = one voxel).
         edge_band: half-width of that band in pixels (None = downsample // 2 + 1).
-        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; GS-ICP
-            samples far denser, and with our sampling stride the shrunk Gaussians leave 80 % of the pixels
-            uncovered: measured on the synthetic room, 60 frames, PSNR 17.6 dB with vs 29.0 dB without).
+        scale_shrink: divide the initial std-devs by max(2 z^1.5, 1) as GS-ICP does (assumption: off; with our
+            sparser sampling the shrunk Gaussians leave most pixels uncovered).
+        scale_factor: multiplies the initial std-devs after any shrink (assumption: 1.0 = as G-ICP gives them).
         min_scale: smallest initial std-dev, metres (assumption: 1 mm; the surface-normal axis is clamped to it).
         init_opacity: opacity of new Gaussians (paper: 0.5).
         tsdf_gating: gate new Gaussians by the TSDF (paper; ablation switch).
-        tsdf_trilinear: read the TSDF for gating and pruning by trilinear interpolation at the point instead of the
-            value at the nearest voxel centre (assumption: on; the nearest-voxel value is off by up to half a voxel
-            diagonal, which at 5 cm voxels rejected most points of thin or small objects: measured on the
-            synthetic room, the table kept Gaussians on 18 % of its surface with nearest-voxel values).
+        tsdf_trilinear: read the TSDF for gating and pruning by trilinear interpolation instead of the nearest voxel
+            centre (assumption: on; nearest-voxel values reject most points of thin or small objects).
         gamma: gate |phi| <= gamma, metres (assumption: 0.5 x truncation; None = that).
-        gate_snap: a candidate that fails |phi| <= gamma but has a TSDF zero crossing within one truncation along
-            its camera ray is moved onto that crossing instead of being dropped (assumption: on). The fused surface
-            is averaged over many frames; a point off it by more than gamma is most often sensor noise on a real
-            surface (the Kinect-like sigma is 4 cm at 5 m), and dropping it leaves a hole. Ghosts behind a surface
-            (farther than a truncation) and flying pixels in free space have no crossing near them and are still
-            dropped.
+        gate_snap: a candidate that fails the gate but has a TSDF zero crossing within one truncation along its
+            camera ray is moved onto it instead of dropped (assumption: on; such points are mostly sensor noise).
         w_min: gate on the voxel's TSDF weight >= w_min (assumption: 1, i.e. observed; the keyframe's own frame is
-            fused first, so a higher value would discard the first keyframe).
+            fused first).
         overlap_radius: reject a new Gaussian when an existing centre is this close (metres; assumption:
             0.02 = 0.4 voxel; None = voxel / 2).
         max_per_voxel: at most M Gaussians per voxel (assumption: 16).
         prune_theta: prune Gaussians in voxels whose TSDF < theta (assumption: -truncation / 2; None = that).
-        prune_min_opacity: prune below this opacity (DESIGN: 0.005; assumption: 0.1). A nearly transparent
-            Gaussian still blocks densification around it (overlap rejection), so the hole it leaves is never
-            refilled. Measured on the synthetic room (depth weight 1.0): 63.7k instead of 75.5k Gaussians, depth L1
-            1.89 -> 1.82 cm, PSNR 32.07 -> 32.11 dB.
+        prune_min_opacity: prune below this opacity (docs/design.md: 0.005; assumption: 0.1, so that a nearly
+            transparent Gaussian does not block densification of the hole it leaves).
         prune_max_scale: prune Gaussians whose largest std-dev exceeds this (metres; assumption: 0.3).
         iters_new: optimisation iterations on the new keyframe (assumption: 10).
-        iters_window: further iterations on random keyframes of the window (assumption: 24. On the synthetic room,
-            36 keyframes, with the other defaults: 10 + 24 gave 32.26 dB and 0.93 cm depth L1 vs 32.45 dB and
-            0.92 cm for 10 + 30, in 16 % less time; before ``edge_step`` and the depth weight, 10 + 30 gave 32.2 dB
-            vs 31.7 dB for 10 + 20).
-        window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, i.e. random
-            past keyframes as MonoGS does. Measured on the synthetic room, 57 keyframes: 32.0 dB with all vs 29.9 dB
-            with the last 12, whose older views drift as later iterations reshape shared Gaussians. Uniform draws
-            favour early keyframes, which hold most Gaussians; drawing the least-trained keyframe instead gave
-            26.7 dB vs 31.7 dB at 36 keyframes).
+        iters_window: further iterations on random keyframes of the window (assumption: 24; 30 gains 0.2 dB for
+            16 % more time).
+        window_size: the window is the last W keyframes; None = all keyframes so far (assumption: None, random past
+            keyframes as MonoGS; a short window lets older views drift).
         window_scale: the window iterations render at 1 / window_scale of the keyframe resolution against
-            block-averaged targets (assumption: 1 = full resolution; 2 makes those iterations about 3x cheaper but
-            cost 1.4 dB on the synthetic room: the coarse targets cannot teach the fine texture).
+            block-averaged targets (assumption: 1 = full resolution; 2 is 3x cheaper but costs 1.4 dB).
         adam: learning rates (GS-ICP's).
-        random_background: render each optimisation iteration over a random uniform background colour
-            (a training-only device of NeRF / 3DGS pipelines; assumption: off). With a fixed black background a dark
-            surface can be matched by a half-transparent one, and the missing opacity then shows as missing depth
-            in eq. (2). Measured on the synthetic room: mean alpha 0.987 -> 0.997 and depth L1 7.4 -> 6.0 cm, but
-            PSNR 32.15 -> 31.85 dB and the alpha-normalised depth error 4.8 -> 5.5 cm, hence off.
-        depth_mode: rendered depth used by the depth loss (``RasterSettings.depth_mode``): "center" = each
-            Gaussian contributes the camera z of its mean (paper eq. 2 as 3DGS-SLAM systems implement it);
-            "planar" = its depth at the pixel (the ray-space conditional mean, exact for flat splats on slanted
-            surfaces). Assumption: "planar". Measured on the synthetic room (300 frames, 320x240): depth L1
-            7.42 -> 4.70 cm (alpha-normalised 4.82 -> 2.26 cm) at the same PSNR (32.15 dB), for about 8 % more
-            rasteriser time. With ``random_background`` on top: 2.82 cm, but 31.86 dB.
-        loss_l1, loss_ssim, loss_depth, depth_div: the GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + w L1(depth / 10).
-            GS-ICP (and so the paper) uses w = 0.1; assumption: w = 5.0, i.e. 0.5 per metre of depth error against
-            1.0 for the colour terms (SplaTAM weighs metric depth 1.0 against colour 0.5). With 0.1 nothing holds
-            the opacity up: the colour loss matches a partly covered surface with brighter colours, the map renders
-            a mean alpha of 0.987, and the depth of eq. (2) then misses (1 - alpha) z. Measured on the synthetic
-            room with the other defaults (10 + 30 iterations): w = 0.1 -> 4.27 cm at 33.01 dB (mean alpha 0.987),
-            1.0 -> 1.48 cm at 32.85 dB, 3.0 -> 1.01 cm at 32.58 dB, 5.0 -> 0.92
-            cm at 32.45 dB (mean alpha 0.9994).
+        random_background: render each optimisation iteration over a random background colour (assumption: off;
+            it raises opacity but costs PSNR and normalised depth error).
+        depth_mode: rendered depth of the depth loss (``RasterSettings.depth_mode``): "center" = camera z of each
+            mean (paper eq. 2 as 3DGS-SLAM systems implement it), "planar" = each splat's depth at the pixel
+            (assumption: "planar"; lower depth error at the same PSNR).
+        loss_l1, loss_ssim, loss_depth, depth_div: the GS-ICP loss 0.8 L1 + 0.2 (1-SSIM) + w L1(depth / 10)
+            (paper / GS-ICP: w = 0.1; assumption: w = 5.0, which holds the opacity up so eq. 2 depth is right).
         loss_alpha: weight of an extra opacity term, the mean of (1 - alpha) over pixels with depth (not in the
-            paper; assumption: 0 = off). Measured on the synthetic room with planar depth, w = 0.1 and neither
-            ``knn_radius`` nor ``edge_step``: 0.1 gives mean alpha
-            0.9965 and depth L1 3.04 cm at 32.01 dB (vs 0.9872, 4.70 cm, 32.15 dB). For comparison, raising the
-            paper's depth weight tenfold (``loss_depth`` 1.0) gives 1.92 cm at 31.98 dB.
-        render_backend: rasteriser backend ("auto", "cpp", "torch", "gsplat").
+            paper; assumption: 0 = off).
+        render_backend: rasteriser backend ("auto" = gsplat on CUDA, the C++ one on CPU, torch as fallback).
         semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
         refine_iterations: iterations of the optional global refinement over all keyframes after the last frame
-            (paper follows MonoGS/GSFusion; 0 = off).
-        seed: seed of the keyframe sampling (determinism, resumable).
-        device: torch device for the Gaussians.
+            (paper follows MonoGS/GSFusion; assumption: 0 = off).
+        seed: seed of the keyframe sampling (0; determinism, resumable runs).
+        device: torch device for the Gaussians ("cpu"; "cuda" where available).
     """
 
     tsdf: TSDFConfig = dataclasses.field(default_factory=TSDFConfig)
@@ -248,7 +212,6 @@ class Mapper:
         self.frames_seen = 0
         self._last_kf_pose: np.ndarray | None = None
         self._since_kf = 0
-        self._backend: str | None = None
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
 
@@ -282,104 +245,126 @@ class Mapper:
         return bool(np.linalg.norm(d) > c.keyframe_translation or ang > c.keyframe_rotation_deg)
 
     def _keyframe(self, frame: Frame, info: StepInfo) -> None:
-        c = self.config
-        m = self.map
+        """Paper Sec. III-C on a keyframe: densify from its depth, TSDF gate, semantic fusion (eq. 4), add
+        Gaussians, optimise on the new keyframe then the window, prune."""
         t = time.perf_counter()
         regions = self.semantics.extract(frame) if self.semantics is not None else None
         info.seconds["semantics"] = time.perf_counter() - t
-        kf = KeyframeInfo(
-            frame_index=frame.index,
-            T_wc=frame.T_wc.copy(),
-            K=frame.K.copy(),
-            width=frame.width,
-            height=frame.height,
-            depth=frame.depth.copy(),
-            region_labels=None if regions is None else regions.label_map,
-            region_embeddings=None if regions is None else regions.embeddings,
-            region_confidences=None if regions is None else regions.confidences,
-            rgb=frame.rgb.copy(),
-        )
-        kf_index = m.add_keyframe(kf)
+        kf_index = self.map.add_keyframe(_keyframe_record(frame, regions))
 
         t = time.perf_counter()
-        pts = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample, edge_step=c.edge_step,
-                          edge_threshold=c.edge_threshold, edge_band=c.edge_band)
-        look = m.tsdf.lookup(pts.points, interpolate=c.tsdf_trilinear)
-        gate = np.ones(len(pts), bool)
-        if c.tsdf_gating:
-            gate = (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
-        # Semantic fusion: every gated point of the regular grid carries its pixel's region embedding (eq. 4);
-        # the extra edge samples sit on silhouettes, where a region's pixels are the least reliable.
+        pts = self._densify_samples(frame)
+        look, gate = self._tsdf_gate(pts.points)
         if regions is not None:
-            on_grid = _on_grid(pts.v, pts.u, c.downsample)
-            sp = pts.select(on_grid)
-            sgate = gate[on_grid]
-            if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
-                sp = backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.semantic_downsample)
-                sl = m.tsdf.lookup(sp.points, interpolate=c.tsdf_trilinear)
-                sgate = (
-                    (np.abs(sl.tsdf) <= c.gamma_m) & (sl.weight >= c.w_min) if c.tsdf_gating else np.ones(len(sp), bool)
-                )
-            ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
-            vox = m.voxel_ids(sp.points[sgate][ok])
-            m.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
-            info.semantic_points = int(ok.sum())
-        # Points that fail the gate but lie near the fused surface are moved onto it (after semantic fusion, which
-        # reads the measured points only).
-        if c.tsdf_gating and c.gate_snap:
-            off = np.flatnonzero(~gate & (look.weight >= c.w_min))
-            if off.size:
-                snapped, ok = snap_to_surface(functools.partial(m.tsdf.lookup, interpolate=c.tsdf_trilinear),
-                                              pts.points[off], frame.T_wc[:3, 3], c.tsdf.truncation,
-                                              c.tsdf.voxel_size / 5, c.w_min)
-                idx = off[ok]
-                pts.points[idx] = snapped[ok]
-                pts.z[idx] = ((snapped[ok] - frame.T_wc[:3, 3]) @ frame.T_wc[:3, :3])[:, 2].astype(np.float32)
-                gate[idx] = True
-                info.snapped = int(idx.size)
+            info.semantic_points = self._fuse_semantics(frame, regions, pts, gate)
+        info.snapped = self._snap_to_surface(frame, pts, look, gate)
         info.rejected_gate = int((~gate).sum())
-        cand = pts.select(gate)
-        # G-ICP shapes from the neighbours among all sampled points of the frame (denser support than the gate).
-        near: dict = {}  # the footprint-limited neighbourhood (knn_radius), or a plain kNN
-        if c.knn_radius is not None:
-            near = {"footprint": pts.footprint(frame.K[0, 0]), "radius": c.knn_radius,
-                    "camera_center": frame.T_wc[:3, 3]}
-        R_all, s_all = gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
-                                        factor=c.scale_factor, **near)
-        R_c, s_c = R_all[gate], s_all[gate]
-        with m.lock:
-            existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
-            existing_vox = m.gaussians.voxel_ids.cpu().numpy()
-        free = overlap_mask(cand.points, existing, c.overlap_m)
-        vox = m.voxel_ids(cand.points)
-        keep = free & per_voxel_cap(vox, count_in(existing_vox, vox), c.max_per_voxel)
-        info.rejected_overlap = int((~keep).sum())
-        if keep.any():
-            quats = _rotmats_to_quats(R_c[keep])
-            with m.mutate():
-                m.gaussians.add(
-                    means=cand.points[keep].astype(np.float32),
-                    quats=quats,
-                    scales=s_c[keep],
-                    opacities=np.full(int(keep.sum()), c.init_opacity, np.float32),
-                    colors=cand.colors[keep],
-                    voxel_ids=vox[keep],
-                    keyframe=kf_index,
-                )
-        info.added = int(keep.sum())
+        info.added, info.rejected_overlap = self._add_gaussians(frame, pts, gate, kf_index)
         info.seconds["densify"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        first = 0 if c.window_size is None else max(0, len(m.keyframes) - c.window_size)
-        window = list(range(first, len(m.keyframes)))
-        schedule = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
-        scales = [1] * c.iters_new + [c.window_scale] * c.iters_window
-        info.loss = self.optimise(schedule, scales)
+        info.loss = self.optimise(*self._schedule(kf_index))
         info.seconds["optimise"] = time.perf_counter() - t
 
         t = time.perf_counter()
         info.pruned = self.prune()
         info.seconds["prune"] = time.perf_counter() - t
+
+    def _densify_samples(self, frame: Frame, step: int | None = None) -> SampledPoints:
+        """Back-project every ``step``-th pixel of the keyframe's depth (default ``downsample``, plus the finer
+        ``edge_step`` samples along depth discontinuities) to world points."""
+        c = self.config
+        if step is not None:
+            return backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, step)
+        return backproject(frame.depth, frame.rgb, frame.K, frame.T_wc, c.downsample, edge_step=c.edge_step,
+                           edge_threshold=c.edge_threshold, edge_band=c.edge_band)
+
+    def _tsdf_gate(self, points: np.ndarray) -> tuple[VoxelLookup, np.ndarray]:
+        """The TSDF gate: (lookup at ``points`` (float [P, 3], world metres), bool [P] |phi| <= gamma and weight >=
+        w_min; all True when gating is off)."""
+        c = self.config
+        look = self.map.lookup(points, interpolate=c.tsdf_trilinear)
+        if not c.tsdf_gating:
+            return look, np.ones(len(points), bool)
+        return look, (np.abs(look.tsdf) <= c.gamma_m) & (look.weight >= c.w_min)
+
+    def _fuse_semantics(self, frame: Frame, regions: RegionSet, pts: SampledPoints, gate: np.ndarray) -> int:
+        """Eq. (4): every gated point of the regular grid carries its pixel's region embedding into its voxel (the
+        extra edge samples sit on silhouettes, where a region's pixels are the least reliable). Returns the number
+        of points fused."""
+        c = self.config
+        on_grid = _on_grid(pts.v, pts.u, c.downsample)
+        sp, sgate = pts.select(on_grid), gate[on_grid]
+        if c.semantic_downsample is not None and c.semantic_downsample != c.downsample:
+            sp = self._densify_samples(frame, c.semantic_downsample)
+            sgate = self._tsdf_gate(sp.points)[1]
+        ok, rows = regions.pixel_regions(sp.v[sgate], sp.u[sgate])
+        vox = self.map.voxel_ids(sp.points[sgate][ok])
+        self.map.fuse_region_semantics(vox, rows, regions.confidences[rows], regions.embeddings)
+        return int(ok.sum())
+
+    def _snap_to_surface(self, frame: Frame, pts: SampledPoints, look: VoxelLookup, gate: np.ndarray) -> int:
+        """Move observed points that fail the gate onto a TSDF zero crossing within one truncation along their
+        camera ray (``gate_snap``; after semantic fusion, which reads the measured points only). Updates ``pts``
+        (points, z) and ``gate`` in place; returns the number snapped."""
+        c = self.config
+        if not (c.tsdf_gating and c.gate_snap):
+            return 0
+        off = np.flatnonzero(~gate & (look.weight >= c.w_min))
+        if not off.size:
+            return 0
+        snapped, ok = snap_to_surface(functools.partial(self.map.lookup, interpolate=c.tsdf_trilinear),
+                                      pts.points[off], frame.T_wc[:3, 3], c.tsdf.truncation, c.tsdf.voxel_size / 5,
+                                      c.w_min)
+        idx = off[ok]
+        pts.points[idx] = snapped[ok]
+        pts.z[idx] = ((snapped[ok] - frame.T_wc[:3, 3]) @ frame.T_wc[:3, :3])[:, 2].astype(np.float32)
+        gate[idx] = True
+        return int(idx.size)
+
+    def _add_gaussians(self, frame: Frame, pts: SampledPoints, gate: np.ndarray, kf_index: int) -> tuple[int, int]:
+        """Add a Gaussian for each gated point that no existing centre overlaps and whose voxel is not full, shaped
+        by its G-ICP covariance. Returns (added, rejected by overlap or the per-voxel cap)."""
+        c = self.config
+        cand = pts.select(gate)
+        R, s = self._gicp_shapes(frame, pts)
+        with self.map.read() as m:
+            existing = m.gaussians.means.detach().cpu().numpy().astype(np.float64)
+            existing_vox = m.gaussians.voxel_ids.cpu().numpy()
+        vox = self.map.voxel_ids(cand.points)
+        keep = overlap_mask(cand.points, existing, c.overlap_m)
+        keep &= per_voxel_cap(vox, count_in(existing_vox, vox), c.max_per_voxel)
+        if keep.any():
+            self.map.add_gaussians(
+                means=cand.points[keep].astype(np.float32),
+                quats=_rotmats_to_quats(R[gate][keep]),
+                scales=s[gate][keep],
+                opacities=np.full(int(keep.sum()), c.init_opacity, np.float32),
+                colors=cand.colors[keep],
+                voxel_ids=vox[keep],
+                keyframe=kf_index,
+            )
+        return int(keep.sum()), int((~keep).sum())
+
+    def _gicp_shapes(self, frame: Frame, pts: SampledPoints) -> tuple[np.ndarray, np.ndarray]:
+        """G-ICP (rotations [P, 3, 3], std-devs [P, 3] metres) of all sampled points, from their neighbours among
+        all of them (denser support than the gate), footprint-limited when ``knn_radius`` is set."""
+        c = self.config
+        near: dict = {}
+        if c.knn_radius is not None:
+            near = {"footprint": pts.footprint(frame.K[0, 0]), "radius": c.knn_radius,
+                    "camera_center": frame.T_wc[:3, 3]}
+        return gicp_covariances(pts.points, pts.z, c.knn, shrink=c.scale_shrink, min_scale=c.min_scale,
+                                factor=c.scale_factor, **near)
+
+    def _schedule(self, kf_index: int) -> tuple[list[int], list[int]]:
+        """(keyframe, render scale) per iteration: ``iters_new`` on the new keyframe at full resolution, then
+        ``iters_window`` on random keyframes of the window at 1 / ``window_scale``."""
+        c = self.config
+        n = len(self.map.keyframes)
+        window = list(range(0 if c.window_size is None else max(0, n - c.window_size), n))
+        keyframes = [kf_index] * c.iters_new + [int(self.rng.choice(window)) for _ in range(c.iters_window)]
+        return keyframes, [1] * c.iters_new + [c.window_scale] * c.iters_window
 
     # ------------------------------------------------------------------------------------------------------------
     def optimise(self, keyframe_indices: list[int], scales: list[int] | None = None) -> float:
@@ -400,8 +385,7 @@ class Mapper:
             with m.mutate():
                 if len(m.gaussians) == 0:
                     return loss_v
-                m.gaussians.leaf_params()
-                a = m.gaussians.activated()
+                a = m.trainable_gaussians()
                 settings = base_settings
                 if c.random_background:
                     settings = dataclasses.replace(settings, background=tuple(float(x) for x in self.rng.random(3)))
@@ -419,7 +403,7 @@ class Mapper:
                                 self.skipped_iterations)
                     continue
                 loss.backward()
-                m.gaussians.adam_step(c.adam)
+                m.adam_step(c.adam)
                 loss_v = float(loss.detach())
         return loss_v
 
@@ -432,7 +416,8 @@ class Mapper:
             return hit
         from opengs_fusion.render.rasterize import camera_from
 
-        kf = self.map.keyframes[k]
+        with self.map.read() as m:
+            kf = m.keyframes[k]
         rgb = kf.rgb.astype(np.float32) / 255.0
         if scale == 1:
             out = (camera_from(kf.K, kf.T_wc, kf.width, kf.height), torch.from_numpy(rgb),
@@ -445,28 +430,19 @@ class Mapper:
         return out
 
     def prune(self) -> int:
-        """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent or oversized."""
+        """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent, oversized or non-finite."""
         c = self.config
-        m = self.map
-        with m.mutate():
-            g = m.gaussians
-            if len(g) == 0:
+        with self.map.mutate() as m:
+            if len(m.gaussians) == 0:
                 return 0
-            with torch.no_grad():
-                means = g.means.detach().cpu().numpy()
-                op = torch.sigmoid(g.params["opacity_logits"]).cpu().numpy()
-                smax = torch.exp(g.params["log_scales"]).max(-1).values.cpu().numpy()
-            finite = np.ones(len(g), bool)
-            with torch.no_grad():
-                for v in g.params.values():
-                    finite &= torch.isfinite(v.detach().reshape(len(g), -1)).all(1).cpu().numpy()
+            means, opacity, max_scale, finite = _prune_inputs(m.gaussians)
             if not finite.all():
                 log.warning("pruning %d Gaussians with non-finite parameters", int((~finite).sum()))
                 means = np.where(finite[:, None], means, 0.0)
-            look = m.tsdf.lookup(means, interpolate=c.tsdf_trilinear)
+            look = m.lookup(means, interpolate=c.tsdf_trilinear)
             behind = look.observed & (look.tsdf < c.theta_m)
-            bad = behind | (op < c.prune_min_opacity) | (smax > c.prune_max_scale) | ~finite
-            return g.keep(torch.from_numpy(~bad))
+            bad = behind | (opacity < c.prune_min_opacity) | (max_scale > c.prune_max_scale) | ~finite
+            return m.keep_gaussians(~bad)
 
     def refine(self, iterations: int | None = None) -> float:
         """Global refinement over all keyframes after the last frame (random keyframe per iteration)."""
@@ -523,6 +499,37 @@ def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: i
     K2[0, 2] = (K2[0, 2] + 0.5) / s - 0.5
     K2[1, 2] = (K2[1, 2] + 0.5) / s - 0.5
     return K2, np.ascontiguousarray(c), np.ascontiguousarray(dm)
+
+
+def _keyframe_record(frame: Frame, regions: RegionSet | None) -> KeyframeInfo:
+    """The stored keyframe: copies of the frame's pose (camera-to-world), intrinsics, rgb and depth, and its
+    2D regions (label map, embeddings, confidences) when a semantic extractor gave them."""
+    return KeyframeInfo(
+        frame_index=frame.index,
+        T_wc=frame.T_wc.copy(),
+        K=frame.K.copy(),
+        width=frame.width,
+        height=frame.height,
+        depth=frame.depth.copy(),
+        region_labels=None if regions is None else regions.label_map,
+        region_embeddings=None if regions is None else regions.embeddings,
+        region_confidences=None if regions is None else regions.confidences,
+        rgb=frame.rgb.copy(),
+    )
+
+
+def _prune_inputs(g: GaussianMap) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per Gaussian (call under the map lock): centres float32 [N, 3] (world metres), opacities float32 [N],
+    largest std-dev float32 [N] (metres), and bool [N] whether every raw parameter is finite."""
+    with torch.no_grad():
+        a = g.activated()
+        means = a["means"].detach().cpu().numpy()
+        opacity = a["opacities"].cpu().numpy()
+        max_scale = a["scales"].max(-1).values.cpu().numpy()
+        finite = np.ones(len(g), bool)
+        for v in g.params.values():
+            finite &= torch.isfinite(v.detach().reshape(len(g), -1)).all(1).cpu().numpy()
+    return means, opacity, max_scale, finite
 
 
 def _on_grid(v: np.ndarray, u: np.ndarray, step: int) -> np.ndarray:

@@ -44,7 +44,8 @@ from opengs_fusion.eval.objects import (  # noqa: E402
 )
 from opengs_fusion.map.snapshot import MapSnapshot  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
-from opengs_fusion.query import OfflineJudge, OracleJudge, QueryEngine, QueryObject  # noqa: E402
+from opengs_fusion.query import QueryEngine, QueryObject  # noqa: E402
+from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
 from opengs_fusion.query.judges.base import JudgeContext  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402
 

@@ -59,7 +59,8 @@ def test_engine_fixed_finds_both_bins_and_topk(query_room: tuple[MapSnapshot, di
         assert np.all(np.isin(gt["instance"][rows], [1, 2]))
         np.testing.assert_array_equal(o.gaussian_ids, snap.gaussians.ids[rows])
         j = o.to_json()
-        assert set(j) == {"id", "query", "center", "size", "rotation_rpy", "num_gaussians", "threshold", "score"}
+        assert set(j) == {"id", "query", "center", "size", "rotation_rpy", "num_gaussians", "threshold", "score",
+                          "confidence"}
     assert res.similarity.shape == (len(snap.semantics),) and res.gaussian_similarity.shape == (len(snap.gaussians),)
     # a low fixed threshold spills onto the floor around the bins: the ambiguity adaptive thresholding fixes
     low = eng.query(snap, "bin", mode="fixed", threshold=0.5)

@@ -20,8 +20,10 @@ from opengs_fusion.query.adaptive import (
     run_adaptive,
 )
 from opengs_fusion.query.clustering import dbscan_clusters
+from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
+from opengs_fusion.query.relevance import REASON_JUDGE, REASON_NONE, RelevanceConfig, floor_for, relevance_reason
 from opengs_fusion.query.similarity import (
     cosine_similarity,
     gaussian_similarity,
@@ -55,6 +57,8 @@ class QueryConfig:
         min_object_gaussians: objects with fewer Gaussians are dropped (assumption: 10 = DBSCAN min_samples).
         adaptive: the adaptive-threshold settings (its DBSCAN parameters also split fixed/top-k selections
             into objects).
+        relevance: the "not in this map" test, run in every mode before any clustering (``query.relevance``).
+        instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
     """
 
     fixed_threshold: float = 0.6
@@ -62,6 +66,8 @@ class QueryConfig:
     box_mode: str = "gravity"
     min_object_gaussians: int = 10
     adaptive: AdaptiveConfig = dataclasses.field(default_factory=AdaptiveConfig)
+    relevance: RelevanceConfig = dataclasses.field(default_factory=RelevanceConfig)
+    instances: InstanceConfig = dataclasses.field(default_factory=InstanceConfig)
 
 
 @dataclasses.dataclass
@@ -71,7 +77,8 @@ class QueryResult:
     Attributes:
         query: the text.
         mode: "adaptive", "fixed" or "topk".
-        objects: found objects (largest seed cluster first in adaptive mode, largest first otherwise).
+        objects: found objects (highest confidence first in adaptive mode, largest first otherwise); empty when
+            the query is not in the map (then ``reason`` says why).
         similarity: float32 [V] normalised similarity per semantic voxel, aligned with
             ``snapshot.semantics.voxel_ids`` (the viewer's heatmap).
         gaussian_similarity: float32 [N] per Gaussian (row order of ``snapshot.gaussians``; 0 without embedding).
@@ -79,6 +86,8 @@ class QueryResult:
         judge_calls: number of judge decisions.
         judge_fallbacks: how many of them were fallbacks.
         snapshot_version: version of the snapshot queried.
+        reason: "" when objects were found; else one line on why none was ("best raw similarity 0.62 is below
+            the relevance floor 0.71", the judge rejected every candidate, ...), for "no <query> found: <reason>".
     """
 
     query: str
@@ -90,12 +99,14 @@ class QueryResult:
     judge_calls: int = 0
     judge_fallbacks: int = 0
     snapshot_version: int = -1
+    reason: str = ""
 
     def to_json(self) -> dict:
         return {
             "query": self.query,
             "mode": self.mode,
             "objects": [o.to_json() for o in self.objects],
+            "reason": self.reason,
             "timings": {k: float(v) for k, v in self.timings.items()},
             "judge_calls": int(self.judge_calls),
             "judge_fallbacks": int(self.judge_fallbacks),
@@ -123,6 +134,7 @@ class QueryEngine:
         self.config = config or QueryConfig()
         self._lock = threading.Lock()
         self._cache: tuple[object, object, object, np.ndarray, np.ndarray] | None = None
+        self._negatives: np.ndarray | None = None
 
     def _prepared(self, snapshot: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
         sem, g = snapshot.semantics, snapshot.gaussians
@@ -144,9 +156,26 @@ class QueryEngine:
     def _similarity_to(self, snapshot: MapSnapshot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(voxel similarity float32 [V], Gaussian similarity float32 [N]) of a normalised query embedding: cosine,
         min-max normalised over the map's voxels; each Gaussian reads its semantic voxel (0 without one)."""
+        vsim, gsim, _ = self._similarities(snapshot, q)
+        return vsim, gsim
+
+    def _similarities(self, snapshot: MapSnapshot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(normalised voxel similarity float32 [V], Gaussian similarity float32 [N], raw cosine float32 [V])."""
         unit, rows = self._prepared(snapshot)
-        vsim = minmax(cosine_similarity(unit, q))
-        return vsim, gaussian_similarity(vsim, rows)
+        raw = cosine_similarity(unit, q)
+        vsim = minmax(raw)
+        return vsim, gaussian_similarity(vsim, rows), raw
+
+    def _relevance(self, snapshot: MapSnapshot, raw: np.ndarray) -> str:
+        """"" when the query may be in the map, else the reason (``query.relevance``)."""
+        cfg = self.config.relevance
+        neg = None
+        if cfg.negative_margin is not None and cfg.negatives:
+            if self._negatives is None:
+                self._negatives = np.stack([self._encode(t) for t in cfg.negatives])
+            unit, _ = self._prepared(snapshot)
+            neg = np.stack([cosine_similarity(unit, n) for n in self._negatives], axis=1)
+        return relevance_reason(raw, neg, cfg, floor_for(cfg, self.text_encoder))
 
     def _encode(self, text: str) -> np.ndarray:
         emb = np.asarray(self.text_encoder.encode_text([text]), dtype=np.float32)
@@ -155,7 +184,8 @@ class QueryEngine:
         return l2_normalize(emb[0])
 
     def _make_object(
-        self, oid: int, text: str, snapshot: MapSnapshot, idx: np.ndarray, gsim: np.ndarray, thr: float, source: str
+        self, oid: int, text: str, snapshot: MapSnapshot, idx: np.ndarray, gsim: np.ndarray, thr: float, source: str,
+        agreement: float | None = None,
     ) -> QueryObject:
         g = snapshot.gaussians
         idx = np.sort(np.asarray(idx, dtype=np.int64))
@@ -169,6 +199,7 @@ class QueryEngine:
             threshold=float(thr),
             threshold_source=source,
             gaussian_index=idx,
+            confidence=confidence(float(gsim[idx].mean()), agreement),
         )
 
     def query(
@@ -203,15 +234,25 @@ class QueryEngine:
         with _stopwatch(timings, "encode_ms"):
             q = self._encode(text)
         with _stopwatch(timings, "similarity_ms"):
-            vsim, gsim = self._similarity_to(snapshot, q)
+            vsim, gsim, raw = self._similarities(snapshot, q)
+        with _stopwatch(timings, "relevance_ms"):
+            reason = self._relevance(snapshot, raw)
         if is_cancelled(cancel):
             raise QueryCancelled("query cancelled")
         calls = fallbacks = 0
+        objects: list[QueryObject] = []
+        if reason:
+            timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+            return QueryResult(text, mode, objects, vsim, gsim, timings, snapshot_version=snapshot.version,
+                               reason=reason)
         if mode == "adaptive":
             out = run_adaptive(snapshot, gsim, text, q, self.judge, self.config.adaptive, on_progress, cancel)
             timings.update(out.timings)
             calls, fallbacks = out.judge_calls, out.judge_fallbacks
-            objects = self._adaptive_objects(snapshot, text, gsim, out)
+            with _stopwatch(timings, "instances_ms"):
+                objects = self._adaptive_objects(snapshot, text, gsim, out, q)
+            if not objects and any(r.rejected for r in out.clusters):
+                reason = REASON_JUDGE
         else:
             sel, thr, source = self._selection(mode, gsim, threshold, k)
             with _stopwatch(timings, "clustering_ms"):
@@ -227,6 +268,7 @@ class QueryEngine:
             judge_calls=calls,
             judge_fallbacks=fallbacks,
             snapshot_version=snapshot.version,
+            reason="" if objects else (reason or REASON_NONE),
         )
 
     def _checked_text(self, snapshot: MapSnapshot, text: str, mode: str) -> str:
@@ -246,14 +288,23 @@ class QueryEngine:
         return text
 
     def _adaptive_objects(
-        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome
+        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome, q: np.ndarray
     ) -> list[QueryObject]:
-        """One object per adaptive cluster that was kept and has at least ``min_object_gaussians`` Gaussians."""
+        """The adaptive clusters that were kept and have at least ``min_object_gaussians`` Gaussians, through the
+        instance stage (``query.instances``: weak ones dropped, stacked parts of one instance merged), highest
+        confidence first."""
         n_min = self.config.min_object_gaussians
-        kept = [r for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
-        return [
-            self._make_object(i, text, snapshot, r.indices, gsim, r.threshold, r.source) for i, r in enumerate(kept)
-        ]
+        cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()))
+                 for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
+        unit, rows = self._prepared(snapshot)
+        means = np.asarray(snapshot.gaussians.means, np.float64)
+        cands = instances(cands, means, gsim, rows, unit, q, self.config.instances, snapshot.voxel_size)
+        objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)
+                for c in cands]
+        objs.sort(key=lambda o: -o.confidence)
+        for i, o in enumerate(objs):
+            o.id = i
+        return objs
 
     def _selection(
         self, mode: str, gsim: np.ndarray, threshold: float | None, k: int | None

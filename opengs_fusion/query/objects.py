@@ -168,6 +168,9 @@ class QueryObject:
         threshold_source: "fixed", "topk", "adaptive" or "adaptive-fallback" (no usable view / every judge
             decision was a fallback, so ``AdaptiveConfig.fallback_threshold`` was used).
         gaussian_index: int64 [n] row indices into the snapshot's GaussianArrays (valid for that snapshot only).
+        confidence: how sure the query is that this is the queried object, in [0, 1] (what AP ranks and the viewer
+            sorts by): the score times the judge's agreement in adaptive mode (``query.instances.confidence``),
+            the score otherwise.
     """
 
     id: int
@@ -179,9 +182,10 @@ class QueryObject:
     threshold: float
     threshold_source: str
     gaussian_index: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    confidence: float = 0.0
 
     def to_json(self) -> dict:
-        """JSON-ready dict: id, query, center, size, rotation_rpy, num_gaussians, threshold, score."""
+        """JSON-ready dict: id, query, center, size, rotation_rpy, num_gaussians, threshold, score, confidence."""
         return {
             "id": int(self.id),
             "query": self.query,
@@ -191,4 +195,5 @@ class QueryObject:
             "num_gaussians": int(self.gaussian_ids.shape[0]),
             "threshold": float(self.threshold),
             "score": float(self.score),
+            "confidence": float(self.confidence),
         }

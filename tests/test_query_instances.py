@@ -1,0 +1,156 @@
+"""One instance -> one object, nothing when nothing is there (issue 14), on hand-built rooms with the real engine,
+offline judge and instance stage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hand_room import grid_box, intrinsics, look_at, zbuffer
+
+from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
+from opengs_fusion.map.voxels import voxel_ids
+from opengs_fusion.query import QueryConfig, QueryEngine
+from opengs_fusion.query.instances import Candidate, InstanceConfig, instances
+from opengs_fusion.query.judges import OfflineJudge
+from opengs_fusion.query.relevance import RelevanceConfig
+from opengs_fusion.query.similarity import normalized_embeddings, voxel_lookup
+
+VOXEL = 0.05
+D = 8
+AXIS = {"floor": 0, "sofa": 1, "chair": 2, "bin": 3}
+
+
+def class_vec(name: str) -> np.ndarray:
+    v = np.zeros(D, np.float32)
+    v[AXIS[name]] = 1.0
+    v[7] = 0.3
+    return v / np.linalg.norm(v)
+
+
+class RoomEncoder:
+    """Words -> fixed vectors; "couch" is a synonym of "sofa"; unknown words get an unrelated vector."""
+
+    dim = D
+    WORDS = {"sofa": "sofa", "couch": "sofa", "chair": "chair", "chairs": "chair", "bin": "bin", "floor": "floor"}
+
+    def encode_text(self, texts: list[str]) -> np.ndarray:
+        out = []
+        for t in texts:
+            name = self.WORDS.get(t.strip().lower())
+            v = class_vec(name) if name else np.eye(D, dtype=np.float32)[6]
+            out.append(v)
+        return np.stack(out).astype(np.float32)
+
+
+def build_room(parts: list[tuple[str, np.ndarray]], n_views: int = 8) -> tuple[MapSnapshot, np.ndarray]:
+    """Snapshot of a floor plus ``parts`` = (class name, points) per instance (instance id = index + 1), with
+    keyframes on a circle carrying depth and instance regions. Returns (snapshot, int64 [N] instance per
+    Gaussian, 0 = floor)."""
+    rng = np.random.default_rng(0)
+    floor = grid_box(np.zeros(3), (5.0, 5.0, 0.001), 0.04)
+    means = np.concatenate([floor] + [p for _, p in parts]).astype(np.float32)
+    inst = np.concatenate([np.zeros(len(floor))] + [np.full(len(p), k + 1) for k, (_, p) in enumerate(parts)])
+    inst = inst.astype(np.int64)
+    names = ["floor"] + [n for n, _ in parts]
+    n = len(means)
+    vid = voxel_ids(means, VOXEL)
+    g = GaussianArrays(ids=np.arange(n, dtype=np.int64), means=means,
+                       quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
+                       scales=np.full((n, 3), 0.02, np.float32), opacities=np.full(n, 0.9, np.float32),
+                       colors=np.full((n, 3), 0.5, np.float32), voxel_ids=vid, keyframes=np.zeros(n, np.int32))
+    uv, inv = np.unique(vid, return_inverse=True)
+    vox_inst = np.zeros(len(uv), np.int64)
+    np.maximum.at(vox_inst, inv, inst)
+    emb = np.stack([class_vec(names[k]) for k in vox_inst]) + rng.normal(0, 0.02, (len(uv), D))
+    sem = SemanticArrays(uv, emb.astype(np.float16), np.ones(len(uv), np.float32))
+    w, h = 160, 120
+    K = intrinsics(w, h, 0.55 * w)
+    region_emb = np.stack([class_vec(nm) for nm in names]).astype(np.float16)
+    kfs = []
+    for j in range(n_views):
+        a = 2 * np.pi * j / n_views + 0.3
+        T = look_at(np.array([3.6 * np.cos(a), 3.6 * np.sin(a), 2.0]), np.array([0.0, 0.0, 0.3]))
+        depth, lab = zbuffer(means, inst + 1, T, K, w, h)
+        kfs.append(KeyframeInfo(10 * j, T, K, w, h, depth=depth, region_labels=lab, region_embeddings=region_emb,
+                                region_confidences=np.ones(len(names), np.float32)))
+    return MapSnapshot(1, VOXEL, g, sem, tuple(kfs), 80), inst
+
+
+def sofa_parts() -> list[tuple[str, np.ndarray]]:
+    """A sofa whose back cushion floats 0.15 m above the seat (the strip between them not reconstructed)."""
+    seat = grid_box(np.array([0.0, 0.0, 0.25]), (1.8, 0.8, 0.4), 0.04)
+    back = grid_box(np.array([0.0, 0.32, 0.85]), (1.8, 0.16, 0.5), 0.04)
+    return [("sofa", np.concatenate([seat, back]))]
+
+
+def chair_points(center: np.ndarray) -> np.ndarray:
+    """Seat + back above four legs, with a 0.12 m gap between the legs and the seat (thin joints unresolved)."""
+    body = grid_box(center + np.array([0.0, 0.0, 0.55]), (0.45, 0.45, 0.2), 0.03)
+    back = grid_box(center + np.array([0.0, 0.2, 0.85]), (0.45, 0.06, 0.4), 0.03)
+    legs = [grid_box(center + np.array([sx * 0.18, sy * 0.18, 0.16]), (0.06, 0.06, 0.32), 0.03)
+            for sx in (-1, 1) for sy in (-1, 1)]
+    return np.concatenate([body, back, *legs])
+
+
+CHAIRS = [np.array([x, y, 0.0]) for x, y in ((-1.2, -1.2), (1.2, -1.2), (-1.2, 1.2), (1.2, 1.2))]
+
+
+def engine(floor: float = 0.5) -> QueryEngine:
+    cfg = QueryConfig(relevance=RelevanceConfig(floors=(("RoomEncoder", floor),)))
+    return QueryEngine(RoomEncoder(), OfflineJudge(), cfg)
+
+
+@pytest.mark.parametrize("text", ["sofa", "couch"])
+def test_one_sofa_is_one_object_for_sofa_and_couch(text: str) -> None:
+    snap, inst = build_room(sofa_parts())
+    res = engine().query(snap, text, mode="adaptive")
+    assert len(res.objects) == 1 and res.reason == ""
+    o = res.objects[0]
+    assert np.mean(inst[o.gaussian_index] == 1) > 0.9  # on the sofa
+    assert np.mean(np.isin(np.flatnonzero(inst == 1), o.gaussian_index)) > 0.8  # seat and back together
+    assert 0.0 <= o.confidence <= 1.0
+
+
+def test_four_chairs_are_four_objects_each_box_containing_its_chair() -> None:
+    snap, inst = build_room([("chair", chair_points(c)) for c in CHAIRS])
+    res = engine().query(snap, "chairs", mode="adaptive")
+    assert len(res.objects) == 4
+    means = snap.gaussians.means
+    found = set()
+    for o in res.objects:
+        k = int(np.bincount(inst[o.gaussian_index]).argmax())
+        found.add(k)
+        chair = means[inst == k]
+        assert np.mean(o.box.contains(chair, tol=VOXEL)) > 0.9  # the whole chair, legs included
+    assert found == {1, 2, 3, 4}
+    conf = [o.confidence for o in res.objects]
+    assert conf == sorted(conf, reverse=True) and all(0.0 <= c <= 1.0 for c in conf)
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "fixed"])
+def test_an_absent_class_returns_no_object_and_says_why(mode: str) -> None:
+    snap, _ = build_room(sofa_parts())
+    res = engine().query(snap, "piano", mode=mode)
+    assert res.objects == [] and "below the relevance floor" in res.reason
+    assert res.to_json()["reason"] == res.reason
+    # without a floor for this encoder the same query is answered (the normalised similarity peaks somewhere)
+    loose = QueryEngine(RoomEncoder(), OfflineJudge(), QueryConfig(relevance=RelevanceConfig(floors=())))
+    assert loose.query(snap, "piano", mode="fixed").reason != res.reason
+
+
+def test_two_touching_instances_of_one_class_stay_two_in_the_instance_stage() -> None:
+    # two bins side by side, faces touching: two candidates that must not merge; a bin's lid floating above it
+    # (stacked, same embedding) must merge with its bin.
+    bin_a = grid_box(np.array([0.0, 0.0, 0.3]), (0.3, 0.3, 0.6), 0.03)
+    bin_b = grid_box(np.array([0.3, 0.0, 0.3]), (0.3, 0.3, 0.6), 0.03)
+    lid_a = grid_box(np.array([0.0, 0.0, 0.75]), (0.3, 0.3, 0.03), 0.03)
+    snap, inst = build_room([("bin", bin_a), ("bin", bin_b), ("bin", lid_a)])
+    unit = normalized_embeddings(snap.semantics.embeddings)
+    rows = voxel_lookup(snap.semantics.voxel_ids, snap.gaussians.voxel_ids)
+    q = class_vec("bin")
+    gsim = np.where(inst > 0, 1.0, 0.1).astype(np.float32)
+    cands = [Candidate(np.flatnonzero(inst == k), 0.8, "adaptive", 1.0, 1.0) for k in (1, 2, 3)]
+    out = instances(cands, snap.gaussians.means.astype(np.float64), gsim, rows, unit, q, InstanceConfig(), VOXEL)
+    assert len(out) == 2
+    sets = sorted(set(np.unique(inst[c.indices]).tolist()) for c in out)
+    assert sets == [{1, 3}, {2}]

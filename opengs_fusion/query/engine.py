@@ -294,7 +294,7 @@ class QueryEngine:
         instance stage (``query.instances``: weak ones dropped, stacked parts of one instance merged), highest
         confidence first."""
         n_min = self.config.min_object_gaussians
-        cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()))
+        cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()), r.extra)
                  for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
         unit, rows = self._prepared(snapshot)
         means = np.asarray(snapshot.gaussians.means, np.float64)

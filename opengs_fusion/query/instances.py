@@ -59,6 +59,8 @@ class Candidate:
         source: its threshold source ("adaptive", "adaptive-fallback", ...).
         agreement: the judge's agreement in [0, 1], or None when the judge reported none.
         score: mean normalised similarity of its Gaussians, in [0, 1].
+        extra: a low-seed cluster (``AdaptiveConfig.seed_floor``): below delta1 by construction and kept on the
+            judge's word, so the score margin does not apply to it.
     """
 
     indices: np.ndarray
@@ -66,14 +68,16 @@ class Candidate:
     source: str
     agreement: float | None
     score: float
+    extra: bool = False
 
 
 def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool]:
-    """Which candidates step 1 drops (see the module docstring)."""
+    """Which candidates step 1 drops (see the module docstring; low-seed candidates only by size)."""
     if not cands:
         return []
     best = max(c.score for c in cands)
-    return [c.indices.size < config.min_gaussians or c.score < best - config.score_margin for c in cands]
+    return [c.indices.size < config.min_gaussians or (not c.extra and c.score < best - config.score_margin)
+            for c in cands]
 
 
 def core_embedding(indices: np.ndarray, rows: np.ndarray, unit: UnitEmbeddings, query: np.ndarray) -> np.ndarray:

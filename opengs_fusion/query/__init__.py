@@ -8,11 +8,14 @@ Usage (the judges are exported by their own package, ``opengs_fusion.query.judge
     engine = QueryEngine(text_encoder, judge=OpenAIJudge(OpenAIJudgeConfig(base_url=..., model=...)))
     result = engine.query(hybrid_map.snapshot(), "trash bin", mode="adaptive", on_progress=print)
     for obj in result.objects:
-        print(obj.to_json())   # id, query, center, size, rotation_rpy, num_gaussians, threshold, score
+        print(obj.to_json())   # id, query, center, size, rotation_rpy, num_gaussians, threshold, score, confidence
+    if not result.objects:
+        print(f"no {result.query} found: {result.reason}")
 
 Modules: ``similarity`` (cosine + min-max, Gaussian-through-voxel lookup), ``clustering`` (DBSCAN),
 ``views`` (keyframe scoring), ``rendering`` (the one place that calls the rasteriser), ``judges`` (OpenAI-compatible
-MLLM, offline, oracle), ``adaptive`` (the four stages), ``objects`` (9-DoF boxes), ``engine`` (QueryEngine).
+MLLM, offline, oracle), ``adaptive`` (the four stages), ``instances`` (one object per instance after them),
+``relevance`` ("not in this map"), ``objects`` (9-DoF boxes), ``engine`` (QueryEngine).
 """
 
 from opengs_fusion.query.adaptive import AdaptiveConfig, QueryCancelled, QueryProgress, run_adaptive

@@ -194,6 +194,7 @@ def score_query(objects: list[QueryObject], instances: list[InstanceBox], classe
         "num_objects": len(objects), "num_gt": len(gts), "tp": m.tp,
         "precision": m.precision, "recall": m.recall, "f1": m.f1, "f1_centre": mc.f1,
         "ap25": average_precision(conf, boxes, gts) if gts else None,
+        "ap25_by_score": average_precision(np.array([o.score for o in objects]), boxes, gts) if gts else None,
         "on": on, "confidence": [round(float(c), 3) for c in conf],
         "num_gaussians": [int(o.gaussian_index.size) for o in objects],
         "fragments": fragments_per_instance(objects, gts),
@@ -250,6 +251,7 @@ def summarize(rows: list[dict], method: str) -> dict:
     dis = [r for r in pres if r["has_distractor"]]
     fp_rate, any_rate = absent_false_positives([r["num_objects"] for r in absn])
     aps = [r["ap25"] for r in pres if r["ap25"] is not None]
+    aps_s = [r["ap25_by_score"] for r in pres if r.get("ap25_by_score") is not None]
 
     def mean(key: str) -> float:
         return round(float(np.mean([r[key] for r in pres])), 4) if pres else 0.0
@@ -257,6 +259,7 @@ def summarize(rows: list[dict], method: str) -> dict:
     return {
         "object_f1": mean("f1"), "precision": mean("precision"), "recall": mean("recall"),
         "f1_centre": mean("f1_centre"), "ap25": round(float(np.mean(aps)), 4) if aps else 0.0,
+        "ap25_by_score": round(float(np.mean(aps_s)), 4) if aps_s else 0.0,
         "absent_fp_rate": round(fp_rate, 4), "absent_any_rate": round(any_rate, 4),
         "distractor_fp_rate": round(float(np.mean([r["distractor_hits"] for r in dis])), 4) if dis else 0.0,
         "objects_per_instance": round(sum(r["num_objects"] for r in pres) / max(1, sum(r["num_gt"] for r in pres)),

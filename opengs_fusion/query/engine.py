@@ -199,7 +199,7 @@ class QueryEngine:
             threshold=float(thr),
             threshold_source=source,
             gaussian_index=idx,
-            confidence=confidence(float(gsim[idx].mean()), agreement),
+            confidence=confidence(float(gsim[idx].mean()), agreement, self.config.instances.agreement_weight),
         )
 
     def query(

@@ -39,6 +39,8 @@ class InstanceConfig:
             synthetic rooms (one instance, one embedding).
         merge_vertical_gap: assumption: 0.8 m; the gaps a plant's stem or a lamp's pole leave are 0.15-0.5 m.
         merge_footprint: assumption: 0.3; a pot under its foliage: 0.92-0.94.
+        agreement_weight: confidence = score x judge agreement (True) or the score alone (False; default,
+            measured: AP@0.25 0.614 vs 0.599 with the weight, bench_objects, 3 rooms, offline judge).
     """
 
     enabled: bool = True
@@ -47,6 +49,7 @@ class InstanceConfig:
     merge_cosine: float = 0.85
     merge_vertical_gap: float = 0.8
     merge_footprint: float = 0.3
+    agreement_weight: bool = False
 
 
 @dataclasses.dataclass
@@ -176,10 +179,10 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
     return [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
 
 
-def confidence(score: float, agreement: float | None) -> float:
-    """An object's confidence in [0, 1]: its normalised score times the judge's agreement (1 when the judge
-    reported none)."""
-    a = 1.0 if agreement is None else float(agreement)
+def confidence(score: float, agreement: float | None, weight: bool = False) -> float:
+    """An object's confidence in [0, 1]: its normalised score (the mean similarity of its Gaussians), times the
+    judge's agreement when ``weight`` (1 when the judge reported none)."""
+    a = 1.0 if agreement is None or not weight else float(agreement)
     return float(np.clip(score * a, 0.0, 1.0))
 
 

@@ -169,8 +169,8 @@ class QueryObject:
             decision was a fallback, so ``AdaptiveConfig.fallback_threshold`` was used).
         gaussian_index: int64 [n] row indices into the snapshot's GaussianArrays (valid for that snapshot only).
         confidence: how sure the query is that this is the queried object, in [0, 1] (what AP ranks and the viewer
-            sorts by): the score times the judge's agreement in adaptive mode (``query.instances.confidence``),
-            the score otherwise.
+            sorts by): the score by default; optionally times the judge's agreement in adaptive mode
+            (``InstanceConfig.agreement_weight``, ``query.instances.confidence``).
     """
 
     id: int

@@ -7,7 +7,8 @@ Document layout::
      "objects": [QueryObject.to_json(), ...]}
 
 Each object is ``QueryObject.to_json()``: id, query, center [3], size [3] (l, w, h along the box axes),
-rotation_rpy [3] (roll, pitch, yaw; R = Rz(yaw) Ry(pitch) Rx(roll), box-to-world), num_gaussians, threshold, score.
+rotation_rpy [3] (roll, pitch, yaw; R = Rz(yaw) Ry(pitch) Rx(roll), box-to-world), num_gaussians, threshold, score,
+confidence (in [0, 1]; what the viewer and AP rank objects by).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """From adaptive clusters to instances: one object per instance (issue 14), after the four adaptive stages.
 
 The adaptive loop returns one candidate per Stage-1 cluster. Two failures remain (measured in
-docs/objects_diagnosis.md): an instance whose thin parts the map does not resolve (a plant's stem, a lamp's pole)
+docs/objects.md): an instance whose thin parts the map does not resolve (a plant's stem, a lamp's pole)
 comes back as several stacked pieces, each with its own cluster and threshold; and clusters seeded on surfaces that
 context made similar to the query (the floor around chairs, the wall behind a plant) come back as weak objects
 whose threshold drifted down. This stage, in order:
@@ -27,7 +27,7 @@ from opengs_fusion.query.similarity import UnitEmbeddings
 
 @dataclasses.dataclass(frozen=True)
 class InstanceConfig:
-    """Instance-stage settings (adaptive mode; docs/objects_diagnosis.md has the measurements).
+    """Instance-stage settings (adaptive mode; docs/objects.md has the measurements).
 
     Attributes:
         enabled: run the stage (assumption: True; False returns the adaptive clusters as they are).

@@ -204,7 +204,7 @@ def _scene_and_catalogue() -> tuple[HybridMap, ObjectRegistry, list[QueryObject]
     found = []
     for o, conf in zip(list(reg), (0.6, 0.9, 0.7, 0.5, None, 0.8, 0.75)):
         if o.query != "lamp":
-            found.append(dataclasses.replace(o, score=conf))
+            found.append(dataclasses.replace(o, score=conf, confidence=conf))
             reg.remove(o.id)
     return h, reg, found
 

@@ -117,9 +117,10 @@ def security_settings(args: argparse.Namespace) -> tuple[AccessConfig, MLLMSetti
 
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
     from app.mapping_thread import MappingController
-    from app.sources import build_semantics, class_names_of, open_frames, source_factory
+    from app.sources import open_frames, source_factory
     from app.viewer import ViewerApp, ViewerConfig
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+    from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
     access, mllm = security_settings(args)
     source = open_frames(spec)  # bad input fails here, before a server starts

@@ -7,10 +7,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from opengs_fusion.datasets.base import FrameSource, SourceOptions
-from opengs_fusion.semantics.factory import SEMANTICS, build_semantics, class_names_of
 
 # the extractor rules live in semantics.factory (shared with `opengs-fusion map`); re-exported for the app
-__all__ = ["SEMANTICS", "SourceSpec", "build_semantics", "class_names_of", "open_frames", "source_factory"]
+__all__ = ["SourceSpec", "open_frames", "source_factory"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,11 +41,12 @@ from viewer_clients import hold_client  # noqa: E402
 from app.autosave import AutosaveConfig, Autosaver  # noqa: E402
 from app.mapping_thread import MappingController  # noqa: E402
 from app.query_panel import QueryRequest  # noqa: E402
-from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory  # noqa: E402
+from app.sources import SourceSpec, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig  # noqa: E402
 from opengs_fusion.edit import EditOp  # noqa: E402
 from opengs_fusion.map.hybrid import HybridMap  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
+from opengs_fusion.semantics.factory import build_semantics, class_names_of  # noqa: E402
 
 
 def map_bytes(hm: HybridMap) -> int:

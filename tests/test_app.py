@@ -19,10 +19,11 @@ from app.colormaps import apply_turbo, turbo_table
 from app.editing import pose_ops
 from app.mapping_thread import MappingController
 from app.query_panel import QueryRequest, similarity_histogram
-from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
+from app.sources import SourceSpec, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.map.snapshot import GaussianArrays
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
 SMALL = dict(width=160, height=120, num_frames=40)
 

@@ -26,10 +26,11 @@ from scipy.spatial.transform import Rotation
 
 from app.mapping_thread import MappingController
 from app.query_panel import QueryRequest
-from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
+from app.sources import SourceSpec, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.mapping.mapper import Mapper
 from opengs_fusion.query.engine import QueryResult
+from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
 pytestmark = [
     pytest.mark.browser,

@@ -20,10 +20,11 @@ from browser_utils import QUERY_INPUT, chromium_available, fast_mapper_config, n
 from app.auth import AccessConfig
 from app.mapping_thread import MappingController
 from app.markup import escape_code
-from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
+from app.sources import SourceSpec, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.mapping.mapper import Mapper
 from opengs_fusion.query.judges.factory import MLLMSettings
+from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
 pytestmark = [
     pytest.mark.browser,

@@ -40,7 +40,7 @@ class OracleJudge:
             offline judge).
         boundary_voxels: disagreement within this many voxel edges (projected) of the GT mask's border is not
             counted (see :func:`~opengs_fusion.query.judges.base.tolerant_iou`; assumption: 1.2, as the offline
-            judge; 0 = plain IoU; 3 rooms, 300 frames: 0.5 voxels 51.20, 1.2 voxels 53.73 mIoU).
+            judge; 0 = plain IoU; measurements in docs/decisions.md, Query).
     """
 
     def __init__(self, gt_mask: GtMaskFn, tie_tolerance: float = 0.02, boundary_voxels: float = 1.2) -> None:

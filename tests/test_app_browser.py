@@ -25,12 +25,15 @@ from browser_utils import (
 from scipy.spatial.transform import Rotation
 
 from app.mapping_thread import MappingController
+from app.query_panel import QueryRequest
 from app.sources import SourceSpec, build_semantics, class_names_of, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+from opengs_fusion.query.engine import QueryResult
 
 pytestmark = [
     pytest.mark.browser,
+    pytest.mark.slow,
     pytest.mark.skipif(not chromium_available(), reason="needs /usr/bin/chromium and playwright-python"),
 ]
 NOTES_SHOT = Path("/work/notes/viewer_query.png")
@@ -156,3 +159,50 @@ def test_two_pages_agree(viewer: ViewerApp, browser, page) -> None:
         np.testing.assert_allclose(p1, vo.center, atol=1e-3)
     finally:
         page2.close()
+
+
+def test_instruction_box_finds_the_bins_itself_and_a_new_query_finds_none(viewer: ViewerApp, page) -> None:
+    # the shown objects are the chair query's: "the bins" is found by a query from the instruction box
+    assert "bin" not in {vo.query for vo in viewer.objects.live()}
+    n0 = viewer.current_map().stats()["gaussians"]
+    box = page.locator(QUERY_INPUT.format(label="Instruction"))
+    box.click()
+    box.fill("delete the bins")
+    box.press("Enter")
+    wait_until(lambda: "delete the bins" in viewer.objects.status_md.content, 120, "the instruction to apply")
+    status = viewer.objects.status_md.content
+    assert "found &#39;the bins&#39;\\: query &#39;bin&#39; found" in status and "using all" in status
+    edits = viewer.editor().editor.history.entries[-1].edits
+    assert edits and all(e.op.kind == "delete" and e.before.query == "bin" for e in edits)
+    gone = np.concatenate([e.before.gaussian_ids for e in edits])
+    snap = viewer.current_map().snapshot(semantics=False, keyframes=False)
+    assert not np.isin(snap.gaussians.ids, gone).any() and len(snap.gaussians) == n0 - len(gone)
+    # the same query now finds nothing, and the panel says so instead of showing boxes
+    q = page.locator(QUERY_INPUT.format(label="Query"))
+    done = viewer.query.worker.completed
+    q.click()
+    q.fill("bin")
+    q.press("Enter")
+    wait_until(lambda: viewer.query.worker.completed > done and not viewer.query.worker.busy, 120, "the bin query")
+    assert viewer.query.worker.last_error == "" and viewer.query.worker.last_result.objects == []
+    wait_until(lambda: viewer.objects.list_md.content.startswith("no **bin** found in this map"), 30,
+               "the 'no bin found' note")
+    wait_until(lambda: node_names(page, "/objects/") == [], 30, "no object boxes in the page")
+
+
+def test_object_list_sorted_by_confidence_and_text_escaped(viewer: ViewerApp) -> None:
+    done = viewer.query.worker.completed
+    assert viewer.query.submit(QueryRequest("chair", mode="fixed", threshold=0.6))
+    wait_until(lambda: viewer.query.worker.completed > done and not viewer.query.worker.busy, 120, "the chair query")
+    ranked = viewer.objects.ranked()
+    assert ranked and [vo.confidence for vo in ranked] == sorted((vo.confidence for vo in ranked), reverse=True)
+    assert {vo.id for vo in ranked} == {vo.id for vo in viewer.objects.live()}
+    assert all(0.0 <= vo.confidence <= 1.0 for vo in ranked)
+    assert viewer.objects._label_text(ranked[0]) == f"#{ranked[0].id} chair {ranked[0].confidence:.2f}"
+    rows = viewer.objects.list_md.content.splitlines()[2:]  # the list, most confident first
+    assert [int(r.split("|")[1]) for r in rows] == [vo.id for vo in ranked]
+    assert viewer.objects.select_dd.options[1:] == tuple(str(vo.id) for vo in ranked)
+    empty = QueryResult("<img src=x onerror=alert(1)>", "fixed", [], np.zeros(0, np.float32),
+                        np.zeros(0, np.float32), {})
+    viewer.objects.set_result(empty)
+    assert "<img" not in viewer.objects.list_md.content and "&lt;img" in viewer.objects.list_md.content

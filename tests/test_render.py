@@ -13,6 +13,7 @@ from render_reference import assert_close_reference, relative_error, render_refe
 
 from opengs_fusion.render import (
     Camera,
+    GaussianInputs,
     RasterSettings,
     available_backends,
     camera_from,
@@ -112,6 +113,7 @@ def saturated_scene(cam: Camera) -> list[torch.Tensor]:
     return [means, quats, scales, opac, colors]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_saturated_pixels_and_alpha_clamp(backend: str) -> None:
     # Transmittance hits t_min (pixels stop) and the 0.99 alpha clamp is active in blended contributions.
@@ -183,6 +185,7 @@ def test_empty_and_all_culled(backend: str) -> None:
             assert p.grad is None or float(p.grad.abs().max()) == 0.0, name
 
 
+@pytest.mark.slow
 @pytest.mark.skipif("cpp" not in CPU_BACKENDS, reason="C++ extension does not build here")
 @pytest.mark.parametrize("depth_mode", ["center", "planar"])
 def test_cpp_matches_torch_mid_size(depth_mode: str) -> None:
@@ -210,8 +213,8 @@ def test_backend_selection_and_fallback(monkeypatch: pytest.MonkeyPatch, caplog:
     with pytest.raises(ValueError, match="backend"):
         rasterize.resolve_backend("opengl", dev)
     # A failing compiler: auto falls back to torch with one warning; an explicit "cpp" raises.
-    monkeypatch.setattr(cpp_backend, "_module", None)
-    monkeypatch.setattr(cpp_backend, "_error", "C++ rasteriser build failed: no compiler")
+    monkeypatch.setattr(cpp_backend.EXTENSION, "module", None)
+    monkeypatch.setattr(cpp_backend.EXTENSION, "error", "C++ rasteriser build failed: no compiler")
     monkeypatch.setattr(rasterize, "_warned_fallback", False)
     params = random_scene(10, seed=1)
     with caplog.at_level(logging.WARNING, logger="opengs_fusion.render.rasterize"):
@@ -283,7 +286,9 @@ def test_depth_mode_is_validated() -> None:
 
 
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
-@pytest.mark.parametrize("case", ["random", "rotated", "saturated", "clamped_jacobian", "settings"])
+@pytest.mark.parametrize(
+    "case", ["random", "rotated", pytest.param("saturated", marks=pytest.mark.slow), "clamped_jacobian", "settings"]
+)
 def test_planar_depth_matches_reference(backend: str, case: str) -> None:
     """Planar per-pixel depth z + s . (p - mu2d): forward and every gradient against the float64 reference, on scenes
     that exercise a rotated camera (W != I), t_min stops + the alpha clamp, the clamped Jacobian and non-default
@@ -403,7 +408,7 @@ def test_planar_depth_as_feature_channels(backend: str) -> None:
     direct = render(*ps, cam, PLANAR, backend=backend)
     g_direct = torch.autograd.grad((direct.depth * wd).sum(), ps[:4])
     qs = [p.clone().requires_grad_() for p in params]
-    feats = gsplat_backend.planar_depth_features(*qs[:4], cam, PLANAR)
+    feats = gsplat_backend.planar_depth_features(GaussianInputs(*qs), cam, PLANAR)
     chan = render(*qs[:4], feats, cam, PLANAR, backend=backend)
     depth = gsplat_backend.planar_depth_from_channels(chan.color, cam)
     assert_close_reference(depth, direct.depth, 1e-5, "planar depth from channels")

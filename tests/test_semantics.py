@@ -36,6 +36,7 @@ def minilm() -> MiniLMTextEncoder:
 # ----------------------------------------------------------------------------------------------------------- MiniLM
 
 
+@pytest.mark.slow
 def test_minilm_synonyms_rank_first(minilm: MiniLMTextEncoder) -> None:
     cls = minilm.encode_text(CLASSES)
     q = minilm.encode_text(["couch", "trash can", "armchair"])
@@ -84,6 +85,7 @@ def region_instances(rs, frame: Frame) -> list[int]:
     return out
 
 
+@pytest.mark.slow
 def test_oracle_exact_is_ground_truth(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame()
     ex = OracleExtractor(NAMES, OracleConfig.exact(), text_encoder=minilm)
@@ -101,6 +103,7 @@ def test_oracle_exact_is_ground_truth(minilm: MiniLMTextEncoder) -> None:
     assert np.all(rs.label_map[0:2, 0:3] == 0)
 
 
+@pytest.mark.slow
 def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame(index=5)
     rs = oracle(minilm).extract(frame)
@@ -139,6 +142,7 @@ def test_oracle_default_regions_match_instances(minilm: MiniLMTextEncoder) -> No
     assert all(CLASSES[int(np.argmax(sims[k]))] == names[inst[k]] for k in large)
 
 
+@pytest.mark.slow
 def test_oracle_deterministic_per_seed_and_view(minilm: MiniLMTextEncoder) -> None:
     a = oracle(minilm, seed=3).extract(room_frame(index=7))
     b = oracle(minilm, seed=3).extract(room_frame(index=7))
@@ -154,6 +158,7 @@ def test_oracle_deterministic_per_seed_and_view(minilm: MiniLMTextEncoder) -> No
     assert np.mean((ea * ed).sum(1)) > np.mean((ea * ec).sum(1))
 
 
+@pytest.mark.slow
 def test_oracle_context_mixing_pulls_towards_neighbours(minilm: MiniLMTextEncoder) -> None:
     frame = room_frame(index=1)
     quiet = dict(view_noise=0.0, bleed_px=0, atypicality=0.0, confusion=0.0)
@@ -172,6 +177,7 @@ def test_oracle_context_mixing_pulls_towards_neighbours(minilm: MiniLMTextEncode
     assert mixed.embeddings[vase].astype(np.float32) @ wall_text > plain.embeddings[vase].astype(np.float32) @ wall_text
 
 
+@pytest.mark.slow
 def test_oracle_class_spread_and_config_checks(minilm: MiniLMTextEncoder) -> None:
     ex = oracle(minilm)
     spreads = [ex.class_atypicality(c) for c in range(1, len(NAMES))]

@@ -11,8 +11,8 @@ import pytest
 
 from opengs_fusion.datasets.base import Frame
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
+from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
-from opengs_fusion.tracking.raycast import quiet_open3d, raycast_tsdf
 from opengs_fusion.tracking.tracker import (
     LOST_REASONS,
     NO_DEPTH,

@@ -3,7 +3,7 @@
 Per frame (like kiss-icp's ``register_frame``, in named steps):
 
 1. predict the pose with a constant-velocity model (after a lost frame: from the last good pose);
-2. ray-cast the map at the predicted pose (:class:`~opengs_fusion.tracking.raycast.ModelRaycast`);
+2. ray-cast the map at the predicted pose (:class:`ModelRaycast`, e.g. ``HybridMap.raycast``);
 3. register the frame to that model view with Open3D's multi-scale RGB-D odometry
    (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``; point-to-plane or hybrid photometric + geometric),
    source = the new frame, target = the model view, so the estimated source-to-target transform ``T`` gives
@@ -22,15 +22,27 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
 from opengs_fusion.datasets.base import Frame, invert_pose
-from opengs_fusion.tracking.raycast import ModelRaycast, ModelView
+from opengs_fusion.map.raycast import ModelView
 
 _OD = o3d.t.pipelines.odometry
+
+
+class ModelRaycast(Protocol):
+    """What the tracker needs from the map: its surface seen from a camera (``HybridMap.raycast``).
+
+    ``K``: float64 [3, 3] intrinsics in pixels for a ``width`` x ``height`` image, in the project's convention
+    (pixel (u, v) covers [u, u+1) x [v, v+1), as ``Frame.K``); ``T_wc``: float64 [4, 4] camera-to-world (OpenCV
+    axes, metres).
+    """
+
+    def __call__(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView: ...
 
 # reasons of a TrackResult
 INIT = "init"
@@ -322,13 +334,23 @@ class Tracker:
         """float64 [4, 4] camera-to-world of the last good frame (identity before the first)."""
         return np.eye(4) if self._last is None else self._last.copy()
 
+    def resume(self, T_wc: np.ndarray) -> None:
+        """Go on from a known pose (e.g. the last mapped pose of a checkpoint): the next frame is registered to the
+        model from ``T_wc`` (no velocity, no previous frame)."""
+        self._last = rigid(np.asarray(T_wc, np.float64))
+        self._last_input = None
+        self._velocity = np.eye(4)
+        self._keyframes = [self._last.copy()]
+        self._since_keyframe = 0
+        self._tracked = max(self._tracked, self.config.model_warmup)
+
     # ------------------------------------------------------------------------------------------------------------
     def track(self, frame: Frame, raycast: ModelRaycast) -> TrackResult:
         """Estimate the pose of ``frame`` against the model (``frame.T_wc`` is ignored).
 
         Args:
             frame: the new RGB-D frame (rgb, depth, K used).
-            raycast: the map's model view (see :class:`~opengs_fusion.tracking.raycast.ModelRaycast`).
+            raycast: the map's model view (see :class:`ModelRaycast`).
         Returns:
             :class:`TrackResult`; the tracker's state is updated (last pose, velocity, keyframe poses, loss counts).
         """

@@ -1,8 +1,8 @@
-"""Model views for tracking: the TSDF ray-cast at a camera pose, and the protocol the tracker reads it through.
+"""Model views: the TSDF's surface ray-cast from a camera (depth, colour, normals), for the tracking stage.
 
-The tracker never reaches into the map: it calls a :class:`ModelRaycast`, ``raycast(K, T_wc, width, height) ->
-ModelView``. :func:`raycast_tsdf` implements it for a :class:`~opengs_fusion.map.tsdf.TSDFVolume`; the map's owner
-wraps it under its lock.
+The tracker never reaches into the map: it calls ``HybridMap.raycast(K, T_wc, width, height) -> ModelView``
+(the map's single owner reads under its lock), which runs :func:`raycast_tsdf` on the map's
+:class:`~opengs_fusion.map.tsdf.TSDFVolume`.
 
 Open3D's ``VoxelBlockGrid.ray_cast`` marches each ray with nearest-voxel TSDF reads (the voxel index is truncated,
 not rounded) and steps of at least one voxel. That is accurate at the millimetre voxels of Open3D's own SLAM
@@ -17,7 +17,6 @@ afterwards the quartiles were -0.3 / +0.7 cm.
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
 
 import numpy as np
 import open3d as o3d
@@ -47,17 +46,6 @@ class ModelView:
         return float((self.depth > 0).mean()) if self.depth.size else 0.0
 
 
-class ModelRaycast(Protocol):
-    """What the tracker needs from the map: its surface seen from a camera.
-
-    ``K``: float64 [3, 3] intrinsics in pixels for a ``width`` x ``height`` image, in the project's convention
-    (pixel (u, v) covers [u, u+1) x [v, v+1), as ``Frame.K``; the view's pixel (u, v) is the ray through its
-    centre); ``T_wc``: float64 [4, 4] camera-to-world (OpenCV axes, metres).
-    """
-
-    def __call__(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView: ...
-
-
 @dataclasses.dataclass
 class RaycastConfig:
     """Ray-cast settings.
@@ -75,6 +63,9 @@ class RaycastConfig:
             jumped to another surface).
         max_shift: largest move of a hit by the refinement along the ray, metres (assumption: 0.1, two voxels:
             Open3D's hit is off by at most about a voxel diagonal).
+        retry_below: cast once more when fewer pixels than this fraction hit (assumption: 0.5; Open3D's first
+            ray-cast in a process, and any that needs a larger range-map buffer than the one before, returns a
+            partial image and logs "Could not generate full range map"; a view of a mapped room hits 70-95 %).
     """
 
     depth_min: float = 0.1
@@ -83,6 +74,7 @@ class RaycastConfig:
     refine_steps: int = 3
     max_residual: float = 0.01
     max_shift: float = 0.1
+    retry_below: float = 0.5
 
 
 class _DenseTSDF:
@@ -202,7 +194,8 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
 
     Args:
         tsdf: the volume (not modified; the caller holds the map's lock).
-        K: float64 [3, 3] intrinsics for ``width`` x ``height`` (project convention, see :class:`ModelRaycast`).
+        K: float64 [3, 3] intrinsics for ``width`` x ``height`` in the project's convention (pixel (u, v) covers
+            [u, u+1) x [v, v+1), as ``Frame.K``; the view's pixel (u, v) is the ray through its centre).
         T_wc: float64 [4, 4] camera-to-world.
         config: ray-cast settings (None = defaults).
         normals: also return camera-frame normals.
@@ -231,6 +224,11 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
     extr = o3c.Tensor(np.linalg.inv(np.asarray(T_wc, np.float64)))
     r = g.ray_cast(keys, intr, extr, W, H, attrs, 1.0, c.depth_min, c.depth_max, wt, trunc_mult, 8)
     depth = np.ascontiguousarray(r["depth"].cpu().numpy().reshape(H, W), dtype=np.float32)
+    if float((depth > 0).mean()) < c.retry_below:
+        # Open3D sizes its range-map buffer from the previous call: a call that needs more leaves parts of the
+        # image without a range (no hits there) and grows the buffer for the next one, so cast again
+        r = g.ray_cast(keys, intr, extr, W, H, attrs, 1.0, c.depth_min, c.depth_max, wt, trunc_mult, 8)
+        depth = np.ascontiguousarray(r["depth"].cpu().numpy().reshape(H, W), dtype=np.float32)
     if c.refine_steps > 0:
         depth = _refine_depth(tsdf, depth, K_o3d, np.asarray(T_wc, np.float64), c)
     valid = depth > 0

@@ -5,8 +5,8 @@ Layout (one folder)::
     rgb/<name>.png|jpg       colour images (any names; sorted by name, natural order of numbers)
     depth/<name>.png         16-bit depth images with the same stems, depth / depth_scale = metres, 0 = invalid
     intrinsics.txt           "fx fy cx cy" (one line) or a 3x3 K (pixels, for the native image size)
-    timestamps.txt           optional: one time in seconds per line, in frame order (else: numeric stems are
-                             taken as times, else index / fps)
+    timestamps.txt           optional: one time in seconds per line, in frame order (else: stems that are
+                             decimal numbers, e.g. 1305031102.175304, are taken as times, else index / fps)
 
 ``color/`` is accepted for ``rgb/``. Frames carry no pose (``Frame.T_wc`` is None): the mapper estimates it with
 the tracking stage (``--poses track``). Colour and depth must be registered (the same camera) and of the same
@@ -58,7 +58,8 @@ def read_intrinsics_txt(path: Path) -> np.ndarray:
 
 
 def _timestamps(root: Path, stems: list[str], fps: float) -> np.ndarray:
-    """float64 [N] seconds per frame: timestamps.txt, else numeric stems, else index / fps."""
+    """float64 [N] seconds per frame: timestamps.txt, else decimal-number stems (frame numbers such as "0001" are
+    not times), else index / fps."""
     path = root / "timestamps.txt"
     if path.is_file():
         try:
@@ -68,12 +69,13 @@ def _timestamps(root: Path, stems: list[str], fps: float) -> np.ndarray:
         if ts.size != len(stems):
             raise DatasetError(f"{path}: {ts.size} timestamps for {len(stems)} frames")
         return ts
-    try:
-        ts = np.array([float(s) for s in stems], dtype=np.float64)
-        if np.all(np.diff(ts) > 0):
-            return ts
-    except ValueError:
-        pass
+    if all("." in s for s in stems):
+        try:
+            ts = np.array([float(s) for s in stems], dtype=np.float64)
+            if np.all(np.diff(ts) > 0):
+                return ts
+        except ValueError:
+            pass
     return np.arange(len(stems), dtype=np.float64) / fps
 
 

@@ -63,12 +63,15 @@ def _add_security(p: argparse.ArgumentParser) -> None:
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--format", dest="fmt", required=True, help="dataset format (synthetic, replica, scannet, tum, "
-                   "7scenes)")
+                   "7scenes, folder)")
     p.add_argument("--semantics", default="oracle", choices=SEMANTICS,
                    help="region extractor (default oracle: needs instance masks, e.g. synthetic data)")
     p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
     p.add_argument("--sam-dir", type=Path, default=None, help="SAM ONNX model folder (onnx / open_clip)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    from opengs_fusion.commands.map import add_poses_argument
+
+    add_poses_argument(p)
     _add_common(p)
 
 
@@ -118,7 +121,7 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
     source = open_frames(spec)  # bad input fails here, before a server starts
     fmt = spec.fmt if spec.data is not None else "synthetic"
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
-    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args))
+    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args), poses=getattr(args, "resolved_poses", "dataset"))
     controller = MappingController(
         source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,
         first_source=source,
@@ -151,11 +154,13 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
 
 def run_serve(args: argparse.Namespace) -> int:
     from app.sources import SourceSpec
+    from opengs_fusion.commands.map import resolve_poses
 
     if args.stride < 1:
         raise ValueError("--stride must be >= 1")
-    spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(stride=args.stride,
-                                                                          max_frames=args.max_frames))
+    args.resolved_poses = resolve_poses(argparse.Namespace(poses=args.poses, data=args.data, format=args.fmt))
+    spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(
+        stride=args.stride, max_frames=args.max_frames, poses=args.resolved_poses == "dataset"))
     return _run(args, spec, args.semantics, args.clip_dir, args.sam_dir)
 
 

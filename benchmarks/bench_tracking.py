@@ -37,14 +37,16 @@ import torch  # noqa: E402
 from opengs_fusion.datasets.base import Frame, SourceOptions  # noqa: E402
 from opengs_fusion.eval.metrics import evaluate_views  # noqa: E402
 from opengs_fusion.eval.resources import peak_rss_mb  # noqa: E402
+from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
 from opengs_fusion.render.api import RasterSettings  # noqa: E402
-from opengs_fusion.tracking.raycast import quiet_open3d, raycast_tsdf  # noqa: E402
 from opengs_fusion.tracking.tracker import Tracker, TrackerConfig, rgbd_odometry  # noqa: E402
 from opengs_fusion.tracking.trajectory import Trajectory, evaluate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SEVEN = REPO.parent / "shared" / "data" / "7scenes_redkitchen"
+# ../shared next to the checkout (a worktree under wt/ finds it one level further up)
+SEVEN = next((p / "shared/data/7scenes_redkitchen" for p in (REPO.parent, REPO.parent.parent)
+              if (p / "shared/data/7scenes_redkitchen").is_dir()), REPO.parent / "shared/data/7scenes_redkitchen")
 TARGETS = {"synthetic_ate_rmse_cm": 2.0, "7scenes_ate_rmse_cm": 4.0, "baseline_ratio_max": 0.5,
            "tracking_ms_per_frame": 30.0, "psnr_gap_db": 1.0, "fps_ratio_min": 0.85}
 
@@ -62,7 +64,7 @@ def map_tracked(frames: list[Frame], config: MapperConfig, tracker_config: Track
     est, gt, ms = [], [], []
     t0 = time.perf_counter()
     for f in frames:
-        with mapper.map.lock:
+        with mapper.map.read():
             r = tracker.track(f, raycast)
         ms.append(r.ms)
         if r.ok:

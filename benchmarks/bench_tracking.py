@@ -25,7 +25,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
-import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -37,10 +36,10 @@ import torch  # noqa: E402
 from opengs_fusion.datasets.base import Frame, SourceOptions  # noqa: E402
 from opengs_fusion.eval.metrics import evaluate_views  # noqa: E402
 from opengs_fusion.eval.resources import peak_rss_mb  # noqa: E402
-from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf  # noqa: E402
+from opengs_fusion.map.raycast import quiet_open3d  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
 from opengs_fusion.render.api import RasterSettings  # noqa: E402
-from opengs_fusion.tracking.tracker import Tracker, TrackerConfig, rgbd_odometry  # noqa: E402
+from opengs_fusion.tracking.tracker import TrackerConfig, rgbd_odometry  # noqa: E402
 from opengs_fusion.tracking.trajectory import Trajectory, evaluate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,28 +56,24 @@ def _psnr(mapper: Mapper, config: MapperConfig) -> float:
 
 
 def map_tracked(frames: list[Frame], config: MapperConfig, tracker_config: TrackerConfig) -> dict:
-    """Map with poses from the tracker; returns trajectory figures, timings and the PSNR."""
-    mapper = Mapper(config)
-    tracker = Tracker(tracker_config)
-    raycast = functools.partial(raycast_tsdf, mapper.map.tsdf)  # phase 1: read the map's TSDF directly
-    est, gt, ms = [], [], []
+    """Map with poses from the tracker (``MapperConfig.poses="track"``); trajectory figures, timings, PSNR."""
+    mapper = Mapper(dataclasses.replace(config, poses="track", tracker=tracker_config))
+    ms = []
     t0 = time.perf_counter()
     for f in frames:
-        with mapper.map.read():
-            r = tracker.track(f, raycast)
-        ms.append(r.ms)
-        if r.ok:
-            mapper.step(dataclasses.replace(f, T_wc=r.T_wc))
-            est.append((f.timestamp, r.T_wc))
-            gt.append((f.timestamp, f.T_wc))
+        info = mapper.step(f)
+        ms.append(info.tracking.ms)
     elapsed = time.perf_counter() - t0
-    e = evaluate(Trajectory.from_lists(*zip(*est, strict=True)), Trajectory.from_lists(*zip(*gt, strict=True)))
+    gt = {f.timestamp: f.T_wc for f in frames}
+    est = Trajectory.from_lists([t for t, _ in mapper.trajectory], [T for _, T in mapper.trajectory])
+    ref = Trajectory.from_lists(list(est.timestamps), [gt[t] for t in est.timestamps])
+    e = evaluate(est, ref)
     return {
         "ate_rmse_cm": round(100 * e.ate_rmse_m, 2),
         "rpe_trans_cm": round(100 * e.rpe_trans_m, 2),
         "rpe_rot_deg": round(e.rpe_rot_deg, 3),
-        "lost_frames": tracker.lost_frames,
-        "lost_reasons": dict(tracker.lost_reasons),
+        "lost_frames": mapper.lost_frames,
+        "lost_reasons": dict(mapper.lost_reasons),
         "tracking_ms_per_frame": round(float(np.mean(ms)), 1),
         "tracking_ms_median": round(float(np.median(ms)), 1),
         "fps_tracked": round(len(frames) / elapsed, 2),

@@ -151,3 +151,22 @@ def test_eval_traj_reports_bad_files_in_one_line(tmp_path: Path, capsys) -> None
     assert main(["eval-traj", str(tmp_path / "a.txt"), str(tmp_path / "a.txt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "a.txt:1" in err
+
+
+def test_viewer_controller_reports_tracking_and_lost_frames() -> None:
+    from app.mapping_thread import MappingController
+    from app.sources import SourceSpec, source_factory
+    from app.viewer import tracking_line
+
+    spec = SourceSpec(synthetic=dict(width=96, height=72, num_frames=300), options=SourceOptions(max_frames=5))
+    cfg = MapperConfig(keyframe_every=10, iters_new=1, iters_window=0, poses="track")
+    ctl = MappingController(source_factory(spec), lambda: Mapper(cfg, None)).start()
+    try:
+        s = ctl.wait_for(lambda s: s.state == "done", 120)
+        assert s.frames_done == 5 and s.tracking == "tracked" and s.lost_frames == 0
+        assert len(ctl.trajectory()) == 5 and not ctl.lost_mask().any()
+        assert np.allclose(ctl.trajectory()[0], 0.0)  # tracked poses: the first camera is the world origin
+        assert "tracking: **tracked** · lost 0" in tracking_line(s)
+    finally:
+        ctl.stop()
+    assert tracking_line(dataclasses.replace(s, tracking="", lost_frames=0)) == ""

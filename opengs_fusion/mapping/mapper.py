@@ -242,6 +242,7 @@ class Mapper:
         tracking = self._track(frame) if self.tracks(frame) else None
         if tracking is not None:
             if not tracking.ok:
+                self.frames_seen += 1  # seen (a resumed run skips it), not mapped
                 self.lost_frames += 1
                 self.lost_reasons[tracking.reason] = self.lost_reasons.get(tracking.reason, 0) + 1
                 return StepInfo(frame_index=frame.index, keyframe=False, seconds={"track": tracking.ms / 1e3},

@@ -122,6 +122,16 @@ class TrajectoryErrors:
         }
 
 
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """float64 [4, 4]: the rotation of ``T`` projected onto SO(3) (SVD), its translation, last row 0 0 0 1."""
+    U, _, Vt = np.linalg.svd(np.asarray(T[:3, :3], np.float64))
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    out = np.eye(4)
+    out[:3, :3] = U @ D @ Vt
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
 def evaluate(estimate: Trajectory, reference: Trajectory, max_dt: float = 0.01) -> TrajectoryErrors:
     """ATE and RPE of ``estimate`` against ``reference`` with evo.
 
@@ -136,8 +146,10 @@ def evaluate(estimate: Trajectory, reference: Trajectory, max_dt: float = 0.01) 
     from evo.core.geometry import GeometryException
     from evo.core.trajectory import PoseTrajectory3D
 
-    est = PoseTrajectory3D(poses_se3=list(estimate.poses), timestamps=estimate.timestamps.copy())
-    ref = PoseTrajectory3D(poses_se3=list(reference.poses), timestamps=reference.timestamps.copy())
+    # evo rejects rotations that are not orthonormal to its tolerance; dataset poses printed with few digits
+    # (7-Scenes) are not, so both sides are projected onto SE(3) first (a change far below a millimetre)
+    est = PoseTrajectory3D(poses_se3=[_rigid(T) for T in estimate.poses], timestamps=estimate.timestamps.copy())
+    ref = PoseTrajectory3D(poses_se3=[_rigid(T) for T in reference.poses], timestamps=reference.timestamps.copy())
     try:
         ref, est = sync.associate_trajectories(ref, est, max_diff=max_dt)
     except sync.SyncException as e:

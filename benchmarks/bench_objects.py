@@ -33,6 +33,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from oracle_masks import gt_mask_fn  # noqa: E402
 
 from opengs_fusion.datasets.synthetic import InstanceBox, SyntheticConfig, SyntheticSource  # noqa: E402
 from opengs_fusion.eval.objects import (  # noqa: E402
@@ -46,7 +47,6 @@ from opengs_fusion.map.snapshot import MapSnapshot  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
 from opengs_fusion.query import QueryEngine, QueryObject  # noqa: E402
 from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
-from opengs_fusion.query.judges.base import JudgeContext  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402
 
 METHODS = ("fixed", "adaptive_offline", "adaptive_oracle")
@@ -105,29 +105,6 @@ def load_query_set(path: Path = QUERY_SET) -> dict:
         if not q["classes"]:
             raise ValueError(f"{path}: query {q['text']!r} names no class")
     return qs
-
-
-def gt_mask_fn(source: SyntheticSource, class_ids: list[int], gt_pts: np.ndarray, gt_inst: np.ndarray,
-               gt_cls: np.ndarray):
-    """OracleJudge callable (bench_segmentation's, for a set of classes): the GT instance of any of ``class_ids``
-    with most GT points within 0.3 m of the cluster centroid (else the nearest), rendered from the keyframe pose;
-    None when the room has no instance of those classes."""
-    renders: dict[int, np.ndarray] = {}
-    sel = np.isin(gt_cls, class_ids)
-    pts, inst = gt_pts[sel], gt_inst[sel]
-
-    def fn(ctx: JudgeContext) -> np.ndarray | None:
-        if pts.shape[0] == 0:
-            return None
-        d = np.linalg.norm(pts - ctx.cluster_centroid[None], axis=1)
-        near = d < 0.3
-        target = int(np.bincount(inst[near]).argmax()) if near.any() else int(inst[int(d.argmin())])
-        if ctx.keyframe_index not in renders:
-            kf = ctx.keyframe
-            renders[ctx.keyframe_index] = source.render_view(kf.K, kf.T_wc, kf.width, kf.height).instance
-        return renders[ctx.keyframe_index] == target
-
-    return fn
 
 
 def confidence_of(obj: QueryObject) -> float:

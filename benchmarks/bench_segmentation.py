@@ -27,6 +27,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from oracle_masks import gt_mask_fn  # noqa: E402
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource  # noqa: E402
 from opengs_fusion.eval.segmentation import PointLink, evaluate_predictions, link_points  # noqa: E402
@@ -35,32 +36,10 @@ from opengs_fusion.map.tsdf import TSDFConfig  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
 from opengs_fusion.query import QueryEngine  # noqa: E402
 from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
-from opengs_fusion.query.judges.base import JudgeContext  # noqa: E402
 from opengs_fusion.query.similarity import cosine_similarity, minmax, normalized_embeddings  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402
 
 METHODS = ("fixed", "adaptive_offline", "adaptive_oracle")
-
-
-def gt_mask_fn(source: SyntheticSource, class_id: int, gt_pts: np.ndarray, gt_inst: np.ndarray, gt_cls: np.ndarray):
-    """OracleJudge callable: the GT instance of ``class_id`` with most GT points within 0.3 m of the cluster
-    centroid (else the nearest one), rendered from the keyframe pose."""
-    renders: dict[int, np.ndarray] = {}
-    sel = gt_cls == class_id
-    pts, inst = gt_pts[sel], gt_inst[sel]
-
-    def fn(ctx: JudgeContext) -> np.ndarray | None:
-        if pts.shape[0] == 0:
-            return None
-        d = np.linalg.norm(pts - ctx.cluster_centroid[None], axis=1)
-        near = d < 0.3
-        target = int(np.bincount(inst[near]).argmax()) if near.any() else int(inst[int(d.argmin())])
-        if ctx.keyframe_index not in renders:
-            kf = ctx.keyframe
-            renders[ctx.keyframe_index] = source.render_view(kf.K, kf.T_wc, kf.width, kf.height).instance
-        return renders[ctx.keyframe_index] == target
-
-    return fn
 
 
 def map_room(seed: int, frames: int, cfg: MapperConfig) -> tuple[SyntheticSource, MapSnapshot, OracleExtractor, float]:
@@ -89,7 +68,7 @@ def evaluate_room(src: SyntheticSource, snap: MapSnapshot, ex: OracleExtractor,
             elif m == "adaptive_offline":
                 eng, mode = offline, "adaptive"
             else:
-                judge = OracleJudge(gt_mask_fn(src, c, gt.points, gt.instance_ids, gt.class_ids))
+                judge = OracleJudge(gt_mask_fn(src, [c], gt.points, gt.instance_ids, gt.class_ids))
                 eng, mode = QueryEngine(ex.text_encoder, judge), "adaptive"
             t = time.perf_counter()
             res = eng.query(snap, name, mode=mode, threshold=0.6 if mode == "fixed" else None)

@@ -68,7 +68,7 @@ def _add_security(p: argparse.ArgumentParser) -> None:
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--format", dest="fmt", required=True, help="dataset format (synthetic, replica, scannet, tum, "
-                   "7scenes)")
+                   "7scenes, folder)")
     p.add_argument("--semantics", default="oracle", choices=SEMANTICS,
                    help="region extractor (default oracle: needs instance masks, e.g. synthetic data)")
     p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
@@ -76,6 +76,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
     p.add_argument("--resize", default=None, help="resize frames to WxH (as map --resize; e.g. 320x240 for "
                    "640x480 data at a usable rate in the viewer)")
+    from opengs_fusion.commands.map import add_poses_argument
+
+    add_poses_argument(p)
     _add_common(p)
 
 
@@ -126,7 +129,7 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
     source = open_frames(spec)  # bad input fails here, before a server starts
     fmt = spec.fmt if spec.data is not None else "synthetic"
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
-    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args))
+    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args), poses=getattr(args, "resolved_poses", "dataset"))
     controller = MappingController(
         source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,
         first_source=source,
@@ -195,14 +198,16 @@ def serve_until_stopped(app, saver, exit_after_mapping: bool = False) -> int:  #
 
 def run_serve(args: argparse.Namespace) -> int:
     from app.sources import SourceSpec
+    from opengs_fusion.commands.map import resolve_poses
 
     if args.stride < 1:
         raise ValueError("--stride must be >= 1")
     from opengs_fusion.commands.common import parse_size
 
     resize = None if args.resize is None else parse_size(args.resize, "--resize")
-    spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(stride=args.stride,
-                                                                          max_frames=args.max_frames, resize=resize))
+    args.resolved_poses = resolve_poses(argparse.Namespace(poses=args.poses, data=args.data, format=args.fmt))
+    spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(
+        stride=args.stride, max_frames=args.max_frames, resize=resize, poses=args.resolved_poses == "dataset"))
     return _run(args, spec, args.semantics, args.clip_dir, args.sam_dir)
 
 

@@ -42,6 +42,9 @@ class MappingStatus:
         rss_mb: resident memory of this process, MiB.
         error: one line when state == "error", else "".
         last_info: the last StepInfo, or None.
+        lost_frames: frames the tracker lost in this generation (not mapped; 0 with dataset poses).
+        tracking: the tracking state of the last frame ("tracked", "init", "relocalised" or the reason it was
+            lost); "" with dataset poses.
     """
 
     state: str
@@ -56,6 +59,8 @@ class MappingStatus:
     rss_mb: float
     error: str
     last_info: StepInfo | None
+    lost_frames: int = 0
+    tracking: str = ""
 
     @property
     def progress(self) -> float:
@@ -121,6 +126,7 @@ class MappingController:
         self._times: deque[float] = deque(maxlen=max(1, fps_window))
         self._last_info: StepInfo | None = None
         self._trajectory: list[np.ndarray] = []
+        self._lost: list[bool] = []  # per trajectory entry: the tracker lost that frame
         self._camera: CameraPose | None = None
         self._mapper: Mapper | None = None
         self._iter: Iterator[Frame] | None = None
@@ -205,11 +211,17 @@ class MappingController:
             return self._mapper
 
     def trajectory(self) -> np.ndarray:
-        """float64 [T, 3] camera centres (world) of the frames processed in this generation."""
+        """float64 [T, 3] camera centres (world) of the frames processed in this generation (a lost frame: the last
+        good pose, see :meth:`lost_mask`)."""
         with self._cond:
             if not self._trajectory:
                 return np.zeros((0, 3))
             return np.stack(self._trajectory)
+
+    def lost_mask(self) -> np.ndarray:
+        """bool [T]: which entries of :meth:`trajectory` are frames the tracker lost."""
+        with self._cond:
+            return np.asarray(self._lost, bool)
 
     def camera(self) -> CameraPose | None:
         with self._cond:
@@ -240,6 +252,8 @@ class MappingController:
             rss_mb=self._proc.memory_info().rss / 2**20,
             error=err,
             last_info=info,
+            lost_frames=0 if m is None else int(m.lost_frames),
+            tracking="" if info is None or info.tracking is None else info.tracking.reason,
         )
 
     def wait_for(self, predicate: Callable[[MappingStatus], bool], timeout: float = 60.0) -> MappingStatus:
@@ -269,6 +283,7 @@ class MappingController:
             self._busy_s = 0.0
             self._times.clear()
             self._trajectory = []
+            self._lost = []
             self._camera = None
             self._last_info = None
             self._error = ""
@@ -350,8 +365,11 @@ class MappingController:
                 self._busy_s += dt
                 self._times.append(dt)
                 self._last_info = info
-                self._trajectory.append(np.asarray(frame.T_wc[:3, 3], np.float64).copy())
-                self._camera = CameraPose(frame.T_wc.copy(), frame.K.copy(), frame.width, frame.height)
+                # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
+                T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
+                self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
+                self._lost.append(bool(info.lost))
+                self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
 
     def _finish(self, mapper: Mapper) -> None:
         if self.refine_at_end and mapper.config.refine_iterations > 0:

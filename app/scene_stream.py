@@ -74,6 +74,7 @@ class SceneStreamer:
         self._object_handles: dict[str, viser.GaussianSplatHandle] = {}
         self._frustum: viser.CameraFrustumHandle | None = None
         self._traj_len = -1
+        self._lost_shown = 0  # lost-frame markers sent
         self._lock = threading.Lock()
         self.map_visible = True
         self.mesh_triangles = 0
@@ -149,14 +150,16 @@ class SceneStreamer:
             return sorted(self._chunk_handles)
 
     # ------------------------------------------------------------------------------------------------------------
-    def push_camera(self, trajectory: np.ndarray, camera: CameraPose | None) -> None:
-        """Trajectory (float [T, 3] camera centres) as line segments and the latest camera as a frustum."""
+    def push_camera(self, trajectory: np.ndarray, camera: CameraPose | None, lost: np.ndarray | None = None) -> None:
+        """Trajectory (float [T, 3] camera centres) as line segments, the frames the tracker lost (bool [T]) as red
+        points at the last good pose, and the latest camera as a frustum."""
         if len(trajectory) >= 2 and len(trajectory) != self._traj_len:
             self._traj_len = len(trajectory)
             seg = np.stack([trajectory[:-1], trajectory[1:]], axis=1).astype(np.float32)
             self.server.scene.add_line_segments(
                 "/trajectory", points=seg, colors=(255, 140, 0), thickness=2.0, thickness_units="screen"
             )
+            self._push_lost(trajectory, lost)
         if camera is None:
             return
         fy = float(camera.K[1, 1])
@@ -171,6 +174,22 @@ class SceneStreamer:
         else:
             self._frustum.wxyz = wxyz
             self._frustum.position = pos
+
+    def _push_lost(self, trajectory: np.ndarray, lost: np.ndarray | None) -> None:
+        """Red points where the tracker lost frames (``/trajectory_lost``; removed when there are none)."""
+        n_lost = 0 if lost is None or len(lost) != len(trajectory) else int(lost.sum())
+        if n_lost == 0:
+            if self._lost_shown:
+                self.server.scene.remove_by_name("/trajectory_lost")
+                self._lost_shown = 0
+            return
+        if n_lost == self._lost_shown:
+            return
+        pts = np.asarray(trajectory, np.float32)[np.asarray(lost, bool)]
+        self.server.scene.add_point_cloud("/trajectory_lost", points=pts,
+                                          colors=np.tile(np.array([[230, 20, 20]], np.uint8), (len(pts), 1)),
+                                          point_size=0.05, point_shape="circle")
+        self._lost_shown = n_lost
 
     def push_mesh(self, mesh: object | None, visible: bool) -> int:
         """Show an Open3D TriangleMesh as ``/mesh`` (or remove it); returns its triangle count."""
@@ -194,10 +213,11 @@ class SceneStreamer:
             with self.server.atomic():
                 for name in list(self._chunk_handles):
                     self._chunk_handles.pop(name).remove()
-                for name in ("/trajectory", "/camera", "/mesh"):
+                for name in ("/trajectory", "/trajectory_lost", "/camera", "/mesh"):
                     self.server.scene.remove_by_name(name)
             self._object_handles.clear()
             self._object_digests.clear()
             self.tracker.reset()
             self._frustum = None
             self._traj_len = -1
+            self._lost_shown = 0

@@ -22,7 +22,7 @@ from app.auth import AccessConfig, AccessGate, start_gated_server
 from app.bounded import BoundedList
 from app.colormaps import STATIC_DIR
 from app.editing import SceneEditor, query_finder
-from app.mapping_thread import MappingController
+from app.mapping_thread import MappingController, MappingStatus
 from app.markup import escape_code, escape_markdown
 from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
@@ -341,7 +341,8 @@ class ViewerApp:
                     views = self.objects.views()
                 self.streamer.push_map(snap.gaussians, views)
                 self._map_version = snap.version
-            self.streamer.push_camera(self.controller.trajectory(), self.controller.camera())
+            self.streamer.push_camera(self.controller.trajectory(), self.controller.camera(),
+                                      self.controller.lost_mask())
             now = time.monotonic()
             if self.mesh_cb.value and now - self._mesh_t >= self.config.mesh_period_s and version != self._mesh_version:
                 self._mesh_t, self._mesh_version = now, version
@@ -358,7 +359,7 @@ class ViewerApp:
         self.stats_md.content = (
             f"**{escape_markdown(st.state)}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
-            f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
+            f"{tracking_line(st)}RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
         )
         self.tick_count += 1
 
@@ -372,6 +373,14 @@ class ViewerApp:
                 self.report_error("viewer update failed", e)
             self._wake.wait(max(0.0, period - (time.monotonic() - t0)))
             self._wake.clear()
+
+
+def tracking_line(st: MappingStatus) -> str:
+    """The stats panel's tracking line ("tracking: tracked · lost 3") or "" with dataset poses."""
+    if not st.tracking and not st.lost_frames:
+        return ""
+    state = escape_markdown(st.tracking or "-")
+    return f"tracking: **{state}** · lost {st.lost_frames}  \n"
 
 
 def _slug(text: str) -> str:

@@ -1,7 +1,9 @@
-"""``opengs-fusion map``: fuse a posed RGB-D sequence into a hybrid map and write mesh, checkpoint and summary.
+"""``opengs-fusion map``: fuse an RGB-D sequence into a hybrid map and write mesh, checkpoint, trajectory, summary.
 
 Outputs in ``--out DIR``: ``mesh.ply`` (TSDF mesh), ``map.ckpt`` (the whole hybrid map; ``query``, ``export``,
-``edit`` and ``--resume`` read it) and ``summary.json`` (counts, FPS, metrics).
+``edit`` and ``--resume`` read it), ``trajectory.txt`` (TUM format, camera-to-world of every mapped frame; lost
+frames left out) and ``summary.json`` (counts, FPS, lost frames, metrics). ``--poses track`` estimates the poses
+with the tracking stage instead of reading them.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from opengs_fusion.commands.signals import StopSignals
 from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
 
 if TYPE_CHECKING:
-    from opengs_fusion.mapping.mapper import Mapper
+    from opengs_fusion.mapping.mapper import Mapper, StepInfo
     from opengs_fusion.semantics.base import RegionExtractor
 
 log = logging.getLogger(__name__)
@@ -44,6 +46,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-gating", action="store_true", help="disable TSDF gating of new Gaussians (ablation)")
     p.add_argument("--resume", default=None, help="continue from an earlier run: its --out folder or its map.ckpt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_poses_argument(p)
+
+
+POSE_MODES: tuple[str, ...] = ("dataset", "track")
+
+
+def add_poses_argument(p: argparse.ArgumentParser) -> None:
+    """``--poses {dataset,track}`` (shared by ``map`` and ``serve``)."""
+    p.add_argument("--poses", choices=POSE_MODES, default=None,
+                   help="camera poses: the dataset's, or estimated by tracking against the map (default: dataset "
+                        "when the source has poses, track when it has none, e.g. --format folder)")
+
+
+def resolve_poses(args: argparse.Namespace) -> str:
+    """The pose mode: ``--poses``, else "track" for a source without poses (a ``folder`` recording, a 7-Scenes
+    folder without ``frame-*.pose.txt``, a TUM folder without ``groundtruth.txt``), else "dataset"."""
+    if getattr(args, "poses", None):
+        return str(args.poses)
+    root = Path(args.data)
+    fmt = str(args.format).lower()
+    if fmt == "folder":
+        return "track"
+    if fmt == "7scenes" and root.is_dir() and not any(root.glob("frame-*.pose.txt")):
+        return "track"
+    if fmt == "tum" and root.is_dir() and not (root / "groundtruth.txt").is_file():
+        return "track"
+    return "dataset"
 
 
 class MappingInterrupted(Exception):
@@ -68,7 +97,8 @@ def open_frames(args: argparse.Namespace) -> FrameSource:
     from opengs_fusion.datasets.registry import open_source
 
     resize = None if args.resize is None else parse_size(args.resize, "--resize")
-    opts = SourceOptions(stride=args.stride, max_frames=args.max_frames, resize=resize)
+    opts = SourceOptions(stride=args.stride, max_frames=args.max_frames, resize=resize,
+                         poses=resolve_poses(args) == "dataset")
     return open_source(args.data, args.format, opts)
 
 
@@ -77,7 +107,8 @@ def config_overrides(args: argparse.Namespace) -> dict[str, object]:
     in the ratio of the defaults."""
     from opengs_fusion.mapping.mapper import MapperConfig
 
-    overrides: dict[str, object] = {"refine_iterations": args.refine, "tsdf_gating": not args.no_gating}
+    overrides: dict[str, object] = {"refine_iterations": args.refine, "tsdf_gating": not args.no_gating,
+                                    "poses": resolve_poses(args)}
     if args.keyframe_every:
         overrides["keyframe_every"] = args.keyframe_every
     if args.iters is not None:
@@ -128,9 +159,8 @@ def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True,
                 continue
             info = mapper.step(frame)
             n += 1
-            if info.keyframe:
-                st = mapper.map.stats()
-                bar.set_postfix(kf=st["keyframes"], gaussians=st["gaussians"], sem=st["semantic_voxels"])
+            if info.keyframe or info.lost:
+                bar.set_postfix(progress_fields(mapper, info))
             if stop is not None and stop.received is not None:
                 raise MappingInterrupted(f"interrupted by {stop.name}")
     except KeyboardInterrupt:  # no handler installed (not the main thread) or a second Ctrl-C mid-frame
@@ -144,9 +174,32 @@ def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True,
     return MappingRun(frames=n, skipped=skip, seconds=time.perf_counter() - t0, stopped=stopped)
 
 
+def progress_fields(mapper: Mapper, info: StepInfo) -> dict[str, object]:
+    """Progress-bar fields: keyframes, Gaussians, semantic voxels, and when tracking the lost-frame count and the
+    last tracking state ("tracked", or the reason of a loss)."""
+    st = mapper.map.stats()
+    fields: dict[str, object] = {"kf": st["keyframes"], "gaussians": st["gaussians"], "sem": st["semantic_voxels"]}
+    if mapper.tracker is not None:
+        fields["lost"] = mapper.lost_frames
+        fields["track"] = info.tracking.reason if info.tracking is not None else "-"
+    return fields
+
+
+def write_trajectory(mapper: Mapper, path: Path) -> Path:
+    """The mapped frames' camera-to-world poses (dataset or tracked; lost frames left out) as a TUM file."""
+    from opengs_fusion.io.atomic import atomic_path
+    from opengs_fusion.tracking.trajectory import Trajectory, write_tum
+
+    traj = Trajectory.from_lists([t for t, _ in mapper.trajectory], [T for _, T in mapper.trajectory])
+    with atomic_path(path) as tmp:
+        write_tum(tmp, traj)
+    return path
+
+
 def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, mapped: MappingRun,
                  refine_loss: float | None) -> dict:
-    """Write ``mesh.ply``, ``map.ckpt`` and ``summary.json`` into ``--out``; returns the summary."""
+    """Write ``mesh.ply``, ``map.ckpt``, ``trajectory.txt`` and ``summary.json`` into ``--out``; returns the
+    summary."""
     import open3d as o3d
 
     from opengs_fusion.io.atomic import atomic_path, atomic_write_json
@@ -160,6 +213,7 @@ def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, 
                       "dim": mapper.map.semantics.dim}
     save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state(),
                     extra={"semantics": semantics_info, "format": args.format, "data": str(args.data)})
+    write_trajectory(mapper, out / "trajectory.txt")
     n, elapsed = mapped.frames, mapped.seconds
     summary = {
         "frames": n,
@@ -168,6 +222,10 @@ def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, 
         "fps": round(n / elapsed, 3) if elapsed > 0 else None,
         **mapper.map.stats(),
         "mesh_triangles": len(mesh.triangles),
+        "poses": mapper.config.poses,
+        "lost_frames": mapper.lost_frames,
+        "lost_reasons": dict(mapper.lost_reasons),
+        "trajectory_frames": len(mapper.trajectory),
         "refine_loss": refine_loss,
         "config": dataclasses.asdict(mapper.config),
         "stopped_early": None if mapped.stopped is None else str(mapped.stopped),
@@ -189,7 +247,8 @@ def _finite_or_none(value: object) -> object:
 
 def summary_line(summary: dict, seconds: float, out: Path) -> str:
     """The one line printed after a run (``seconds``: the mapping wall time)."""
-    return (f"mapped {summary['frames']} frames in {seconds:.1f} s ({summary['fps']} FPS): "
+    lost = f", {summary['lost_frames']} lost" if summary.get("lost_frames") else ""
+    return (f"mapped {summary['frames']} frames{lost} in {seconds:.1f} s ({summary['fps']} FPS): "
             f"{summary['keyframes']} keyframes, {summary['gaussians']} Gaussians, {summary['semantic_voxels']} "
             f"semantic voxels, {summary['mesh_triangles']} triangles -> {out}")
 
@@ -221,4 +280,5 @@ def run(args: argparse.Namespace) -> int:
 
 
 __all__ = ["add_arguments", "run", "open_frames", "config_overrides", "build_mapper", "map_frames", "save_outputs",
-           "summary_line", "MappingRun", "MappingInterrupted"]
+           "summary_line", "MappingRun", "MappingInterrupted", "POSE_MODES", "add_poses_argument", "resolve_poses",
+           "progress_fields", "write_trajectory"]

@@ -30,13 +30,14 @@ class DatasetError(ValueError):
 
 @dataclasses.dataclass
 class Frame:
-    """One posed RGB-D frame.
+    """One RGB-D frame, posed or not.
 
     Attributes:
         rgb: uint8 [H, W, 3] colour image.
         depth: float32 [H, W] depth in metres, 0 = invalid.
         K: float64 [3, 3] intrinsics (pixels) matching ``rgb``/``depth``.
-        T_wc: float64 [4, 4] camera-to-world pose (OpenCV axes, metres).
+        T_wc: float64 [4, 4] camera-to-world pose (OpenCV axes, metres), or None when the source has no poses (or
+            was opened with ``SourceOptions.poses`` False); the mapper then estimates it (tracking stage).
         index: frame index in the source sequence (before stride).
         timestamp: seconds (dataset time; index / fps when the dataset has none).
         instance_mask: optional int32 [H, W] instance ids (0 = none/background).
@@ -46,7 +47,7 @@ class Frame:
     rgb: np.ndarray
     depth: np.ndarray
     K: np.ndarray
-    T_wc: np.ndarray
+    T_wc: np.ndarray | None
     index: int = 0
     timestamp: float = 0.0
     instance_mask: np.ndarray | None = None
@@ -62,7 +63,9 @@ class Frame:
 
     @property
     def T_cw(self) -> np.ndarray:
-        """World-to-camera 4x4 (inverse of ``T_wc``)."""
+        """World-to-camera 4x4 (inverse of ``T_wc``). Raises ValueError for an unposed frame."""
+        if self.T_wc is None:
+            raise ValueError(f"frame {self.index} has no pose")
         return invert_pose(self.T_wc)
 
     def validate(self, where: str = "frame") -> None:
@@ -78,7 +81,7 @@ class Frame:
             )
         if self.K.shape != (3, 3) or not np.all(np.isfinite(self.K)):
             raise DatasetError(f"{where}: K must be a finite 3x3 matrix")
-        if self.T_wc.shape != (4, 4) or not np.all(np.isfinite(self.T_wc)):
+        if self.T_wc is not None and (self.T_wc.shape != (4, 4) or not np.all(np.isfinite(self.T_wc))):
             raise DatasetError(f"{where}: T_wc must be a finite 4x4 matrix")
         for name in ("instance_mask", "class_mask"):
             m = getattr(self, name)
@@ -96,12 +99,15 @@ class SourceOptions:
         resize: ``(width, height)`` to resize colour, depth (nearest) and masks (nearest) to; K is scaled.
             ``None`` keeps the native size.
         start: index of the first frame to read.
+        poses: read the dataset's poses (True); False = ignore them (``Frame.T_wc`` None; the mapper tracks), e.g.
+            for a 7-Scenes or TUM folder without pose files.
     """
 
     stride: int = 1
     max_frames: int | None = None
     resize: tuple[int, int] | None = None
     start: int = 0
+    poses: bool = True
 
     def __post_init__(self) -> None:
         if self.stride < 1:
@@ -308,14 +314,14 @@ class FrameRecord:
         timestamp: seconds (``Frame.timestamp``).
         color: colour image path.
         depth: depth image path.
-        T_wc: float64 [4, 4] checked camera-to-world pose (OpenCV axes, metres).
+        T_wc: float64 [4, 4] checked camera-to-world pose (OpenCV axes, metres); None when poses are ignored.
     """
 
     index: int
     timestamp: float
     color: Path
     depth: Path
-    T_wc: np.ndarray
+    T_wc: np.ndarray | None
 
 
 def require_dir(path: Path, what: str) -> Path:
@@ -534,7 +540,7 @@ def record_frame(
         rgb=rgb,
         depth=depth,
         K=K.copy(),
-        T_wc=r.T_wc.copy(),
+        T_wc=None if r.T_wc is None else r.T_wc.copy(),
         index=r.index,
         timestamp=r.timestamp,
         instance_mask=instance_mask,

@@ -12,7 +12,7 @@ from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
 
 __all__ = ["FORMATS", "open_source"]
 
-FORMATS: tuple[str, ...] = ("synthetic", "replica", "scannet", "tum", "7scenes")
+FORMATS: tuple[str, ...] = ("synthetic", "replica", "scannet", "tum", "7scenes", "folder")
 """Dataset formats :func:`open_source` understands."""
 
 
@@ -51,6 +51,10 @@ def open_source(root: Path | str, fmt: str, options: SourceOptions | None = None
         from opengs_fusion.datasets.tum import TUMSource
 
         return TUMSource(root, options, **kwargs)  # type: ignore[arg-type]
+    if key == "folder":
+        from opengs_fusion.datasets.rgbd_folder import RGBDFolderSource
+
+        return RGBDFolderSource(root, options, **kwargs)  # type: ignore[arg-type]
     from opengs_fusion.datasets.sevenscenes import SevenScenesSource
 
     return SevenScenesSource(root, options, **kwargs)  # type: ignore[arg-type]

@@ -96,6 +96,8 @@ class SevenScenesSource:
     Attributes:
         name: ``"7scenes:<folder name>"``.
         skipped: frames dropped (non-finite pose), each with a warning; known after construction.
+        has_poses: the folder's pose files are read (``options.poses``); False: frames carry no pose and the
+            ``frame-*.pose.txt`` files may be absent.
         K: float64 [3, 3] native-resolution intrinsics.
     """
 
@@ -116,6 +118,7 @@ class SevenScenesSource:
         self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.fps = float(fps)
         self.skipped = 0
+        self.has_poses = self.options.poses
         k_path = self.root / "camera-intrinsics.txt"
         if intrinsics is not None:
             self.K = base.intrinsics_matrix(*intrinsics)
@@ -140,8 +143,8 @@ class SevenScenesSource:
             idx = ordered[i]
             stem = self.root / f"frame-{idx:06d}"
             depth = base.require_file(Path(f"{stem}.depth.png"), "depth")
-            T = base.read_pose_file(Path(f"{stem}.pose.txt"), self.name, idx)
-            if T is None:
+            T = base.read_pose_file(Path(f"{stem}.pose.txt"), self.name, idx) if self.options.poses else None
+            if self.options.poses and T is None:
                 self.skipped += 1
                 continue
             self._records.append(FrameRecord(idx, idx / self.fps, found[idx], depth, T))

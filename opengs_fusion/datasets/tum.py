@@ -119,6 +119,7 @@ class TUMSource:
     Attributes:
         name: ``"tum:<folder name>"``.
         skipped: frames dropped (no colour/pose match, or non-finite pose), each with a warning.
+        has_poses: ``options.poses``; False: groundtruth.txt is not read (it may be absent), frames carry no pose.
         K: float64 [3, 3] intrinsics.
     """
 
@@ -136,8 +137,9 @@ class TUMSource:
         rgb_rows = read_list(self.root / "rgb.txt", 2, path_column=1)
         depth_rows = read_list(self.root / "depth.txt", 2, path_column=1)
         gt_path = self.root / "groundtruth.txt"
-        gt_rows = read_list(gt_path, 8)
         self.options = options or SourceOptions()
+        self.has_poses = self.options.poses
+        gt_rows = read_list(gt_path, 8) if self.has_poses else [["0", "0", "0", "0", "0", "0", "0", "1"]]
         self.name = f"tum:{self.root.name}"
         self.K = base.intrinsics_matrix(*(intrinsics or intrinsics_for_folder(self.root.resolve().name)))
         self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
@@ -159,6 +161,11 @@ class TUMSource:
                 self._skip(
                     i, f"no colour frame within {self.max_dt_rgb:g} s of depth time {td:.6f} (nearest {dt_rgb:.3f} s)"
                 )
+                continue
+            if not self.has_poses:
+                color = base.require_file(self.root / rgb_rows[j][1], "colour")
+                depth = base.require_file(self.root / depth_rows[i][1], "depth")
+                self._records.append(FrameRecord(i, td, color, depth, None))
                 continue
             k, dt_pose = nearest(gt[:, 0], td)
             if dt_pose > self.max_dt_pose:

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from opengs_fusion.map.gaussians import AdamConfig, GaussianMap, GaussianRows
+from opengs_fusion.map.raycast import ModelView, raycast_tsdf
 from opengs_fusion.map.semantic_store import SemanticPatch, SemanticVoxelStore
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume, VoxelLookup
@@ -304,6 +305,18 @@ class HybridMap:
                 keyframes=tuple(self.keyframes) if keyframes else (),
                 frames_integrated=self.tsdf.frames_integrated,
             )
+
+    def raycast(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView:
+        """The TSDF surface seen from a camera, read under the lock (:func:`~opengs_fusion.map.raycast.raycast_tsdf`).
+
+        Args:
+            K: float64 [3, 3] intrinsics (pixels, ``Frame.K`` convention) for ``width`` x ``height``.
+            T_wc: float64 [4, 4] camera-to-world.
+        Returns:
+            :class:`~opengs_fusion.map.raycast.ModelView` (z-depth metres, colour in [0, 1]); all zero when empty.
+        """
+        with self.read():
+            return raycast_tsdf(self.tsdf, K, T_wc, width, height)
 
     def stats(self) -> dict[str, int]:
         """Counts for progress displays."""

@@ -36,6 +36,7 @@ from opengs_fusion.mapping.densify import (
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.render.api import Camera, RasterSettings
 from opengs_fusion.semantics.base import RegionExtractor, RegionSet
+from opengs_fusion.tracking.tracker import Tracker, TrackerConfig, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,11 @@ class MapperConfig:
         semantic_downsample: pixel stride of the points whose embeddings are fused (None = ``downsample``).
         refine_iterations: iterations of the optional global refinement over all keyframes after the last frame
             (paper follows MonoGS/GSFusion; assumption: 0 = off).
+        poses: "dataset" = use each frame's pose; "track" = estimate every pose with the tracking stage
+            (:class:`~opengs_fusion.tracking.tracker.Tracker`, frame-to-model against this map). A frame without a
+            pose (``T_wc`` None) is tracked either way. A frame the tracker reports lost is not integrated and adds
+            no Gaussians.
+        tracker: tracking settings (used when tracking).
         seed: seed of the keyframe sampling (0; determinism, resumable runs).
         device: torch device for the Gaussians ("cpu"; "cuda" where available).
     """
@@ -144,6 +150,8 @@ class MapperConfig:
     render_backend: str = "auto"
     semantic_downsample: int | None = None
     refine_iterations: int = 0
+    poses: str = "dataset"
+    tracker: TrackerConfig = dataclasses.field(default_factory=TrackerConfig)
     seed: int = 0
     device: str = "cpu"
 
@@ -175,7 +183,10 @@ class StepInfo:
         added: Gaussians added. pruned: Gaussians pruned. rejected_gate / rejected_overlap: candidates rejected.
         snapped: candidates that failed the gate and were moved onto the TSDF surface instead.
         semantic_points: points fused into semantic voxels. loss: last optimisation loss (nan if none).
-        seconds: wall time of the step by phase (tsdf, semantics, densify, optimise, prune).
+        seconds: wall time of the step by phase (track, tsdf, semantics, densify, optimise, prune).
+        tracking: the tracking result when the pose was estimated (None with dataset poses).
+        lost: the tracker lost the frame: nothing was integrated or added (``tracking.reason`` says why).
+        T_wc: the camera-to-world pose the frame was mapped with (None when lost).
     """
 
     frame_index: int
@@ -188,6 +199,9 @@ class StepInfo:
     semantic_points: int = 0
     loss: float = float("nan")
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+    tracking: TrackResult | None = None
+    lost: bool = False
+    T_wc: np.ndarray | None = None
 
 
 class Mapper:
@@ -214,17 +228,34 @@ class Mapper:
         self._since_kf = 0
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
+        self.tracker: Tracker | None = None  # created on the first frame that is tracked
+        self.trajectory: list[tuple[float, np.ndarray]] = []  # (timestamp s, T_wc) of every mapped frame
+        self.lost_frames = 0
+        self.lost_reasons: dict[str, int] = {}
 
     # ------------------------------------------------------------------------------------------------------------
     def step(self, frame: Frame) -> StepInfo:
-        """Process one frame (TSDF always; densify, fuse semantics, optimise, prune on keyframes)."""
+        """Process one frame: its pose (the dataset's, or tracked), TSDF fusion; on keyframes densify, fuse
+        semantics, optimise, prune. A lost frame returns ``StepInfo.lost`` and changes nothing in the map."""
         frame.validate(f"frame {frame.index}")
         t0 = time.perf_counter()
+        tracking = self._track(frame) if self.tracks(frame) else None
+        if tracking is not None:
+            if not tracking.ok:
+                self.frames_seen += 1  # seen (a resumed run skips it), not mapped
+                self.lost_frames += 1
+                self.lost_reasons[tracking.reason] = self.lost_reasons.get(tracking.reason, 0) + 1
+                return StepInfo(frame_index=frame.index, keyframe=False, seconds={"track": tracking.ms / 1e3},
+                                tracking=tracking, lost=True)
+            frame = dataclasses.replace(frame, T_wc=tracking.T_wc)
+        t1 = time.perf_counter()
         self.map.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
-        secs = {"tsdf": time.perf_counter() - t0}
+        secs = {"track": t1 - t0, "tsdf": time.perf_counter() - t1}
         self.frames_seen += 1
+        self.trajectory.append((float(frame.timestamp), frame.T_wc.copy()))
         is_kf = self._is_keyframe(frame)
-        info = StepInfo(frame_index=frame.index, keyframe=is_kf, seconds=secs)
+        info = StepInfo(frame_index=frame.index, keyframe=is_kf, seconds=secs, tracking=tracking,
+                        T_wc=frame.T_wc.copy())
         if not is_kf:
             self._since_kf += 1
             return info
@@ -232,6 +263,17 @@ class Mapper:
         self._last_kf_pose = frame.T_wc.copy()
         self._keyframe(frame, info)
         return info
+
+    def tracks(self, frame: Frame) -> bool:
+        """Whether this frame's pose comes from the tracker (``poses="track"`` or no pose)."""
+        return self.config.poses == "track" or frame.T_wc is None
+
+    def _track(self, frame: Frame) -> TrackResult:
+        if self.tracker is None:
+            self.tracker = Tracker(self.config.tracker)
+            if self.trajectory:  # resumed from a checkpoint: go on from the last mapped pose
+                self.tracker.resume(self.trajectory[-1][1])
+        return self.tracker.track(frame, self.map.raycast)
 
     def _is_keyframe(self, frame: Frame) -> bool:
         c = self.config
@@ -462,6 +504,9 @@ class Mapper:
             "frames_seen": self.frames_seen,
             "since_kf": self._since_kf,
             "last_kf_pose": None if self._last_kf_pose is None else self._last_kf_pose.tolist(),
+            "trajectory": [[t, T.tolist()] for t, T in self.trajectory],
+            "lost_frames": self.lost_frames,
+            "lost_reasons": dict(self.lost_reasons),
         }
 
     def load_state(self, state: dict[str, object]) -> None:
@@ -470,6 +515,10 @@ class Mapper:
         self._since_kf = int(state["since_kf"])  # type: ignore[arg-type]
         lp = state.get("last_kf_pose")
         self._last_kf_pose = None if lp is None else np.asarray(lp, np.float64)
+        traj = state.get("trajectory", [])
+        self.trajectory = [(float(t), np.asarray(T, np.float64)) for t, T in traj]  # type: ignore[union-attr]
+        self.lost_frames = int(state.get("lost_frames", 0))  # type: ignore[arg-type]
+        self.lost_reasons = dict(state.get("lost_reasons", {}))  # type: ignore[arg-type]
 
 
 def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: int,

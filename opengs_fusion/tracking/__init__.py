@@ -1,0 +1,1 @@
+"""Camera tracking: frame-to-model registration against the map, trajectories and their evaluation."""

@@ -1,0 +1,482 @@
+"""Frame-to-model camera tracking: ``Tracker.track(frame, raycast) -> TrackResult``.
+
+Per frame (like kiss-icp's ``register_frame``, in named steps):
+
+1. predict the pose with a constant-velocity model (after a lost frame: from the last good pose);
+2. ray-cast the map at the predicted pose (:class:`ModelRaycast`, e.g. ``HybridMap.raycast``);
+3. register the frame to that model view with Open3D's multi-scale RGB-D odometry
+   (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``; point-to-plane or hybrid photometric + geometric),
+   source = the new frame, target = the model view, so the estimated source-to-target transform ``T`` gives
+   ``T_wc = T_wc_predicted @ T``;
+4. check the result against the model (inlier fraction, residual, size of the correction) and report a lost
+   frame with its reason instead of a pose when a check fails;
+5. after repeated losses, try again from the poses of older keyframes (relocalisation against the model).
+
+The first frame with depth defines the world frame (identity, or ``TrackerConfig.initial_pose``). The tracker is
+stateful (last poses, velocity, keyframe poses) and does not touch the map: the caller integrates a frame only
+when ``TrackResult.ok``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from opengs_fusion.datasets.base import Frame, invert_pose
+from opengs_fusion.map.raycast import ModelView
+
+_OD = o3d.t.pipelines.odometry
+
+
+class ModelRaycast(Protocol):
+    """What the tracker needs from the map: its surface seen from a camera (``HybridMap.raycast``).
+
+    ``K``: float64 [3, 3] intrinsics in pixels for a ``width`` x ``height`` image, in the project's convention
+    (pixel (u, v) covers [u, u+1) x [v, v+1), as ``Frame.K``); ``T_wc``: float64 [4, 4] camera-to-world (OpenCV
+    axes, metres).
+    """
+
+    def __call__(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView: ...
+
+# reasons of a TrackResult
+INIT = "init"
+TRACKED = "tracked"
+RELOCALISED = "relocalised"
+NO_DEPTH = "no depth"
+EMPTY_MODEL = "empty model"
+LOW_FITNESS = "low fitness"
+LARGE_RESIDUAL = "large residual"
+MOTION_JUMP = "motion jump"
+LOST_REASONS: tuple[str, ...] = (NO_DEPTH, EMPTY_MODEL, LOW_FITNESS, LARGE_RESIDUAL, MOTION_JUMP)
+"""The reasons a frame is reported lost."""
+
+
+@dataclasses.dataclass
+class TrackerConfig:
+    """Tracking settings.
+
+    Attributes:
+        scale: track at 1 / scale of the frame resolution (every scale-th pixel; assumption: 2, i.e. 160x120 for
+            320x240 input: at 5 cm voxels the model holds no finer detail, and the ray-cast and odometry cost
+            drop about fourfold).
+        method: Open3D odometry loss, "point_to_plane" or "hybrid" (photometric + geometric) (assumption:
+            "point_to_plane"; measured in the bench, see docs/decisions.md).
+        iterations: Gauss-Newton iterations per pyramid level, coarsest level first (assumption: (10, 5), two
+            levels: 80x60 and 160x120 at the default scale; a third level at 40x30 made the point-to-plane solve
+            singular or diverge on the synthetic room within two frames).
+        frame_iterations: iterations per level of a first registration to the last good *frame* (coarsest first;
+            () = off, register to the model only; assumption: (10, 5)). The model view is then ray-cast at that
+            estimate and the frame registered to it (``iterations``), which removes the frame-to-frame drift. On
+            its own, frame-to-model at 5 cm voxels was the weaker stage: a one-frame TSDF is a coarse surface
+            (1.3 cm error on the synthetic room's first step vs 0.1 cm frame-to-frame), and where the view holds
+            only a wall and the floor, point-to-plane against the model slid along them and diverged.
+        frame_method: loss of that first registration, as ``method`` (assumption: "point_to_plane"; hybrid from
+            6 cm / 5 degrees away converged into a wrong minimum on the synthetic room's textures).
+        depth_max: source pixels farther than this are ignored, metres (assumption: 8.0, as ``TSDFConfig``).
+        depth_outlier_trunc: a source pixel whose depth differs more than this from the model at its projection
+            is not a correspondence, metres (assumption: 0.07 = the TSDF truncation, Open3D's default too).
+        depth_huber_delta: Huber threshold of the depth residual, metres (Open3D default 0.05).
+        intensity_huber_delta: Huber threshold of the intensity residual (hybrid only; Open3D default 0.1).
+        min_valid_depth: a frame with fewer valid depth pixels (fraction) is lost with reason "no depth"
+            (assumption: 0.05; RGB-D frames of a room have 80-95 %, and below 5 % the pose is not constrained).
+        min_model_fraction: the model view must cover this fraction of the image, else "empty model"
+            (assumption: 0.05, as above).
+        min_fitness: lost ("low fitness") when fewer than this fraction of the frame's valid pixels end within
+            ``inlier_distance`` of the model (assumption: 0.25; tracked frames of both benchmark sequences have
+            0.5-0.95, a frame of noise below 0.1).
+        inlier_distance: depth difference of an inlier for that check, metres (assumption: 0.03, 3 x the model's
+            depth error after refinement plus Kinect noise at 2 m).
+        max_rmse: lost ("large residual") when the RMS depth difference of the inliers exceeds this, metres
+            (assumption: 0.02; tracked frames have 0.5-1.2 cm).
+        max_correction_m: lost ("motion jump") when the registration moved the camera more than this from the
+            prediction, metres (assumption: 0.25; handheld motion at 30 Hz deviates from constant velocity by a
+            few cm per frame, and odometry cannot converge from farther).
+        max_correction_deg: ... or turned it more than this, degrees (assumption: 20).
+        model_warmup: for the first this many tracked frames the pose comes from the frame-to-frame registration
+            alone; the model view only checks it (assumption: 5). A TSDF of one or two frames at 5 cm voxels pulls
+            the pose: on the synthetic room (a known 1.5 cm / 0.6 degree step) the model stage added 0.3 cm of error
+            per step over the first frames, error that then stays in the map.
+        relocalise_after: after this many consecutive lost frames, also try the poses of older keyframes
+            (assumption: 2).
+        relocalise_candidates: how many keyframe poses (most recent first) to try (assumption: 5).
+        keyframe_every: keep the pose of every n-th tracked frame as a relocalisation candidate (assumption: 10,
+            the mapper's keyframe spacing).
+        max_keyframes: relocalisation candidates kept (oldest dropped; assumption: 200).
+        initial_pose: float64 [4, 4] camera-to-world of the first frame (None = identity; e.g. a gravity-aligned
+            start when the source gives one).
+    """
+
+    scale: int = 2
+    method: str = "point_to_plane"
+    iterations: tuple[int, ...] = (10, 5)
+    frame_iterations: tuple[int, ...] = (10, 5)
+    frame_method: str = "point_to_plane"
+    depth_max: float = 8.0
+    depth_outlier_trunc: float = 0.07
+    depth_huber_delta: float = 0.05
+    intensity_huber_delta: float = 0.1
+    min_valid_depth: float = 0.05
+    min_model_fraction: float = 0.05
+    min_fitness: float = 0.25
+    inlier_distance: float = 0.03
+    max_rmse: float = 0.02
+    max_correction_m: float = 0.25
+    max_correction_deg: float = 20.0
+    model_warmup: int = 5
+    relocalise_after: int = 2
+    relocalise_candidates: int = 5
+    keyframe_every: int = 10
+    max_keyframes: int = 200
+    initial_pose: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.scale < 1:
+            raise ValueError(f"scale must be >= 1, got {self.scale}")
+        for name in ("method", "frame_method"):
+            if getattr(self, name) not in ("point_to_plane", "hybrid"):
+                raise ValueError(f"{name} must be 'point_to_plane' or 'hybrid', got {getattr(self, name)!r}")
+        if not self.iterations or min(self.iterations) < 1:
+            raise ValueError(f"iterations must be positive per level, got {self.iterations}")
+
+
+@dataclasses.dataclass
+class TrackResult:
+    """Outcome of :meth:`Tracker.track` for one frame.
+
+    Attributes:
+        T_wc: float64 [4, 4] camera-to-world: the estimate when ``ok``, else the last good pose (identity before
+            the first good frame).
+        ok: the pose is usable (integrate the frame); False = a lost frame.
+        reason: "init", "tracked" or "relocalised" when ok, else one of :data:`LOST_REASONS`.
+        fitness: fraction of the frame's valid (subsampled) pixels within ``inlier_distance`` of the model
+            (1.0 for "init", 0.0 when not registered).
+        rmse: RMS depth difference of those inliers, metres (0.0 when not registered).
+        ms: wall time of the call, milliseconds.
+    """
+
+    T_wc: np.ndarray
+    ok: bool
+    reason: str
+    fitness: float = 0.0
+    rmse: float = 0.0
+    ms: float = 0.0
+
+
+@dataclasses.dataclass
+class _Registration:
+    """One registration attempt: the pose it gives and how well the frame fits the model there."""
+
+    T_wc: np.ndarray
+    fitness: float
+    rmse: float
+    correction_m: float
+    correction_deg: float
+
+
+@dataclasses.dataclass
+class _Input:
+    """The frame at tracking resolution: depth float32 [h, w] metres, colour float32 [h, w, 3] in [0, 1],
+    K float64 [3, 3] for that size in Open3D's convention (pixel (u, v) at position (u, v), as its odometry
+    back-projects)."""
+
+    depth: np.ndarray
+    color: np.ndarray
+    K: np.ndarray
+
+    @property
+    def width(self) -> int:
+        return int(self.depth.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.depth.shape[0])
+
+    @property
+    def K_project(self) -> np.ndarray:
+        """K in the project's convention (pixel centres at +0.5), for :class:`ModelRaycast`."""
+        K = self.K.copy()
+        K[0, 2] += 0.5
+        K[1, 2] += 0.5
+        return K
+
+
+def rotation_deg(R: np.ndarray) -> float:
+    """Rotation angle of a 3x3 rotation matrix, degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def rigid(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform to a 4x4 (rotation projected onto SO(3) by SVD, last row 0 0 0 1).
+
+    Poses are products of many estimates; without this the rounding in ``T_last^-1 T`` (which assumes a rigid
+    ``T_last``) grew geometrically in the constant-velocity recursion: on 7-Scenes the predicted rotation was 25 %
+    off orthonormal after 40 frames, and the model views ray-cast from it lost half their surface.
+    """
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def _rgbd(depth: np.ndarray, color: np.ndarray) -> o3d.t.geometry.RGBDImage:
+    return o3d.t.geometry.RGBDImage(
+        o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color, dtype=np.float32))),
+        o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, dtype=np.float32))),
+    )
+
+
+def rgbd_odometry(source_depth: np.ndarray, source_color: np.ndarray, target_depth: np.ndarray,
+                  target_color: np.ndarray, K: np.ndarray, init: np.ndarray, config: TrackerConfig,
+                  method: str | None = None, iterations: Sequence[int] | None = None) -> np.ndarray | None:
+    """Open3D multi-scale RGB-D odometry between two same-size views.
+
+    Args:
+        source_depth, target_depth: float32 [h, w] metres (0 = invalid). source_color, target_color: float32
+            [h, w, 3] in [0, 1]. K: float64 [3, 3] for that size. init: float64 [4, 4] initial source-to-target.
+        config: thresholds (and the default method and iterations).
+        method: "point_to_plane" or "hybrid" (None = ``config.method``).
+        iterations: per pyramid level, coarsest first (None = ``config.iterations``).
+    Returns:
+        float64 [4, 4] source-to-target transform (maps source-camera points into the target camera), or None when
+        Open3D reports a singular system (too few correspondences at some pyramid level).
+    """
+    m = _OD.Method.Hybrid if (method or config.method) == "hybrid" else _OD.Method.PointToPlane
+    # Open3D lists the criteria finest level first
+    criteria = [_OD.OdometryConvergenceCriteria(int(n)) for n in reversed(tuple(iterations or config.iterations))]
+    params = _OD.OdometryLossParams(config.depth_outlier_trunc, config.depth_huber_delta, config.intensity_huber_delta)
+    try:
+        res = _OD.rgbd_odometry_multi_scale(
+            _rgbd(source_depth, source_color), _rgbd(target_depth, target_color),
+            o3c.Tensor(np.asarray(K, np.float64)), o3c.Tensor(np.asarray(init, np.float64)), 1.0, config.depth_max,
+            criteria, m, params,
+        )
+    except RuntimeError as e:  # "Singular 6x6 linear system detected, tracking failed."
+        if "ingular" not in str(e):
+            raise
+        return None
+    return res.transformation.cpu().numpy().astype(np.float64)
+
+
+def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_distance: float,
+              depth_max: float) -> tuple[float, float]:
+    """How well the frame fits the model view after registration.
+
+    Args:
+        inp: the frame at tracking resolution. T_model_src: float64 [4, 4] frame-camera to model-camera.
+        view: the model view (same K and size). inlier_distance, depth_max: metres.
+    Returns:
+        (fitness, rmse): fraction of the frame's valid pixels that project into the model view within
+        ``inlier_distance`` of its depth, and the RMS depth difference of those (metres; 0 when none).
+    """
+    valid = (inp.depth > 0) & (inp.depth < depth_max)
+    n = int(valid.sum())
+    if n == 0:
+        return 0.0, 0.0
+    v, u = np.nonzero(valid)
+    z = inp.depth[v, u].astype(np.float64)
+    K = inp.K
+    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    q = p @ T_model_src[:3, :3].T + T_model_src[:3, 3]
+    front = q[:, 2] > 1e-3
+    zq = np.where(front, q[:, 2], 1.0)
+    uq = np.rint(K[0, 0] * q[:, 0] / zq + K[0, 2]).astype(np.int64)
+    vq = np.rint(K[1, 1] * q[:, 1] / zq + K[1, 2]).astype(np.int64)
+    inside = front & (uq >= 0) & (uq < inp.width) & (vq >= 0) & (vq < inp.height)
+    zm = np.zeros(n)
+    zm[inside] = view.depth[vq[inside], uq[inside]]
+    diff = np.abs(zm - q[:, 2])
+    inl = inside & (zm > 0) & (diff < inlier_distance)
+    k = int(inl.sum())
+    return k / n, float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
+
+
+class Tracker:
+    """Frame-to-model tracker (see the module docstring).
+
+    Args:
+        config: tracking settings.
+    Attributes:
+        lost_frames: frames reported lost so far.
+        lost_reasons: count per lost reason.
+        consecutive_lost: lost frames since the last good one.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self._last: np.ndarray | None = None  # last good T_wc
+        self._last_input: _Input | None = None  # the last good frame at tracking resolution
+        self._velocity = np.eye(4)  # T_prev^-1 T_last of the last two good frames (camera frame)
+        self._keyframes: list[np.ndarray] = []
+        self._since_keyframe = 0
+        self._tracked = 0  # frames accepted so far
+        self.consecutive_lost = 0
+        self.lost_frames = 0
+        self.lost_reasons: dict[str, int] = {}
+
+    @property
+    def initialised(self) -> bool:
+        """A first frame has defined the world frame."""
+        return self._last is not None
+
+    @property
+    def last_pose(self) -> np.ndarray:
+        """float64 [4, 4] camera-to-world of the last good frame (identity before the first)."""
+        return np.eye(4) if self._last is None else self._last.copy()
+
+    def resume(self, T_wc: np.ndarray) -> None:
+        """Go on from a known pose (e.g. the last mapped pose of a checkpoint): the next frame is registered to the
+        model from ``T_wc`` (no velocity, no previous frame)."""
+        self._last = rigid(np.asarray(T_wc, np.float64))
+        self._last_input = None
+        self._velocity = np.eye(4)
+        self._keyframes = [self._last.copy()]
+        self._since_keyframe = 0
+        self._tracked = max(self._tracked, self.config.model_warmup)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def track(self, frame: Frame, raycast: ModelRaycast) -> TrackResult:
+        """Estimate the pose of ``frame`` against the model (``frame.T_wc`` is ignored).
+
+        Args:
+            frame: the new RGB-D frame (rgb, depth, K used).
+            raycast: the map's model view (see :class:`ModelRaycast`).
+        Returns:
+            :class:`TrackResult`; the tracker's state is updated (last pose, velocity, keyframe poses, loss counts).
+        """
+        t0 = time.perf_counter()
+        inp = self._prepare(frame)
+        if float((inp.depth > 0).mean()) < self.config.min_valid_depth:
+            return self._lost(NO_DEPTH, t0)
+        if self._last is None:
+            return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)
+        best, reason = self._register_candidates(inp, raycast, self._candidates())
+        if best is None and self.consecutive_lost + 1 >= self.config.relocalise_after:
+            best, reloc_reason = self._register_candidates(inp, raycast, self._keyframe_candidates(), False)
+            if best is not None:
+                return self._accept(best.T_wc, RELOCALISED, best.fitness, best.rmse, t0, inp)
+            reason = reason or reloc_reason
+        if best is None:
+            return self._lost(reason or LOW_FITNESS, t0)
+        return self._accept(best.T_wc, TRACKED, best.fitness, best.rmse, t0, inp)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _prepare(self, frame: Frame) -> _Input:
+        """The frame at tracking resolution: every scale-th pixel, whose centre u + 0.5 (project convention) is at
+        Open3D position (u + 0.5 - 0.5) / scale."""
+        s = self.config.scale
+        K = np.asarray(frame.K, np.float64).copy()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        K[:2] /= s
+        depth = np.ascontiguousarray(frame.depth[::s, ::s], dtype=np.float32)
+        color = np.ascontiguousarray(frame.rgb[::s, ::s], dtype=np.float32) / np.float32(255.0)
+        return _Input(depth=depth, color=color, K=K)
+
+    def _initial_pose(self) -> np.ndarray:
+        p = self.config.initial_pose
+        return np.eye(4) if p is None else np.asarray(p, np.float64).copy()
+
+    def _candidates(self) -> list[np.ndarray]:
+        """Predicted poses to register from: constant velocity, and after a loss also the last good pose."""
+        assert self._last is not None
+        pred = rigid(self._last @ np.linalg.matrix_power(self._velocity, 1 + self.consecutive_lost))
+        if self.consecutive_lost == 0:
+            return [pred]
+        return [pred, self._last.copy()]
+
+    def _keyframe_candidates(self) -> list[np.ndarray]:
+        """Older keyframe poses, most recent first (relocalisation)."""
+        n = self.config.relocalise_candidates
+        return [T.copy() for T in reversed(self._keyframes[-n:])]
+
+    def _register_candidates(self, inp: _Input, raycast: ModelRaycast, candidates: Sequence[np.ndarray],
+                             use_frame: bool = True) -> tuple[_Registration | None, str | None]:
+        """Register from each candidate pose; the best (highest fitness) that passes the checks, or the reason the
+        first candidate failed."""
+        best: _Registration | None = None
+        first_reason: str | None = None
+        for T_pred in candidates:
+            reg, reason = self._register(inp, raycast, T_pred, use_frame)
+            if reason is not None:
+                first_reason = first_reason or reason
+                continue
+            if best is None or reg.fitness > best.fitness:
+                best = reg
+        return best, (None if best is not None else first_reason)
+
+    def _register(self, inp: _Input, raycast: ModelRaycast, T_pred: np.ndarray,
+                  use_frame: bool = True) -> tuple[_Registration, str | None]:
+        """Register the frame from ``T_pred`` (to the last good frame when ``use_frame``, then to the model ray-cast
+        there) and check the result; returns the attempt and its failure (or None)."""
+        c = self.config
+        fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0)
+        T_start = self._frame_to_frame(inp, T_pred) if use_frame else T_pred
+        view = raycast(inp.K_project, T_start, inp.width, inp.height)
+        if view.valid_fraction < c.min_model_fraction:
+            return fail, EMPTY_MODEL
+        warm = use_frame and self._tracked < c.model_warmup and T_start is not T_pred
+        T = np.eye(4) if warm else rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), c)
+        if T is None:
+            return fail, LOW_FITNESS
+        T_wc = T_start @ T
+        fitness, rmse = model_fit(inp, T, view, c.inlier_distance, c.depth_max)
+        corr = invert_pose(T_pred) @ T_wc
+        reg = _Registration(T_wc, fitness, rmse, float(np.linalg.norm(corr[:3, 3])), rotation_deg(corr[:3, :3]))
+        if not np.all(np.isfinite(reg.T_wc)):
+            return fail, LOW_FITNESS
+        if reg.correction_m > c.max_correction_m or reg.correction_deg > c.max_correction_deg:
+            return reg, MOTION_JUMP
+        if fitness < c.min_fitness:
+            return reg, LOW_FITNESS
+        if rmse > c.max_rmse:
+            return reg, LARGE_RESIDUAL
+        return reg, None
+
+    def _frame_to_frame(self, inp: _Input, T_pred: np.ndarray) -> np.ndarray:
+        """The pose from registering to the last good frame from ``T_pred`` (see ``TrackerConfig.frame_iterations``);
+        ``T_pred`` when off, at the start, or when the solve is singular."""
+        c = self.config
+        prev = self._last_input
+        if not c.frame_iterations or prev is None or self._last is None:
+            return T_pred
+        init = invert_pose(self._last) @ T_pred
+        T = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, init, c, c.frame_method,
+                          c.frame_iterations)
+        return T_pred if T is None else self._last @ T
+
+    def _accept(self, T_wc: np.ndarray, reason: str, fitness: float, rmse: float, t0: float,
+                inp: _Input | None = None) -> TrackResult:
+        c = self.config
+        T_wc = rigid(T_wc)
+        self._tracked += 1
+        if self._last is not None and self.consecutive_lost == 0:
+            self._velocity = rigid(invert_pose(self._last) @ T_wc)
+        else:
+            self._velocity = np.eye(4)  # after a loss (or at the start) the motion is unknown
+        self._last = T_wc.copy()
+        self._last_input = inp
+        self.consecutive_lost = 0
+        if not self._keyframes or self._since_keyframe + 1 >= c.keyframe_every:
+            self._keyframes.append(T_wc.copy())
+            self._keyframes = self._keyframes[-c.max_keyframes:]
+            self._since_keyframe = 0
+        else:
+            self._since_keyframe += 1
+        return TrackResult(T_wc.copy(), True, reason, fitness, rmse, 1e3 * (time.perf_counter() - t0))
+
+    def _lost(self, reason: str, t0: float, fitness: float = 0.0, rmse: float = 0.0) -> TrackResult:
+        self.consecutive_lost += 1
+        self.lost_frames += 1
+        self.lost_reasons[reason] = self.lost_reasons.get(reason, 0) + 1
+        return TrackResult(self.last_pose, False, reason, fitness, rmse, 1e3 * (time.perf_counter() - t0))

@@ -1,0 +1,219 @@
+"""Tracking stage: frame-to-model registration on the synthetic room, lost-frame handling, trajectory I/O and
+evaluation (real components: the TSDF volume, Open3D's odometry, evo)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from opengs_fusion.datasets.base import Frame
+from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
+from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf
+from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
+from opengs_fusion.tracking.tracker import (
+    LOST_REASONS,
+    NO_DEPTH,
+    Tracker,
+    TrackerConfig,
+    TrackResult,
+    rotation_deg,
+)
+from opengs_fusion.tracking.trajectory import Trajectory, TrajectoryError, evaluate, read_tum, write_tum
+
+quiet_open3d()
+
+
+@pytest.fixture(scope="module")
+def room() -> SyntheticSource:
+    return SyntheticSource(SyntheticConfig(num_frames=300, width=320, height=240))
+
+
+def _relative(T0: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """T expressed in the frame of T0 (the tracker's world is the first camera)."""
+    return np.linalg.inv(T0) @ T
+
+
+class _Run:
+    """Tracker + TSDF driven like the mapper: integrate a frame only when its tracking result is ok."""
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.tsdf = TSDFVolume(TSDFConfig())
+        self.tracker = Tracker(config)
+        self.raycast = functools.partial(raycast_tsdf, self.tsdf)
+
+    def step(self, frame: Frame) -> TrackResult:
+        r = self.tracker.track(frame, self.raycast)
+        if r.ok:
+            self.tsdf.integrate(frame.depth, frame.K, r.T_wc, frame.rgb)
+        return r
+
+
+def _screw_frames(room: SyntheticSource, n: int, step_m: float = 0.015, step_deg: float = 0.6) -> list[Frame]:
+    """Views of the room along a known rigid motion: frame 0's camera moved by the same screw every frame
+    (``step_m`` along its x and z axes, ``step_deg`` about its y axis), rendered without noise."""
+    from scipy.spatial.transform import Rotation
+
+    f0 = room.frame(0)
+    D = np.eye(4)
+    D[:3, :3] = Rotation.from_euler("y", step_deg, degrees=True).as_matrix()
+    D[:3, 3] = np.array([1.0, 0.0, 1.0]) * step_m / np.sqrt(2)
+    out = []
+    T = f0.T_wc.copy()
+    for i in range(n):
+        r = room.render_view(f0.K, T, f0.width, f0.height)
+        out.append(dataclasses.replace(f0, rgb=r.rgb, depth=r.depth, T_wc=T.copy(), index=i, timestamp=i / 30.0,
+                                       instance_mask=None, class_mask=None))
+        T = T @ D
+    return out
+
+
+def test_known_rigid_motion_is_recovered(room: SyntheticSource) -> None:
+    run = _Run()
+    frames = _screw_frames(room, 6)
+    results = [run.step(f) for f in frames]
+    assert [r.reason for r in results[:2]] == ["init", "tracked"]
+    assert all(r.ok for r in results)
+    for f, r in zip(frames, results, strict=True):
+        gt = _relative(frames[0].T_wc, f.T_wc)
+        assert np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3]) < 0.01  # sub-centimetre
+        assert rotation_deg(gt[:3, :3].T @ r.T_wc[:3, :3]) < 1.0  # sub-degree
+    # the camera really moved: a tracker that returned the first pose would fail the checks above
+    moved = _relative(frames[0].T_wc, frames[-1].T_wc)
+    assert np.linalg.norm(moved[:3, 3]) > 0.07 and rotation_deg(moved[:3, :3]) > 2.9
+
+
+def test_default_trajectory_is_tracked(room: SyntheticSource) -> None:
+    """The room's own trajectory moves 6.4 cm and up to 5 degrees per frame (fast); it is still tracked."""
+    run = _Run()
+    frames = [room.frame(i) for i in range(12)]
+    results = [run.step(f) for f in frames]
+    assert all(r.ok for r in results)
+    err = [np.linalg.norm(r.T_wc[:3, 3] - _relative(frames[0].T_wc, f.T_wc)[:3, 3]) for f, r in zip(frames, results)]
+    assert max(err) < 0.03
+
+
+def _noise_frame(like: Frame, seed: int = 0) -> Frame:
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 4.0, like.depth.shape).astype(np.float32)
+    rgb = rng.integers(0, 256, like.rgb.shape, dtype=np.uint8)
+    return dataclasses.replace(like, rgb=rgb, depth=depth)
+
+
+def _jump_frame(room: SyntheticSource, like: Frame, metres: float = 1.0) -> Frame:
+    """The view from ``metres`` beside the true camera (towards the room centre, at the same height)."""
+    centre = np.mean([room.true_pose(i)[:3, 3] for i in range(0, 300, 10)], axis=0)
+    T = like.T_wc.copy()
+    d = centre - T[:3, 3]
+    d[2] = 0.0
+    d = d / max(np.linalg.norm(d), 1e-9)
+    T[:3, 3] += metres * d
+    out = room.render_view(like.K, T, like.width, like.height)
+    return dataclasses.replace(like, rgb=out.rgb, depth=out.depth, T_wc=T)
+
+
+def test_noise_zero_depth_and_jump_are_lost_and_tracking_resumes(room: SyntheticSource) -> None:
+    run = _Run()
+    good = [room.frame(i) for i in range(20)]
+    for f in good[:8]:
+        assert run.step(f).ok
+    bad = {
+        8: _noise_frame(good[8]),
+        11: dataclasses.replace(good[11], depth=np.zeros_like(good[11].depth)),
+        14: _jump_frame(room, good[14]),
+    }
+    for i in range(8, 20):
+        blocks = run.tsdf.num_blocks()
+        integrated = run.tsdf.frames_integrated
+        before = run.tracker.last_pose
+        r = run.step(bad.get(i, good[i]))
+        if i in bad:
+            assert not r.ok and r.reason in LOST_REASONS, (i, r)
+            assert np.array_equal(r.T_wc, before)  # the last good pose is kept
+            assert run.tsdf.num_blocks() == blocks and run.tsdf.frames_integrated == integrated
+        else:
+            assert r.ok, (i, r)  # resumes on the next good frame
+            gt = _relative(good[0].T_wc, good[i].T_wc)
+            assert np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3]) < 0.02
+    assert run.tracker.lost_frames == 3
+    assert run.tracker.lost_reasons.get(NO_DEPTH) == 1
+
+
+def test_first_frame_without_depth_does_not_initialise(room: SyntheticSource) -> None:
+    run = _Run()
+    f0 = room.frame(0)
+    r = run.step(dataclasses.replace(f0, depth=np.zeros_like(f0.depth)))
+    assert not r.ok and r.reason == NO_DEPTH and not run.tracker.initialised
+    r = run.step(f0)
+    assert r.ok and r.reason == "init" and np.array_equal(r.T_wc, np.eye(4))
+
+
+def test_initial_pose_defines_the_world_frame(room: SyntheticSource) -> None:
+    T0 = room.frame(0).T_wc
+    run = _Run(TrackerConfig(initial_pose=T0))
+    for i in range(4):
+        r = run.step(room.frame(i))
+    assert r.ok and np.linalg.norm(r.T_wc[:3, 3] - room.frame(3).T_wc[:3, 3]) < 0.01
+
+
+def test_raycast_depth_matches_the_surface(room: SyntheticSource) -> None:
+    tsdf = TSDFVolume(TSDFConfig())
+    frames = [room.frame(i) for i in range(6)]
+    for f in frames[:5]:
+        tsdf.integrate(f.depth, f.K, f.T_wc, f.rgb)
+    f = frames[5]
+    view = raycast_tsdf(tsdf, f.K, f.T_wc, f.width, f.height, normals=True)
+    ok = (view.depth > 0) & (f.depth > 0)
+    assert ok.mean() > 0.5
+    err = np.abs(view.depth[ok] - f.depth[ok])
+    assert np.median(err) < 0.01  # Open3D's own ray-cast is off by about a voxel (5 cm) here
+    assert np.all(view.color[view.depth == 0] == 0) and view.color.max() <= 1.0
+    n = np.linalg.norm(view.normal[ok], axis=1)
+    assert np.all(np.isfinite(n)) and (n > 0.5).mean() > 0.95 and np.allclose(n[n > 0.5], 1.0, atol=1e-3)
+    empty = raycast_tsdf(TSDFVolume(TSDFConfig()), f.K, f.T_wc, f.width, f.height)
+    assert empty.valid_fraction == 0.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+def _poses(n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for i in range(n):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+        T[:3, 3] = [0.1 * i, np.sin(i / 5.0), 0.05 * i * i / n]
+        out.append(T)
+    return out
+
+
+def test_tum_round_trip(tmp_path) -> None:
+    rng = np.random.default_rng(1)
+    traj = Trajectory.from_lists(np.arange(20) / 30.0, _poses(20, rng))
+    back = read_tum(write_tum(tmp_path / "t.txt", traj))
+    assert np.allclose(back.timestamps, traj.timestamps, atol=1e-6)
+    assert np.allclose(back.poses, traj.poses, atol=1e-6)
+    (tmp_path / "bad.txt").write_text("0 1 2 3\n")
+    with pytest.raises(TrajectoryError, match="bad.txt:1"):
+        read_tum(tmp_path / "bad.txt")
+
+
+def test_evaluate_is_alignment_invariant_and_measures_error() -> None:
+    rng = np.random.default_rng(2)
+    gt = Trajectory.from_lists(np.arange(30) / 30.0, _poses(30, rng))
+    # the same trajectory in another world frame: zero error after Umeyama alignment
+    G = np.eye(4)
+    G[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    G[:3, 3] = [5.0, -2.0, 1.0]
+    moved = Trajectory(gt.timestamps.copy(), np.einsum("ij,njk->nik", G, gt.poses))
+    e = evaluate(moved, gt)
+    assert e.matched == 30 and e.ate_rmse_m < 1e-6 and e.rpe_trans_m < 1e-6
+    # a 1 cm offset on every other pose: ATE about 0.5 cm (the alignment splits it), RPE about 1 cm
+    noisy = moved.poses.copy()
+    noisy[::2, 0, 3] += 0.01
+    e = evaluate(Trajectory(gt.timestamps.copy(), noisy), gt)
+    assert 0.003 < e.ate_rmse_m < 0.007 and 0.008 < e.rpe_trans_m < 0.012
+    with pytest.raises(TrajectoryError):
+        evaluate(Trajectory(gt.timestamps[:2] + 100.0, gt.poses[:2]), gt)

@@ -20,6 +20,14 @@ from opengs_fusion.query.adaptive import (
     run_adaptive,
 )
 from opengs_fusion.query.clustering import dbscan_clusters
+from opengs_fusion.query.contrast import (
+    ContrastConfig,
+    active_negatives,
+    claimed_gaussians,
+    claimed_voxels,
+    head_noun,
+    surface_split,
+)
 from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
@@ -58,6 +66,9 @@ class QueryConfig:
         adaptive: the adaptive-threshold settings (its DBSCAN parameters also split fixed/top-k selections
             into objects).
         relevance: the "not in this map" test, run in every mode before any clustering (``query.relevance``).
+        contrast: the structure contrast (off by default, measured in docs/objects.md), every mode: an object
+            whose Gaussians a wall / floor / ceiling negative explains better is that surface; what lies on it is
+            split off (``query.contrast``).
         instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
     """
 
@@ -67,6 +78,7 @@ class QueryConfig:
     min_object_gaussians: int = 10
     adaptive: AdaptiveConfig = dataclasses.field(default_factory=AdaptiveConfig)
     relevance: RelevanceConfig = dataclasses.field(default_factory=RelevanceConfig)
+    contrast: ContrastConfig = dataclasses.field(default_factory=ContrastConfig)
     instances: InstanceConfig = dataclasses.field(default_factory=InstanceConfig)
 
 
@@ -135,6 +147,7 @@ class QueryEngine:
         self._lock = threading.Lock()
         self._cache: tuple[object, object, object, np.ndarray, np.ndarray] | None = None
         self._negatives: np.ndarray | None = None
+        self._surfaces: np.ndarray | None = None
 
     def _prepared(self, snapshot: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
         sem, g = snapshot.semantics, snapshot.gaussians
@@ -165,6 +178,37 @@ class QueryEngine:
         raw = cosine_similarity(unit, q)
         vsim = minmax(raw)
         return vsim, gaussian_similarity(vsim, rows), raw
+
+    def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray) -> np.ndarray:
+        """bool [N]: Gaussians whose voxel an active surface negative explains better than the query
+        (``query.contrast``; all False when the step is off or every negative is what the query is about)."""
+        cfg = self.config.contrast
+        unit, rows = self._prepared(snapshot)
+        if not cfg.enabled or not cfg.negatives:
+            return np.zeros(rows.shape[0], dtype=bool)
+        if self._surfaces is None:
+            self._surfaces = np.stack([self._encode(t) for t in cfg.negatives])
+        active = active_negatives(self._encode(head_noun(text)), self._surfaces, cfg)
+        if not active.any():
+            return np.zeros(rows.shape[0], dtype=bool)
+        neg = np.stack([minmax(cosine_similarity(unit, n)) for n in self._surfaces[active]], axis=1)
+        return claimed_gaussians(claimed_voxels(minmax(raw), neg, cfg.margin), rows)
+
+    def _surface_split(self, snapshot: MapSnapshot, cands: list[Candidate], claimed: np.ndarray,
+                       gsim: np.ndarray) -> list[Candidate]:
+        """Candidates after the structure contrast: a mostly-claimed one is replaced by the parts left on it."""
+        a = self.config.adaptive
+        eps = a.dbscan_eps_voxels * snapshot.voxel_size
+        means = snapshot.gaussians.means
+        out: list[Candidate] = []
+        for c in cands:
+            parts = surface_split(c.indices, claimed, means, eps, a.dbscan_min_samples, self.config.contrast)
+            if parts is None:
+                out.append(c)
+                continue
+            out += [dataclasses.replace(c, indices=p, score=float(gsim[p].mean())) for p in parts
+                    if p.size >= self.config.min_object_gaussians]
+        return out
 
     def _relevance(self, snapshot: MapSnapshot, raw: np.ndarray) -> str:
         """"" when the query may be in the map, else the reason (``query.relevance``)."""
@@ -250,13 +294,14 @@ class QueryEngine:
             timings.update(out.timings)
             calls, fallbacks = out.judge_calls, out.judge_fallbacks
             with _stopwatch(timings, "instances_ms"):
-                objects = self._adaptive_objects(snapshot, text, gsim, out, q)
+                objects = self._adaptive_objects(snapshot, text, gsim, out, q, self._claimed(snapshot, text, raw))
             if not objects and any(r.rejected for r in out.clusters):
                 reason = REASON_JUDGE
         else:
             sel, thr, source = self._selection(mode, gsim, threshold, k)
             with _stopwatch(timings, "clustering_ms"):
-                objects = self._split_objects(snapshot, text, gsim, sel, thr, source)
+                objects = self._split_objects(snapshot, text, gsim, sel, thr, source,
+                                              self._claimed(snapshot, text, raw))
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(
             query=text,
@@ -288,14 +333,16 @@ class QueryEngine:
         return text
 
     def _adaptive_objects(
-        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome, q: np.ndarray
+        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome, q: np.ndarray,
+        claimed: np.ndarray,
     ) -> list[QueryObject]:
         """The adaptive clusters that were kept and have at least ``min_object_gaussians`` Gaussians, through the
-        instance stage (``query.instances``: weak ones dropped, stacked parts of one instance merged), highest
-        confidence first."""
+        structure contrast (``query.contrast``; ``claimed``: bool [N] per Gaussian) and the instance stage
+        (``query.instances``: weak ones dropped, stacked parts of one instance merged), highest confidence first."""
         n_min = self.config.min_object_gaussians
         cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()), r.extra)
                  for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
+        cands = self._surface_split(snapshot, cands, claimed, gsim)
         unit, rows = self._prepared(snapshot)
         means = np.asarray(snapshot.gaussians.means, np.float64)
         cands = instances(cands, means, gsim, rows, unit, q, self.config.instances, snapshot.voxel_size)
@@ -328,11 +375,15 @@ class QueryEngine:
         return sel, float(gsim[sel].min()), "topk"
 
     def _split_objects(
-        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, sel: np.ndarray, thr: float, source: str
+        self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, sel: np.ndarray, thr: float, source: str,
+        claimed: np.ndarray,
     ) -> list[QueryObject]:
-        """A fixed/top-k selection split into objects: its DBSCAN clusters with >= ``min_object_gaussians``."""
+        """A fixed/top-k selection split into objects: its DBSCAN clusters with >= ``min_object_gaussians``, after
+        the structure contrast (``claimed``: bool [N] per Gaussian)."""
         cfg = self.config
         eps = cfg.adaptive.dbscan_eps_voxels * snapshot.voxel_size
         clusters = dbscan_clusters(snapshot.gaussians.means[sel], eps, cfg.adaptive.dbscan_min_samples)
-        big = [c for c in clusters if c.size >= cfg.min_object_gaussians]
-        return [self._make_object(i, text, snapshot, sel[c], gsim, thr, source) for i, c in enumerate(big)]
+        cands = [Candidate(sel[c], thr, source, None, float(gsim[sel[c]].mean())) for c in clusters
+                 if c.size >= cfg.min_object_gaussians]
+        cands = self._surface_split(snapshot, cands, claimed, gsim)
+        return [self._make_object(i, text, snapshot, c.indices, gsim, thr, source) for i, c in enumerate(cands)]

@@ -95,3 +95,21 @@ def test_an_unreadable_frame_mid_sequence_keeps_the_frames_before_it(room_dir: P
     (room / "rgb" / "000020.png").write_bytes(good)
     assert _map(room, tmp_path / "resumed", "--resume", str(tmp_path / "run" / "map.ckpt")) == 0
     assert load_checkpoint(tmp_path / "resumed" / "map.ckpt").hmap.tsdf.frames_integrated == 30
+
+
+def test_a_run_in_which_every_frame_is_skipped_fails_saying_so(tmp_path: Path, capsys) -> None:
+    """A 7-Scenes folder whose every pose is non-finite: each frame is a counted skip with a warning, and the run
+    exits 2 naming the folder instead of reporting success with an empty map."""
+    from PIL import Image
+
+    room = tmp_path / "seq"
+    room.mkdir()
+    for i in range(2):
+        Image.fromarray(np.full((480, 640, 3), 128, np.uint8)).save(room / f"frame-{i:06d}.color.png")
+        Image.fromarray(np.full((480, 640), 1500, np.uint16)).save(room / f"frame-{i:06d}.depth.png")
+        (room / f"frame-{i:06d}.pose.txt").write_text("\n".join(["nan nan nan nan"] * 4) + "\n")
+    code = main(["map", "--data", str(room), "--format", "7scenes", "--out", str(tmp_path / "run"), "--no-progress",
+                 "--poses", "dataset"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: ") and str(room) in err[-1] and "no frame could be mapped" in err[-1]

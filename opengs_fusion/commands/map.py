@@ -276,6 +276,8 @@ def run(args: argparse.Namespace) -> int:
     if mapped.stopped is not None:
         raise DatasetError(f"{mapped.stopped}; the {mapped.skipped + mapped.frames} frames before it are saved in "
                            f"{out / 'map.ckpt'} (fix the frame, then map again with --resume)")
+    if mapped.frames + mapped.skipped == 0:
+        raise DatasetError(f"{args.data}: no frame could be mapped (every frame was skipped, see the warnings above)")
     return 0
 
 

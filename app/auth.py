@@ -13,6 +13,10 @@ WebSocket upgrade then passes :class:`AccessGate` first:
 - **Token** (when one is set): the page asks for it once (a small form); a valid ``?token=`` sets an HttpOnly,
   SameSite=Strict cookie and redirects to the bare URL. Upgrades need the cookie (or ``?token=`` on the WebSocket
   URL, for scripts). Without it: 401 for pages, 403 for upgrades, i.e. no scene and no GUI.
+- **Role** (:meth:`AccessGate.role_of`): the viewer token (``--viewer-token``) and the editor token
+  (``--editor-token``) both open the page; with an editor token set, viewer-token clients are read-only (watch,
+  query) and ``app.roles.Roles`` gives the edit controls, and the right to use them, to editor clients only. With
+  one token or none every client is an editor (one role, as before roles existed).
 """
 
 from __future__ import annotations
@@ -28,12 +32,15 @@ import threading
 import urllib.parse
 from collections.abc import Callable, Mapping
 from http.cookies import SimpleCookie
+from typing import Literal
 
 import viser
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
 TOKEN_ENV = "OPENGS_VIEWER_TOKEN"
+EDITOR_TOKEN_ENV = "OPENGS_EDITOR_TOKEN"
+Role = Literal["viewer", "editor"]
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 TOKEN_RE = re.compile(r"[A-Za-z0-9._~-]{8,256}")  # URL- and cookie-safe; secrets.token_urlsafe() output fits
 _START_LOCK = threading.Lock()
@@ -43,7 +50,8 @@ _LOGIN_PAGE = """<!doctype html>
 <title>OpenGS-Fusion: access token</title></head>
 <body style="font-family: sans-serif; max-width: 28em; margin: 4em auto">
 <h1>OpenGS-Fusion viewer</h1>
-<p>This server needs its access token (<code>--token</code> or <code>OPENGS_VIEWER_TOKEN</code> where it runs).</p>
+<p>This server needs an access token (<code>--viewer-token</code> / <code>OPENGS_VIEWER_TOKEN</code> to watch,
+<code>--editor-token</code> / <code>OPENGS_EDITOR_TOKEN</code> to edit, where it runs).</p>
 <p id="message">{message}</p>
 <form method="get" action="/"><input id="token" name="token" type="password" autofocus autocomplete="off">
 <button id="submit" type="submit">Open</button></form></body></html>
@@ -55,14 +63,28 @@ class AccessConfig:
     """Who may connect.
 
     Attributes:
-        token: shared secret a browser must present (None: none needed; assumption: fine on a loopback bind,
-            required elsewhere unless ``--no-auth``, see :func:`resolve_token`).
+        token: the viewer token, a shared secret a browser must present (None: none needed; assumption: fine on a
+            loopback bind, required elsewhere unless ``--no-auth``, see :func:`resolve_tokens`). Its clients are
+            editors too while no ``editor_token`` is set (one role).
         allowed_origins: extra WebSocket origins accepted besides the page's own (e.g. "https://lab.example" behind
             a reverse proxy); default none.
+        editor_token: the editor token (default None: one role). When set, it is the only way to edit, delete,
+            restart, export and save; ``token`` then gives read-only clients (watch, query).
     """
 
     token: str | None = None
     allowed_origins: tuple[str, ...] = ()
+    editor_token: str | None = None
+
+    @property
+    def split_roles(self) -> bool:
+        """True when read-only viewers and editors are told apart (an editor token is set)."""
+        return self.editor_token is not None
+
+    @property
+    def needs_token(self) -> bool:
+        """True when a page must present a token to get in (either token set)."""
+        return self.token is not None or self.editor_token is not None
 
 
 def is_loopback(host: str) -> bool:
@@ -88,23 +110,45 @@ def exposure_warnings(host: str, no_auth: bool) -> list[str]:
 
 
 def resolve_token(host: str, token: str | None, no_auth: bool, env: Mapping[str, str] | None = None) -> str | None:
-    """The token the server requires: ``--token``, else the ``OPENGS_VIEWER_TOKEN`` variable, else None.
+    """The viewer token the server requires: ``--token``, else the ``OPENGS_VIEWER_TOKEN`` variable, else None
+    (:func:`resolve_tokens` without an editor token)."""
+    return resolve_tokens(host, token, None, no_auth, env={TOKEN_ENV: "", **(os.environ if env is None else env),
+                                                             EDITOR_TOKEN_ENV: ""})[0]
+
+
+def _check_token(tok: str, flag: str) -> None:
+    if not TOKEN_RE.fullmatch(tok):
+        raise ValueError(f"the {flag} must be 8-256 characters of A-Z a-z 0-9 . _ ~ - "
+                         "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(24))')")
+
+
+def resolve_tokens(
+    host: str, token: str | None, editor_token: str | None, no_auth: bool, env: Mapping[str, str] | None = None
+) -> tuple[str | None, str | None]:
+    """(viewer token, editor token): ``--viewer-token`` else ``OPENGS_VIEWER_TOKEN``, ``--editor-token`` else
+    ``OPENGS_EDITOR_TOKEN``; None where neither is given.
 
     Raises:
-        ValueError: a non-loopback ``host`` without a token and without ``no_auth``, ``no_auth`` with a token, or a
-            token outside ``TOKEN_RE``.
+        ValueError: a non-loopback ``host`` without any token and without ``no_auth``, ``no_auth`` with a token, a
+            token outside ``TOKEN_RE``, or the same value for both tokens (the roles would be one).
     """
     env = os.environ if env is None else env
     tok = (token or env.get(TOKEN_ENV, "") or "").strip() or None
-    if no_auth and tok is not None:
-        raise ValueError(f"--no-auth contradicts --token / {TOKEN_ENV}: choose one")
-    if tok is not None and not TOKEN_RE.fullmatch(tok):
-        raise ValueError("the viewer token must be 8-256 characters of A-Z a-z 0-9 . _ ~ - "
-                         "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(24))')")
-    if tok is None and not no_auth and not is_loopback(host):
-        raise ValueError(f"--host {host} is reachable from other machines: set --token (or {TOKEN_ENV}), or "
-                         "pass --no-auth to serve without one")
-    return tok
+    etok = (editor_token or env.get(EDITOR_TOKEN_ENV, "") or "").strip() or None
+    if no_auth and (tok is not None or etok is not None):
+        raise ValueError(f"--no-auth contradicts --viewer-token / {TOKEN_ENV} and --editor-token / "
+                         f"{EDITOR_TOKEN_ENV}: choose one")
+    if tok is not None:
+        _check_token(tok, "viewer token")
+    if etok is not None:
+        _check_token(etok, "editor token")
+        if tok is not None and hmac.compare_digest(tok.encode(), etok.encode()):
+            raise ValueError("the viewer token and the editor token must differ")
+    if tok is None and etok is None and not no_auth and not is_loopback(host):
+        raise ValueError(f"--host {host} is reachable from other machines: set --viewer-token (alias --token, or "
+                         f"{TOKEN_ENV}) and/or --editor-token (or {EDITOR_TOKEN_ENV}), or pass --no-auth to serve "
+                         "without one")
+    return tok, etok
 
 
 def _header(request: Request, name: str) -> str | None:
@@ -134,25 +178,37 @@ class AccessGate:
         self.config = config
         self.loopback_only = is_loopback(bind_host)
         self.rejected = 0  # requests refused (tests and logs)
-        tok = config.token or ""
-        # one cookie name per token: servers on other ports of the same host keep their own cookies apart
+        tok = f"{config.token or ''}\n{config.editor_token or ''}"
+        # one cookie name per token pair: servers on other ports of the same host keep their own cookies apart
         self.cookie_name = "opengs_token_" + hashlib.sha256(tok.encode()).hexdigest()[:10]
 
     # ------------------------------------------------------------------------------------------------------------
-    def _token_ok(self, request: Request) -> bool:
-        want = self.config.token
-        if want is None:
-            return True
-        got = urllib.parse.parse_qs(urllib.parse.urlsplit(request.path).query).get("token", [""])[0]
-        if got and hmac.compare_digest(got.encode(), want.encode()):
-            return True
+    def _presented(self, request: Request) -> list[str]:
+        """The tokens a request carries: its ``?token=`` and its cookie (either may be absent)."""
+        out = [urllib.parse.parse_qs(urllib.parse.urlsplit(request.path).query).get("token", [""])[0]]
         cookie = SimpleCookie()
         try:
             cookie.load("; ".join(request.headers.get_all("Cookie")))
         except Exception:  # a malformed Cookie header is no token
-            return False
+            return out
         morsel = cookie.get(self.cookie_name)
-        return morsel is not None and hmac.compare_digest(morsel.value.encode(), want.encode())
+        return out + ([morsel.value] if morsel is not None else [])
+
+    def role_of(self, request: Request) -> Role | None:
+        """The role a request's token grants: "editor" (the editor token, or any valid token while roles are not
+        split), "viewer" (the viewer token while an editor token is set), None (no valid token: refused)."""
+        if not self.config.needs_token:
+            return "editor"
+        got = [t.encode() for t in self._presented(request) if t]
+        etok, vtok = self.config.editor_token, self.config.token
+        if etok is not None and any(hmac.compare_digest(g, etok.encode()) for g in got):
+            return "editor"
+        if vtok is not None and any(hmac.compare_digest(g, vtok.encode()) for g in got):
+            return "viewer" if self.config.split_roles else "editor"
+        return None
+
+    def _token_ok(self, request: Request) -> bool:
+        return self.role_of(request) is not None
 
     def _host_ok(self, request: Request) -> bool:
         name = _hostname(_header(request, "Host") or "")
@@ -177,7 +233,7 @@ class AccessGate:
             if not self._token_ok(request):
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "token required")
             return None
-        if self.config.token is None:
+        if not self.config.needs_token:
             return None
         query = urllib.parse.parse_qs(urllib.parse.urlsplit(request.path).query)
         if "token" in query:
@@ -221,7 +277,8 @@ class AccessGate:
 
     def _redirect_with_cookie(self, request: Request) -> Response:
         path = urllib.parse.urlsplit(request.path).path or "/"
-        cookie = f"{self.cookie_name}={self.config.token}; Path=/; HttpOnly; SameSite=Strict"
+        token = self._presented(request)[0]  # the ?token= just checked (either role's)
+        cookie = f"{self.cookie_name}={token}; Path=/; HttpOnly; SameSite=Strict"
         return Response(http.HTTPStatus.SEE_OTHER.value, "See Other", Headers({
             "Location": path if path.startswith("/") and not path.startswith("//") else "/",
             "Set-Cookie": cookie, "Content-Length": "0", "Cache-Control": "no-store",
@@ -257,5 +314,5 @@ def start_gated_server(gate: AccessGate, **kwargs: object) -> viser.ViserServer:
     return server
 
 
-__all__ = ["AccessConfig", "AccessGate", "LOOPBACK_NAMES", "TOKEN_ENV", "TOKEN_RE", "exposure_warnings", "is_loopback",
-           "resolve_token", "start_gated_server"]
+__all__ = ["EDITOR_TOKEN_ENV", "AccessConfig", "AccessGate", "LOOPBACK_NAMES", "Role", "TOKEN_ENV", "TOKEN_RE",
+           "exposure_warnings", "is_loopback", "resolve_token", "resolve_tokens", "start_gated_server"]

@@ -19,6 +19,7 @@ from pathlib import Path
 import viser
 
 from app.mapping_thread import MappingController
+from app.roles import Roles
 from opengs_fusion.commands.common import error_line
 
 log = logging.getLogger(__name__)
@@ -100,15 +101,27 @@ class Autosaver:
             return None
 
     # ------------------------------------------------------------------------------------------------------------
-    def add_gui(self, server: viser.ViserServer) -> viser.GuiButtonHandle:
-        """A "Checkpoint" folder with a Save button and the last save's line; returns the button."""
-        with server.gui.add_folder("Checkpoint", expand_by_default=False):
-            btn = server.gui.add_button("Save map now")
+    def add_gui(self, server: viser.ViserServer, roles: Roles | None = None) -> None:
+        """A "Checkpoint" folder with the last save's line (every client) and a Save button (with ``roles``: for
+        editor clients only, see ``app.roles``; None: for every client)."""
+        with server.gui.add_folder("Checkpoint", expand_by_default=False) as folder:
             self._md = server.gui.add_markdown(f"autosave every {self.config.period_s:g} s to "
                                                f"`{self.config.path.name}`" if self.config.period_s > 0 else
                                                f"saved on exit to `{self.config.path.name}`")
-        btn.on_click(lambda _e: self.save_logged("Save button"))
-        return btn
+        order = self._md.order
+
+        def build(gui: viser.GuiApi, _client: viser.ClientHandle | None) -> None:
+            with folder:
+                btn = gui.add_button("Save map now", order=order - 0.5)
+            def cb(_e: object) -> None:
+                self.save_logged("Save button")
+
+            btn.on_click(cb if roles is None else roles.guard("save the map", cb))
+
+        if roles is None:
+            build(server.gui, None)
+        else:
+            roles.editor_controls(build)
 
     def _show(self, text: str) -> None:
         if self._md is not None:

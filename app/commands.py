@@ -7,8 +7,9 @@ with the label-oracle extractor and the offline judge (what ``make demo`` runs).
 every ``--autosave-s`` seconds, on Ctrl-C / SIGTERM and at exit; see ``app.autosave``).
 
 Security settings come from the command line only (see SECURITY.md): ``--host`` other than loopback needs
-``--token`` (or ``OPENGS_VIEWER_TOKEN``) or an explicit ``--no-auth``; the MLLM judge the browser may choose is
-fixed here (``--mllm --base-url --model --api-key-env``), never in the browser.
+``--viewer-token`` (alias ``--token``, or ``OPENGS_VIEWER_TOKEN``) and/or ``--editor-token`` (or
+``OPENGS_EDITOR_TOKEN``; with it, viewer-token clients are read-only) or an explicit ``--no-auth``; the MLLM judge
+the browser may choose is fixed here (``--mllm --base-url --model --api-key-env``), never in the browser.
 """
 
 from __future__ import annotations
@@ -49,8 +50,12 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def _add_security(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--token", default=None, help="access token the page asks for once (default: env "
-                   "OPENGS_VIEWER_TOKEN; required with a non-loopback --host unless --no-auth)")
+    p.add_argument("--viewer-token", "--token", dest="token", default=None,
+                   help="access token the page asks for once (default: env OPENGS_VIEWER_TOKEN); read-only (watch, "
+                   "query) when --editor-token is set, else full access. A non-loopback --host needs a token or "
+                   "--no-auth")
+    p.add_argument("--editor-token", default=None, help="token of the editors (default: env OPENGS_EDITOR_TOKEN): "
+                   "only its clients may edit, delete, restart, export and save")
     p.add_argument("--no-auth", action="store_true", help="serve a non-loopback --host without a token (unsafe)")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="extra WebSocket origin to accept, e.g. https://lab.example behind a proxy (repeatable)")
@@ -103,19 +108,20 @@ def _mapper_overrides(args: argparse.Namespace) -> dict:
 
 def security_settings(args: argparse.Namespace) -> tuple[AccessConfig, MLLMSettings | None]:
     """Access and judge settings from the flags (warnings to stderr); ValueError for an unsafe or bad choice."""
-    from app.auth import AccessConfig, exposure_warnings, resolve_token
+    from app.auth import AccessConfig, exposure_warnings, resolve_tokens
     from opengs_fusion.query.judges.factory import MLLMSettings, build_judge
 
     for w in exposure_warnings(args.host, args.no_auth):
         print(w, file=sys.stderr, flush=True)
-    token = resolve_token(args.host, args.token, args.no_auth)
+    token, editor_token = resolve_tokens(args.host, args.token, args.editor_token, args.no_auth)
     mllm = None
     if args.mllm:
         mllm = MLLMSettings(base_url=args.base_url.strip().rstrip("/"), model=args.model.strip(),
                             api_key_env=args.api_key_env.strip(), timeout=args.mllm_timeout,
                             max_retries=args.mllm_retries)
         build_judge("openai", **dataclasses.asdict(mllm))  # range checks now, before a server starts
-    return AccessConfig(token=token, allowed_origins=tuple(o.strip() for o in args.allow_origin)), mllm
+    return AccessConfig(token=token, allowed_origins=tuple(o.strip() for o in args.allow_origin),
+                        editor_token=editor_token), mllm
 
 
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
@@ -138,9 +144,10 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
     app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg)
     saver = make_autosaver(args, controller, {"semantics": {"kind": semantics, "clip_dir": clip_dir,
                                                             "sam_dir": sam_dir}, "format": fmt, "data": spec.data})
-    saver.add_gui(app.server)
+    saver.add_gui(app.server, app.roles)
     app.start()
-    token_note = "; the page asks for the token" if access.token else ""
+    token_note = ("; the page asks for a token" if access.needs_token else "") + (
+        "; viewer-token clients are read-only" if access.split_roles and access.token else "")
     print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames{token_note}; Ctrl-C to stop)", flush=True)
     if mllm is not None:
         print(f"MLLM judge offered in the query panel: {mllm.describe()}", flush=True)

@@ -11,6 +11,10 @@ The object list and the object dropdown are sorted by confidence (``QueryObject.
 ``score``) and each 3D label shows it ("#3 chair 0.87"); a query without objects says "no <query> found" (with the
 engine's reason) instead of showing boxes. Query, instruction and error text is escaped (``app.markup``) before it
 goes into Markdown or a label.
+
+The list, the object dropdown and the status line are shared by every client; the edit controls (scale, delete,
+undo, redo, instructions) and the gizmo are built through ``app.roles.Roles``: once for all with one role, per
+editor client with an editor token set (a read-only client sees none of them, and its edit events are refused).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import viser
 
 from app.editing import SceneEditor, pose_ops
 from app.markup import escape_label, escape_markdown
+from app.roles import Roles
 from app.scene_stream import ObjectSplats, matrix_from_wxyz, wxyz_from_matrix
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.edit import EditOp, HistoryEntry
@@ -87,6 +92,7 @@ class ObjectsPanel:
         on_forget: called with an object's node name when its subtree is removed from the scene.
         find: looks up an instruction's object phrase that no shown object matches (text -> query result, e.g.
             :func:`app.editing.query_finder`); None: instructions only edit the shown objects.
+        roles: who gets the edit controls and the gizmo (None: every client, one role).
     """
 
     def __init__(
@@ -97,8 +103,10 @@ class ObjectsPanel:
         on_change: Callable[[], None],
         on_forget: Callable[[str], None],
         find: Finder | None = None,
+        roles: Roles | None = None,
     ) -> None:
         self.server = server
+        self.roles = roles
         self.find = find
         self._empty_note = NO_OBJECTS
         self.lock = lock
@@ -109,29 +117,52 @@ class ObjectsPanel:
         self.selected: int | None = None
         self._frames: dict[int, viser.FrameHandle] = {}
         self._boxes: dict[int, viser.BoxHandle] = {}
-        self._gizmo: viser.TransformControlsHandle | None = None
+        self._gizmo: viser.TransformControlsHandle | None = None  # the shared gizmo (one role)
+        self._client_gizmos: dict[int, viser.TransformControlsHandle] = {}  # per editor client (split roles)
         self.commits = 0
         gui = server.gui
-        with gui.add_folder("Objects"):
+        with gui.add_folder("Objects") as self.folder:
             self.list_md = gui.add_markdown(NO_OBJECTS)
             self.select_dd = gui.add_dropdown("Object", (NONE,), initial_value=NONE)
-            self.scale_in = gui.add_vector3("Scale", (1.0, 1.0, 1.0), step=0.05, hint="scale along the box axes")
-            self.scale_btn = gui.add_button("Apply scale")
-            self.delete_btn = gui.add_button("Delete object", color="red")
-            self.undo_btn = gui.add_button("Undo")
-            self.redo_btn = gui.add_button("Redo")
-            with gui.add_form("Instruction") as self.instr_form:
-                self.instr_text = gui.add_text("Instruction", "", hint="e.g. move the chair 1 m to the left")
-                self.instr_frame = gui.add_dropdown("Directions", ("world", "my view"), initial_value="world")
-                self.instr_btn = gui.add_button("Apply instruction")
             self.status_md = gui.add_markdown("")
         self.select_dd.on_update(self._on_select)
-        self.scale_btn.on_click(lambda _e: self._guard(self._scale_selected))
-        self.delete_btn.on_click(lambda _e: self._guard(self._delete_selected))
-        self.undo_btn.on_click(lambda _e: self._guard(self.undo))
-        self.redo_btn.on_click(lambda _e: self._guard(self.redo))
-        self.instr_btn.on_click(lambda _e: self.instr_form.submit())
-        self.instr_form.on_submit(lambda e: self._guard(lambda: self._instruction_from_form(e)))
+        if roles is None:
+            self._edit_controls(server.gui, None)
+        else:
+            roles.editor_controls(self._edit_controls)
+            roles.on_editor_connect(self._gizmo_for_client)
+
+    def _edit_controls(self, gui: viser.GuiApi, _client: viser.ClientHandle | None) -> None:
+        """Scale, delete, undo, redo and the instruction form, between the object dropdown and the status line."""
+        order = self.select_dd.order
+        step = iter(range(1, 100))
+
+        def at() -> float:
+            return order + next(step) * 1e-3
+
+        with self.folder:
+            scale_in = gui.add_vector3("Scale", (1.0, 1.0, 1.0), step=0.05, hint="scale along the box axes",
+                                       order=at())
+            buttons = {name: gui.add_button(label, color=color, order=at()) for name, label, color in (
+                ("scale", "Apply scale", None), ("delete", "Delete object", "red"), ("undo", "Undo", None),
+                ("redo", "Redo", None))}
+            with gui.add_form("Instruction", order=at()) as form:
+                text = gui.add_text("Instruction", "", hint="e.g. move the chair 1 m to the left")
+                frame = gui.add_dropdown("Directions", ("world", "my view"), initial_value="world")
+                apply_btn = gui.add_button("Apply instruction")
+        actions = {"scale": lambda _e: self._scale_selected(scale_in), "delete": lambda _e: self._delete_selected(),
+                   "undo": lambda _e: self.undo(), "redo": lambda _e: self.redo()}
+        for name, btn in buttons.items():
+            btn.on_click(self._edit_callback(f"{name} objects", actions[name]))
+        apply_btn.on_click(lambda _e: form.submit())
+        form.on_submit(self._edit_callback("edit objects", lambda e: self._instruction_from_form(e, text, frame)))
+
+    def _edit_callback(self, what: str, fn: Callable[[object], object]) -> Callable[[object], None]:
+        """``fn(event)`` guarded: refused for a read-only client (``roles``), errors shown in the status line."""
+        def run(event: object) -> None:
+            self._guard(lambda: fn(event))
+
+        return run if self.roles is None else self.roles.guard(what, run)
 
     # ------------------------------------------------------------------------------------------------------------
     def _guard(self, fn: Callable[[], object]) -> None:
@@ -190,9 +221,10 @@ class ObjectsPanel:
                 if not np.array_equal(old.ids, vo.ids):
                     self._on_forget(vo.name)  # resend its splats
                 self._set_pose_nodes(vo, label=not np.allclose(old.size, vo.size))
-            if self.selected is not None and self._gizmo is not None:
+            if self.selected is not None:
                 vo = self.objects[self.selected]
-                self._gizmo.position, self._gizmo.wxyz = vo.center, wxyz_from_matrix(vo.R)
+                for g in self._gizmos():
+                    g.position, g.wxyz = vo.center, wxyz_from_matrix(vo.R)
             self._refresh_gui()
 
     def views(self) -> list[ObjectSplats]:
@@ -264,32 +296,53 @@ class ObjectsPanel:
             self.select(oid)
 
     def select(self, oid: int | None) -> None:
-        """Put the gizmo on object ``oid`` (None: no gizmo)."""
+        """Put the gizmo on object ``oid`` (None: no gizmo): the shared one with one role, else one per editor."""
         with self.lock:
             vo = self.objects.get(oid) if oid is not None else None
             if vo is None:
                 oid = None
             self.selected = oid
             self._detach_gizmo()
-            if vo is not None:
-                g = self.server.scene.add_transform_controls(
-                    "/gizmo", scale=max(0.3, float(vo.size.max())), wxyz=wxyz_from_matrix(vo.R), position=vo.center,
-                    depth_test=False,
-                )
-                g.on_update(self._on_gizmo)
-                self._gizmo = g
+            if vo is not None and (self.roles is None or not self.roles.split):
+                self._gizmo = self._add_gizmo(self.server.scene, vo)
+            elif vo is not None:
+                for client in self.roles.editor_clients():
+                    self._gizmo_for_client(client)
             want = NONE if oid is None else str(oid)
             if want != self.select_dd.value:
                 self.select_dd.value = want
 
+    def _add_gizmo(self, scene: viser.SceneApi, vo: ViewObject) -> viser.TransformControlsHandle:
+        g = scene.add_transform_controls("/gizmo", scale=max(0.3, float(vo.size.max())), wxyz=wxyz_from_matrix(vo.R),
+                                         position=vo.center, depth_test=False)
+        g.on_update(self._on_gizmo)
+        return g
+
+    def _gizmo_for_client(self, client: viser.ClientHandle) -> None:
+        """The selected object's gizmo in one editor client's scene (split roles; on select and on connect)."""
+        with self.lock:
+            vo = self.objects.get(self.selected) if self.selected is not None else None
+            if vo is not None:
+                self._client_gizmos[client.client_id] = self._add_gizmo(client.scene, vo)
+
+    def _gizmos(self) -> list[viser.TransformControlsHandle]:
+        return ([self._gizmo] if self._gizmo is not None else []) + list(self._client_gizmos.values())
+
     def _detach_gizmo(self) -> None:
-        if self._gizmo is not None:
-            self._gizmo.remove()
-            self._gizmo = None
+        for g in self._gizmos():
+            try:
+                g.remove()
+            except Exception:  # the client of a per-client gizmo left meanwhile
+                log.debug("gizmo removal failed", exc_info=True)
+        self._gizmo = None
+        self._client_gizmos.clear()
 
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         oid = self.selected
         if oid is None:
+            return
+        if self.roles is not None and not self.roles.is_editor(event.client_id):
+            self._guard(lambda: self.roles.require_editor(event.client_id, "move objects"))  # refused, counted
             return
         pos = np.asarray(event.target.position, np.float64)
         wxyz = np.asarray(event.target.wxyz, np.float64)
@@ -336,9 +389,9 @@ class ObjectsPanel:
         op = EditOp("scale", f"object {oid}", factors=tuple(s))
         return self._apply(lambda ed: ed.apply([op]), f"scaled object {oid} by {s.tolist()}")
 
-    def _scale_selected(self) -> None:
-        self.scale(self._obj(self.selected).id, np.asarray(self.scale_in.value))
-        self.scale_in.value = (1.0, 1.0, 1.0)
+    def _scale_selected(self, scale_in: viser.GuiVector3Handle) -> None:
+        self.scale(self._obj(self.selected).id, np.asarray(scale_in.value))
+        scale_in.value = (1.0, 1.0, 1.0)
 
     def delete(self, oid: int) -> HistoryEntry:
         """Remove object ``oid``'s Gaussians from the map and its subtree from the scene."""
@@ -373,14 +426,15 @@ class ObjectsPanel:
             ed.discard(grounded)
             raise
 
-    def _instruction_from_form(self, event: object) -> None:
+    def _instruction_from_form(self, event: object, text: viser.GuiTextHandle,
+                               frame: viser.GuiDropdownHandle) -> None:
         T = None
         client = getattr(event, "client", None)
-        if self.instr_frame.value == "my view" and client is not None:
+        if frame.value == "my view" and client is not None:
             T = np.eye(4)
             T[:3, :3] = matrix_from_wxyz(np.asarray(client.camera.wxyz))
             T[:3, 3] = np.asarray(client.camera.position)
-        self.apply_instruction(self.instr_text.value, T)
+        self.apply_instruction(text.value, T)
 
 
 class _Escaped:

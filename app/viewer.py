@@ -3,7 +3,9 @@
 State is global (server-side scene nodes and GUI handles shared by every browser), so several browsers see the
 same thing and a reconnecting browser gets the whole scene back. Every request passes ``app.auth.AccessGate``
 (Host, Origin, token) before viser sees it, and every user- or model-supplied string is escaped
-(``app.markup``) before it reaches Markdown.
+(``app.markup``) before it reaches Markdown. With an editor token set, the controls that change the server's state
+(mapper controls, edits, exports, Save) are per-client GUI of editor clients only, and the server refuses them from
+read-only clients (``app.roles``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from app.mapping_thread import MappingController, MappingStatus
 from app.markup import escape_code, escape_markdown
 from app.objects_panel import ObjectsPanel
 from app.query_panel import QueryPanel
+from app.roles import Roles
 from app.scene_stream import SceneStreamer
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
@@ -122,6 +125,7 @@ class ViewerApp:
 
         self.gate = AccessGate(self.config.access, self.config.host)
         self.server = start_gated_server(self.gate, host=self.config.host, port=self.config.port, verbose=False)
+        self.roles = Roles(self.server, self.gate)
         self.server.scene.set_up_direction(self.config.up_direction)
         self.server.initial_camera.position = self.config.camera_position
         self.server.initial_camera.look_at = self.config.camera_look_at
@@ -133,7 +137,7 @@ class ViewerApp:
         self.objects = ObjectsPanel(self.server, self.lock, self.editor, self.request_update,
                                     self.streamer.forget_object,
                                     query_finder(self.current_map, text_encoder, self.config.query,
-                                                 self.query.request_from_form, self.config.mllm))
+                                                 self.query.request_from_form, self.config.mllm), self.roles)
         self._build_export_panel()
         with self.server.gui.add_folder("Help", expand_by_default=False):
             self.server.gui.add_markdown(_help_text())
@@ -221,21 +225,24 @@ class ViewerApp:
 
     def _build_mapping_panel(self) -> None:
         gui = self.server.gui
-        with gui.add_folder("Mapping"):
+        with gui.add_folder("Mapping") as self.mapping_folder:
             self.progress = gui.add_progress_bar(0.0, animated=True)
             self.stats_md = gui.add_markdown("starting ...")
-            self.pause_btn = gui.add_button("Pause")
-            self.resume_btn = gui.add_button("Resume")
-            self.step_btn = gui.add_button("Step")
-            self.restart_btn = gui.add_button("Restart")
             self.mesh_cb = gui.add_checkbox("TSDF mesh", False)
             self.splats_cb = gui.add_checkbox("Show splats", True)
-        self.pause_btn.on_click(lambda _e: self._timed(self.controller.pause))
-        self.resume_btn.on_click(lambda _e: self._timed(self.controller.resume))
-        self.step_btn.on_click(lambda _e: self._timed(self.controller.step, 1))
-        self.restart_btn.on_click(lambda _e: self._timed(self.controller.restart))
         self.mesh_cb.on_update(lambda _e: self._timed(self._on_mesh_toggle))
         self.splats_cb.on_update(lambda _e: self._timed(self._on_splats_toggle))
+        self.roles.editor_controls(self._mapper_controls)
+
+    def _mapper_controls(self, gui: viser.GuiApi, _client: viser.ClientHandle | None) -> None:
+        """Pause / Resume / Step / Restart (editors only), between the statistics and the view toggles."""
+        order = self.stats_md.order
+        with self.mapping_folder:
+            for i, (label, fn) in enumerate((("Pause", self.controller.pause), ("Resume", self.controller.resume),
+                                             ("Step", lambda: self.controller.step(1)),
+                                             ("Restart", self.controller.restart))):
+                btn = gui.add_button(label, order=order + (i + 1) * 1e-3)
+                btn.on_click(self.roles.guard(f"{label.lower()} the mapper", lambda _e, f=fn: self._timed(f)))
 
     def _on_mesh_toggle(self) -> None:
         self._mesh_t = 0.0
@@ -246,30 +253,31 @@ class ViewerApp:
         self.streamer.set_map_visible(bool(self.splats_cb.value))
 
     def _build_export_panel(self) -> None:
-        gui = self.server.gui
-        with gui.add_folder("Export", expand_by_default=False):
-            self.exp_map = gui.add_button("Map splats (PLY)")
-            self.exp_obj = gui.add_button("Objects splats (PLY)")
-            self.exp_mesh = gui.add_button("TSDF mesh (PLY)")
-            self.exp_json = gui.add_button("Objects (JSON)")
-            self.export_md = gui.add_markdown(f"files go to {escape_code(self.config.export_dir)}")
-        for btn, what in ((self.exp_map, "map"), (self.exp_obj, "objects"), (self.exp_mesh, "mesh"),
-                          (self.exp_json, "json")):
-            btn.on_click(lambda e, w=what: self._export_clicked(e, w))
+        self.roles.editor_controls(self._export_controls)
 
-    def _export_clicked(self, event: viser.GuiEvent, what: str) -> None:
+    def _export_controls(self, gui: viser.GuiApi, _client: viser.ClientHandle | None) -> None:
+        """The Export folder (editors only): one button per export and the folder's status line."""
+        with gui.add_folder("Export", expand_by_default=False, order=self.objects.folder.order + 0.5):
+            buttons = [(gui.add_button(label), what) for label, what in (
+                ("Map splats (PLY)", "map"), ("Objects splats (PLY)", "objects"), ("TSDF mesh (PLY)", "mesh"),
+                ("Objects (JSON)", "json"))]
+            md = gui.add_markdown(f"files go to {escape_code(self.config.export_dir)}")
+        for btn, what in buttons:
+            btn.on_click(self.roles.guard("export", lambda e, w=what, m=md: self._export_clicked(e, w, m)))
+
+    def _export_clicked(self, event: viser.GuiEvent, what: str, md: viser.GuiMarkdownHandle) -> None:
         if not self._export_lock.acquire(blocking=False):
-            self.export_md.content = "an export is running: wait for it"
+            md.content = "an export is running: wait for it"
             return
         try:
             paths = self.export(what)
         except Exception as e:
             msg = error_line(e)
-            self.export_md.content = f"**export failed:** {escape_markdown(msg, 500)}"
+            md.content = f"**export failed:** {escape_markdown(msg, 500)}"
             return
         finally:
             self._export_lock.release()
-        self.export_md.content = "wrote " + ", ".join(escape_code(p) for p in paths)
+        md.content = "wrote " + ", ".join(escape_code(p) for p in paths)
         client = event.client
         if client is None:
             return

@@ -158,7 +158,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="soak_"))
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(host="127.0.0.1", port=0, update_hz=2.0, export_dir=tmp))
     saver = Autosaver(ctl, AutosaveConfig(path=tmp / "map.ckpt", period_s=30.0))
-    saver.add_gui(app.server)
+    saver.add_gui(app.server, app.roles)
     app.start()
     stop = threading.Event()
     clients = [threading.Thread(target=hold_client, args=(app.port, stop), daemon=True) for _ in range(2)]

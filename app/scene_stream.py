@@ -132,7 +132,14 @@ class SceneStreamer:
                 handles.pop(name, None)
             return
         if h is not None:
-            h.set_gaussians(data.centers, data.covariances, data.rgbs, data.opacities)
+            try:
+                h.set_gaussians(data.centers, data.covariances, data.rgbs, data.opacities)
+            except RuntimeError:
+                if not h._impl.removed or name.startswith("/map/"):
+                    raise
+                # removed by the objects panel after the check above (it does not hold this lock): same as above
+                handles.pop(name, None)
+                self._object_digests.pop(name, None)
         else:
             handles[name] = self.server.scene.add_gaussian_splats(
                 name, centers=data.centers, covariances=data.covariances, rgbs=data.rgbs, opacities=data.opacities,

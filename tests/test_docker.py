@@ -43,6 +43,7 @@ def test_dockerfiles_use_the_install_script(dockerfile):
     assert re.search(r"^COPY \. /app", text, re.M)
     assert "EXPOSE 8080" in text
     assert 'CMD ["opengs-fusion", "demo", "--host", "0.0.0.0", "--port", "8080"]' in text
+    assert 'ENTRYPOINT ["sh", "/app/docker/entrypoint.sh"]' in text  # 0.0.0.0 needs a token: it prints one
     env = _env(dockerfile)
     assert env["VENV"] == "/opt/venv"
     # same torch pin as the Makefile, only the wheel index differs
@@ -88,3 +89,38 @@ def test_install_script_syntax_and_logic(tmp_path):
         assert calls[1] == f"-m pip install -q {spec}"  # torch first, with the spec's own index
         assert calls[2] == f"-m pip install -q -e .[{extras}]"
         assert calls[3].startswith("-c import torch, open3d, opengs_fusion")
+
+
+def _entrypoint(tmp_path: Path, env: dict[str, str], *cmd: str) -> tuple[str, dict[str, str]]:
+    """Run docker/entrypoint.sh for real with ``cmd`` replaced by a recorder of its environment: (stdout, the
+    OPENGS_* variables the command saw)."""
+    import sys
+
+    out = tmp_path / "env.txt"
+    rec = tmp_path / "opengs-fusion"
+    rec.write_text(f'#!/bin/sh\nenv | grep ^OPENGS_ > "{out}" || true\n')
+    rec.chmod(0o755)
+    base = {k: v for k, v in os.environ.items() if not k.startswith("OPENGS_")}
+    r = subprocess.run(["sh", str(ROOT / "docker" / "entrypoint.sh"), str(rec), *cmd], check=True, text=True,
+                       capture_output=True, env={**base, "PYTHON": sys.executable, **env})
+    seen = dict(line.split("=", 1) for line in out.read_text().splitlines()) if out.exists() else {}
+    return r.stdout, seen
+
+
+def test_the_entrypoint_prints_a_generated_token_or_uses_the_given_one(tmp_path):
+    from app.auth import TOKEN_RE
+
+    cmd = ("demo", "--host", "0.0.0.0", "--port", "8080")
+    text, seen = _entrypoint(tmp_path, {}, *cmd)
+    token = seen["OPENGS_VIEWER_TOKEN"]
+    assert TOKEN_RE.fullmatch(token) and token in text  # generated, valid, printed for the user
+    assert "-e OPENGS_VIEWER_TOKEN=" in text and "OPENGS_EDITOR_TOKEN" in text  # how to pass one's own
+    assert _entrypoint(tmp_path, {}, *cmd)[1]["OPENGS_VIEWER_TOKEN"] != token  # a new one per run
+    text, seen = _entrypoint(tmp_path, {"OPENGS_VIEWER_TOKEN": "given-token-123"}, *cmd)
+    assert seen == {"OPENGS_VIEWER_TOKEN": "given-token-123"} and "given-token-123" not in text
+    text, seen = _entrypoint(tmp_path, {"OPENGS_EDITOR_TOKEN": "editor-token-123"}, *cmd)
+    assert seen == {"OPENGS_EDITOR_TOKEN": "editor-token-123"}
+    for other in (("demo", "--host", "0.0.0.0", "--no-auth"), ("map", "--data", "x")):
+        (tmp_path / "env.txt").unlink(missing_ok=True)
+        text, seen = _entrypoint(tmp_path, {}, *other)
+        assert seen == {} and text == ""  # nothing generated where no token is needed

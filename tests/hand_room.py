@@ -176,3 +176,18 @@ def make_room(
         version=1, voxel_size=VOXEL, gaussians=g, semantics=sem, keyframes=tuple(kfs), frames_integrated=80
     )
     return snap, {"instance": inst}
+
+
+def hand_room_map(snap: MapSnapshot):  # type: ignore[no-untyped-def]
+    """The hand-built query room (a MapSnapshot) as a HybridMap, written through its own methods."""
+    from opengs_fusion.map.hybrid import HybridMap
+    from opengs_fusion.map.tsdf import TSDFConfig
+
+    h = HybridMap(TSDFConfig(voxel_size=snap.voxel_size))
+    g = snap.gaussians
+    h.add_gaussians(g.means, g.quats, g.scales, g.opacities, g.colors, g.voxel_ids, g.keyframes)
+    s = snap.semantics
+    h.fuse_semantics(s.voxel_ids, s.embeddings.astype(np.float32), s.confidences)
+    for kf in snap.keyframes:
+        h.add_keyframe(kf)
+    return h

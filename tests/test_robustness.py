@@ -235,34 +235,19 @@ def test_a_failing_query_shows_its_error_and_the_next_query_runs():
         server.stop()
 
 
-def _hand_room_map(snap):  # type: ignore[no-untyped-def]
-    """The hand-built query room (a MapSnapshot) as a HybridMap, written through its own methods."""
-    from opengs_fusion.map.hybrid import HybridMap
-    from opengs_fusion.map.tsdf import TSDFConfig
-
-    h = HybridMap(TSDFConfig(voxel_size=snap.voxel_size))
-    g = snap.gaussians
-    h.add_gaussians(g.means, g.quats, g.scales, g.opacities, g.colors, g.voxel_ids, g.keyframes)
-    s = snap.semantics
-    h.fuse_semantics(s.voxel_ids, s.embeddings.astype(np.float32), s.confidences)
-    for kf in snap.keyframes:
-        h.add_keyframe(kf)
-    return h
-
-
 @pytest.mark.slow
 def test_a_judge_that_errors_shows_the_error_and_the_next_query_runs(query_room, monkeypatch: pytest.MonkeyPatch):
     """A map with semantics (the hand-built room) and an MLLM endpoint that refuses (HTTP 401): the adaptive query
     ends with the error in the panel, the form is given back, and the next (fixed-threshold) query finds the
     chair."""
     import viser
-    from hand_room import FakeTextEncoder
+    from hand_room import FakeTextEncoder, hand_room_map
     from mllm_server import MLLMServer, Scripted
 
     import app.query_panel as qp
     from opengs_fusion.query import QueryConfig
 
-    hm = _hand_room_map(query_room[0])
+    hm = hand_room_map(query_room[0])
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         panel = qp.QueryPanel(server, lambda: hm, FakeTextEncoder(), QueryConfig(), lambda r: None)

@@ -126,12 +126,14 @@ def security_settings(args: argparse.Namespace) -> tuple[AccessConfig, MLLMSetti
 
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
     from app.mapping_thread import MappingController
+    from app.memory import configure_allocator
     from app.sources import open_frames, source_factory
     from app.viewer import ViewerApp, ViewerConfig
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
     access, mllm = security_settings(args)
+    configure_allocator()  # a long-running server: big freed blocks go back to the system (app.memory)
     source = open_frames(spec)  # bad input fails here, before a server starts
     fmt = spec.fmt if spec.data is not None else "synthetic"
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)

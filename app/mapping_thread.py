@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import psutil
 
+from app.memory import MemoryReleaser
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.datasets.base import Frame, FrameSource
 from opengs_fusion.map.hybrid import HybridMap
@@ -131,6 +132,7 @@ class MappingController:
         self._mapper: Mapper | None = None
         self._iter: Iterator[Frame] | None = None
         self._proc = psutil.Process()
+        self.memory = MemoryReleaser()  # freed memory back to the system after keyframes (app.memory)
         self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
 
     # ------------------------------------------------------------------------------------------------------------
@@ -370,6 +372,8 @@ class MappingController:
                 self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
                 self._lost.append(bool(info.lost))
                 self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
+            if info.keyframe:
+                self.memory.after_keyframe()
 
     def _finish(self, mapper: Mapper) -> None:
         if self.refine_at_end and mapper.config.refine_iterations > 0:

@@ -40,8 +40,9 @@ from viewer_clients import hold_client  # noqa: E402
 
 from app.autosave import AutosaveConfig, Autosaver  # noqa: E402
 from app.mapping_thread import MappingController  # noqa: E402
+from app.memory import configure_allocator  # noqa: E402
 from app.query_panel import QueryRequest  # noqa: E402
-from app.sources import SourceSpec, open_frames, source_factory
+from app.sources import SourceSpec, open_frames, source_factory  # noqa: E402
 from app.viewer import ViewerApp, ViewerConfig  # noqa: E402
 from opengs_fusion.edit import EditOp  # noqa: E402
 from opengs_fusion.map.hybrid import HybridMap  # noqa: E402
@@ -147,6 +148,7 @@ def wait_done(ctl: MappingController, driver: Driver, timeout: float):  # type: 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    configure_allocator()  # as serve does (app/commands.py)
     n_frames, n_q, n_e = (60, 5, 5) if quick else (1000, 50, 50)
     spec = SourceSpec(synthetic=dict(width=96, height=72, num_frames=n_frames))
     src = open_frames(spec)

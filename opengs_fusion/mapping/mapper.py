@@ -226,7 +226,7 @@ class Mapper:
         self.frames_seen = 0
         self._last_kf_pose: np.ndarray | None = None
         self._since_kf = 0
-        self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor, torch.Tensor]] = {}
+        self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor | np.ndarray, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
         self.tracker: Tracker | None = None  # created on the first frame that is tracked
         self.trajectory: list[tuple[float, np.ndarray]] = []  # (timestamp s, T_wc) of every mapped frame
@@ -450,26 +450,32 @@ class Mapper:
         return loss_v
 
     def _target(self, k: int, scale: int) -> tuple[Camera, torch.Tensor, torch.Tensor]:
-        """Camera and float32 targets (rgb [h, w, 3] in [0, 1], depth [h, w] metres) of keyframe k at 1 / scale,
-        cached (keyframes are immutable once added)."""
+        """Camera and float32 targets (rgb [h, w, 3] in [0, 1], depth [h, w] metres) of keyframe k at 1 / scale.
+
+        Cached per (keyframe, scale) (keyframes are immutable once added). At full resolution the cache holds the
+        map's own uint8 colour and float32 depth arrays (no copy) and the colour is made float per call: a float32
+        copy of every keyframe's colour grew with the map at four times the size of its images (issue 15's soak)."""
         key = (k, scale)
         hit = self._targets.get(key)
-        if hit is not None:
-            return hit
+        if hit is None:
+            hit = self._targets[key] = self._make_target(k, scale)
+        cam, rgb, depth = hit
+        if isinstance(rgb, np.ndarray):  # uint8, the map's own array: the same float32 values as a cached copy
+            rgb = torch.from_numpy(rgb.astype(np.float32) / 255.0)
+        return cam, rgb, depth
+
+    def _make_target(self, k: int, scale: int) -> tuple[Camera, torch.Tensor | np.ndarray, torch.Tensor]:
         from opengs_fusion.render.rasterize import camera_from
 
         with self.map.read() as m:
             kf = m.keyframes[k]
-        rgb = kf.rgb.astype(np.float32) / 255.0
         if scale == 1:
-            out = (camera_from(kf.K, kf.T_wc, kf.width, kf.height), torch.from_numpy(rgb),
-                   torch.from_numpy(np.ascontiguousarray(kf.depth, dtype=np.float32)))
-        else:
-            K, rgb_s, depth_s = downscale_target(kf.K, rgb, kf.depth, scale)
-            out = (camera_from(K, kf.T_wc, depth_s.shape[1], depth_s.shape[0]), torch.from_numpy(rgb_s),
-                   torch.from_numpy(depth_s))
-        self._targets[key] = out
-        return out
+            return (camera_from(kf.K, kf.T_wc, kf.width, kf.height), kf.rgb,
+                    torch.from_numpy(np.ascontiguousarray(kf.depth, dtype=np.float32)))
+        rgb = kf.rgb.astype(np.float32) / 255.0
+        K, rgb_s, depth_s = downscale_target(kf.K, rgb, kf.depth, scale)
+        return (camera_from(K, kf.T_wc, depth_s.shape[1], depth_s.shape[0]), torch.from_numpy(rgb_s),
+                torch.from_numpy(depth_s))
 
     def prune(self) -> int:
         """Remove Gaussians behind surfaces (voxel TSDF < theta), nearly transparent, oversized or non-finite."""

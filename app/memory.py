@@ -1,0 +1,105 @@
+"""Freed memory goes back to the system in a long ``serve`` run (glibc's allocator; a no-op elsewhere).
+
+``benchmarks/bench_soak.py`` (1000 frames, two clients, 50 queries, 50 edits) found resident memory growing about
+eight times faster than the map's own arrays, with the Python heap and the live allocations explaining little of
+it: most of the growth was *free* memory kept inside glibc's arenas (``mallinfo2().fordblks``: +270 MiB over the
+run). Two glibc behaviours cause it:
+
+- the mmap threshold is dynamic: once a big block (a render buffer, a serialised websocket message) has been
+  freed, blocks up to that size (at most 32 MiB) are carved from the arenas instead of being mapped, and after the
+  next free they stay there, fragmented among small live allocations;
+- every thread (mapper, viewer, query worker, websocket loop, callbacks) allocates from its own arena, and free
+  pages inside an arena are given back only by ``malloc_trim``.
+
+:func:`configure_allocator` fixes the mmap threshold (big blocks are always mapped, and unmapped when freed), and
+:class:`MemoryReleaser` calls ``malloc_trim(0)`` after keyframes (rate-limited), which returns the free pages of
+every arena. Measured figures: docs/decisions.md (Viewer and commands).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import dataclasses
+import logging
+import threading
+import time
+
+log = logging.getLogger(__name__)
+
+M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number (malloc.h)
+_LIBC: ctypes.CDLL | None | bool = False  # False: not looked up yet; None: not glibc
+
+
+@dataclasses.dataclass(frozen=True)
+class AllocatorConfig:
+    """How ``serve`` gives freed memory back.
+
+    Attributes:
+        mmap_threshold_mb: blocks at least this big are mapped on their own and unmapped when freed (glibc
+            ``M_MMAP_THRESHOLD``; a fixed value also turns off the dynamic threshold). Assumption: 1 MiB, what the
+            soak measured (4 MiB left more free memory in the arenas); None keeps glibc's default.
+        trim_interval_s: at most one ``malloc_trim`` per this many seconds (assumption: 2 s; a trim takes a few
+            milliseconds, a keyframe every 10 frames of a fast synthetic run could come every 0.1 s).
+    """
+
+    mmap_threshold_mb: float | None = 1.0
+    trim_interval_s: float = 2.0
+
+
+def _libc() -> ctypes.CDLL | None:
+    global _LIBC
+    if _LIBC is False:
+        try:
+            lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC = lib if hasattr(lib, "malloc_trim") and hasattr(lib, "mallopt") else None
+        except OSError:
+            _LIBC = None
+    return _LIBC  # type: ignore[return-value]
+
+
+def configure_allocator(config: AllocatorConfig | None = None) -> bool:
+    """Fix glibc's mmap threshold for this process (call once, before mapping starts); False off glibc or when
+    ``mmap_threshold_mb`` is None."""
+    config = config or AllocatorConfig()
+    lib = _libc()
+    if lib is None or config.mmap_threshold_mb is None:
+        return False
+    ok = bool(lib.mallopt(M_MMAP_THRESHOLD, int(config.mmap_threshold_mb * 2**20)))
+    log.debug("mallopt(M_MMAP_THRESHOLD, %.1f MiB): %s", config.mmap_threshold_mb, ok)
+    return ok
+
+
+def release_free_memory() -> bool:
+    """``malloc_trim(0)``: give the free pages of every arena back to the system; False off glibc."""
+    lib = _libc()
+    if lib is None:
+        return False
+    lib.malloc_trim(0)
+    return True
+
+
+class MemoryReleaser:
+    """Calls :func:`release_free_memory` when asked (after a keyframe), at most every ``trim_interval_s``.
+
+    Args:
+        config: the interval (``AllocatorConfig.trim_interval_s``).
+    """
+
+    def __init__(self, config: AllocatorConfig | None = None) -> None:
+        self.config = config or AllocatorConfig()
+        self._last = float("-inf")
+        self._lock = threading.Lock()
+        self.trims = 0
+
+    def after_keyframe(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last < self.config.trim_interval_s:
+                return
+            self._last = now
+        if release_free_memory():
+            self.trims += 1
+
+
+__all__ = ["AllocatorConfig", "MemoryReleaser", "configure_allocator", "release_free_memory"]

@@ -107,7 +107,7 @@ class QueryWorker:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self.last_result: QueryResult | None = None
-        self.last_snapshot = None
+        self.last_snapshot = None  # the snapshot the query ran on, only while ``on_done`` shows the result
         self.last_map: HybridMap | None = None
         self.last_error = ""
         self.completed = 0
@@ -167,6 +167,9 @@ class QueryWorker:
         except Exception:  # a failing GUI update must not hide the end of the query: the log has it
             log.exception("query %r: updating the panel failed", req.text)
         finally:
+            # a full copy of the map (Gaussians, semantics, keyframes): holding it until the next query kept one
+            # map's worth of memory beyond the map (bench_soak, issue 15)
+            self.last_snapshot = None
             self.completed += 1
 
 

@@ -244,7 +244,8 @@ def test_query_worker_objects_and_heatmap(mapped_app: ViewerApp) -> None:
     live = app.objects.live()
     assert [vo.id for vo in live] == [o.id for o in res.objects]
     heat = app.query.heatmap
-    assert heat is not None and len(heat.points) == len(app.query.worker.last_snapshot.semantics)
+    assert heat is not None and len(heat.points) == len(res.similarity)  # one point per semantic voxel
+    assert app.query.worker.last_snapshot is None  # the map copy the query ran on is not kept
     # the objects' Gaussians left the chunks and are shown under /objects/<id>/splats
     app.request_update()
     app.tick()

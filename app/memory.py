@@ -11,9 +11,11 @@ run). Two glibc behaviours cause it:
 - every thread (mapper, viewer, query worker, websocket loop, callbacks) allocates from its own arena, and free
   pages inside an arena are given back only by ``malloc_trim``.
 
-:func:`configure_allocator` fixes the mmap threshold (big blocks are always mapped, and unmapped when freed), and
-:class:`MemoryReleaser` calls ``malloc_trim(0)`` after keyframes (rate-limited), which returns the free pages of
-every arena. Measured figures: docs/decisions.md (Viewer and commands).
+:func:`configure_allocator` fixes the mmap threshold (big blocks are always mapped, and unmapped when freed) and
+raises the trim threshold (a fixed mmap threshold also pins it at 128 KiB: the main heap then shrinks and regrows
+around every big free, +12 % mapper CPU in page faults), and :class:`MemoryReleaser` calls ``malloc_trim(0)``
+after keyframes (rate-limited), which returns the free pages of every arena. Measured figures: docs/decisions.md
+(Viewer and commands).
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ import time
 
 log = logging.getLogger(__name__)
 
-M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number (malloc.h)
+M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
+M_MMAP_THRESHOLD = -3
 _LIBC: ctypes.CDLL | None | bool = False  # False: not looked up yet; None: not glibc
 
 
@@ -39,11 +42,15 @@ class AllocatorConfig:
         mmap_threshold_mb: blocks at least this big are mapped on their own and unmapped when freed (glibc
             ``M_MMAP_THRESHOLD``; a fixed value also turns off the dynamic threshold). Assumption: 1 MiB, what the
             soak measured (4 MiB left more free memory in the arenas); None keeps glibc's default.
+        trim_threshold_mb: free memory at the top of the main heap kept before glibc shrinks it by itself (glibc
+            ``M_TRIM_THRESHOLD``). Assumption: 64 MiB, with :class:`MemoryReleaser` trimming after keyframes; the
+            default 128 KiB costs page faults (see the module docstring). None keeps glibc's value.
         trim_interval_s: at most one ``malloc_trim`` per this many seconds (assumption: 2 s; a trim takes a few
             milliseconds, a keyframe every 10 frames of a fast synthetic run could come every 0.1 s).
     """
 
     mmap_threshold_mb: float | None = 1.0
+    trim_threshold_mb: float | None = 64.0
     trim_interval_s: float = 2.0
 
 
@@ -59,14 +66,17 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def configure_allocator(config: AllocatorConfig | None = None) -> bool:
-    """Fix glibc's mmap threshold for this process (call once, before mapping starts); False off glibc or when
-    ``mmap_threshold_mb`` is None."""
+    """Set glibc's mmap and trim thresholds for this process (call once, before mapping starts); False off glibc
+    or when ``mmap_threshold_mb`` is None."""
     config = config or AllocatorConfig()
     lib = _libc()
     if lib is None or config.mmap_threshold_mb is None:
         return False
     ok = bool(lib.mallopt(M_MMAP_THRESHOLD, int(config.mmap_threshold_mb * 2**20)))
-    log.debug("mallopt(M_MMAP_THRESHOLD, %.1f MiB): %s", config.mmap_threshold_mb, ok)
+    if config.trim_threshold_mb is not None:
+        ok = bool(lib.mallopt(M_TRIM_THRESHOLD, int(config.trim_threshold_mb * 2**20))) and ok
+    log.debug("mallopt: mmap threshold %.1f MiB, trim threshold %s MiB: %s", config.mmap_threshold_mb,
+              config.trim_threshold_mb, ok)
     return ok
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import viser
 
 from app.mapping_thread import MappingController
+from app.memory import release_free_memory
 from app.roles import Roles
 from opengs_fusion.commands.common import error_line
 
@@ -75,6 +76,7 @@ class Autosaver:
                 t0 = time.perf_counter()
                 save_checkpoint(self.config.path, mapper.map, mapper_config=mapper.config,
                                 mapper_state=mapper.state(), extra=dict(self.config.extra))
+            release_free_memory()  # the serialised checkpoint's buffers: freed pages back (app.memory)
             self._saved_key = key
             self.saves += 1
             st = self.controller.status()

@@ -24,6 +24,7 @@ import viser
 
 from app.colormaps import apply_turbo
 from app.markup import escape_markdown
+from app.memory import release_free_memory
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.voxels import voxel_centers
@@ -170,6 +171,7 @@ class QueryWorker:
             # a full copy of the map (Gaussians, semantics, keyframes): holding it until the next query kept one
             # map's worth of memory beyond the map (bench_soak, issue 15)
             self.last_snapshot = None
+            release_free_memory()  # the snapshot and the query's temporaries: freed pages back (app.memory)
             self.completed += 1
 
 

@@ -1,8 +1,9 @@
 """Soak benchmark: a long ``serve`` run with two browsers' worth of clients, queries and edits; memory and errors.
 
-The app as ``serve`` runs it (MappingController + ViewerApp + Autosaver, loopback only) maps the synthetic room
-while two websocket clients (viser's subprotocol, no rendering) stay connected, and a driver thread issues
-top-k queries and edits (a move of the first object found, undone the next time) spread over the run.
+The app as ``serve`` runs it (``app.memory.configure_allocator``, MappingController + ViewerApp + Autosaver,
+loopback only) maps the synthetic room while two websocket clients (viser's subprotocol, no rendering; they receive
+every scene and GUI message a browser would) stay connected, and a driver thread issues top-k queries and edits (a
+move of the first object found, undone the next time) spread over the run.
 Prints one JSON line last:
 
 - ``rss_start_mb`` / ``rss_end_mb``: resident memory after the first frame and a warm-up query, and after the last
@@ -10,7 +11,8 @@ Prints one JSON line last:
 - ``map_start_mb`` / ``map_end_mb``: the map's own arrays (Gaussians with Adam moments, TSDF blocks, semantic
   voxels, keyframe images), MiB.
 - ``growth_per_100_frames_mb``: RSS growth per 100 frames; ``growth_beyond_map_per_100_frames_mb``: the same minus
-  the map's own growth (target: about 0, i.e. growth explained by the map alone; allocator slack makes it noisy).
+  the map's own growth (target: about 0, i.e. growth explained by the map alone; allocator slack makes it noisy:
+  repeated runs differ by a few MB / 100 frames). Where the rest went: docs/decisions.md (Viewer and commands).
 - ``errors``: the app's errors, failed queries and failed edits (target: 0), with ``error_samples``.
 - ``query_p95_s`` / ``query_max_s``: wall time of the queries, submit to result.
 - ``frames``, ``queries``, ``edits``, ``seconds``.

@@ -360,20 +360,24 @@ class MappingController:
             except Exception as e:
                 self._fail(e)
                 continue
-            with self._cond:
-                if mapper is not self._mapper:  # restarted meanwhile
-                    continue
-                self._frames_done += 1
-                self._busy_s += dt
-                self._times.append(dt)
-                self._last_info = info
-                # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
-                T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
-                self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
-                self._lost.append(bool(info.lost))
-                self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
-            if info.keyframe:
+            if self._record(mapper, frame, info, dt) and info.keyframe:
                 self.memory.after_keyframe()
+
+    def _record(self, mapper: Mapper, frame: Frame, info: StepInfo, dt: float) -> bool:
+        """Count a mapped frame and keep its pose; False when the map was restarted meanwhile (nothing kept)."""
+        with self._cond:
+            if mapper is not self._mapper:
+                return False
+            self._frames_done += 1
+            self._busy_s += dt
+            self._times.append(dt)
+            self._last_info = info
+            # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
+            T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
+            self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
+            self._lost.append(bool(info.lost))
+            self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
+            return True
 
     def _finish(self, mapper: Mapper) -> None:
         if self.refine_at_end and mapper.config.refine_iterations > 0:

@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import psutil
 
+from app.memory import MemoryReleaser
 from opengs_fusion.commands.common import error_line
 from opengs_fusion.datasets.base import Frame, FrameSource
 from opengs_fusion.map.hybrid import HybridMap
@@ -131,6 +132,7 @@ class MappingController:
         self._mapper: Mapper | None = None
         self._iter: Iterator[Frame] | None = None
         self._proc = psutil.Process()
+        self.memory = MemoryReleaser()  # freed memory back to the system after keyframes (app.memory)
         self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
 
     # ------------------------------------------------------------------------------------------------------------
@@ -358,18 +360,24 @@ class MappingController:
             except Exception as e:
                 self._fail(e)
                 continue
-            with self._cond:
-                if mapper is not self._mapper:  # restarted meanwhile
-                    continue
-                self._frames_done += 1
-                self._busy_s += dt
-                self._times.append(dt)
-                self._last_info = info
-                # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
-                T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
-                self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
-                self._lost.append(bool(info.lost))
-                self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
+            if self._record(mapper, frame, info, dt) and info.keyframe:
+                self.memory.after_keyframe()
+
+    def _record(self, mapper: Mapper, frame: Frame, info: StepInfo, dt: float) -> bool:
+        """Count a mapped frame and keep its pose; False when the map was restarted meanwhile (nothing kept)."""
+        with self._cond:
+            if mapper is not self._mapper:
+                return False
+            self._frames_done += 1
+            self._busy_s += dt
+            self._times.append(dt)
+            self._last_info = info
+            # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
+            T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
+            self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
+            self._lost.append(bool(info.lost))
+            self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
+            return True
 
     def _finish(self, mapper: Mapper) -> None:
         if self.refine_at_end and mapper.config.refine_iterations > 0:

@@ -1,8 +1,9 @@
 """Soak benchmark: a long ``serve`` run with two browsers' worth of clients, queries and edits; memory and errors.
 
-The app as ``serve`` runs it (MappingController + ViewerApp + Autosaver, loopback only) maps the synthetic room
-while two websocket clients (viser's subprotocol, no rendering) stay connected, and a driver thread issues
-top-k queries and edits (a move of the first object found, undone the next time) spread over the run.
+The app as ``serve`` runs it (``app.memory.configure_allocator``, MappingController + ViewerApp + Autosaver,
+loopback only) maps the synthetic room while two websocket clients (viser's subprotocol, no rendering; they receive
+every scene and GUI message a browser would) stay connected, and a driver thread issues top-k queries and edits (a
+move of the first object found, undone the next time) spread over the run.
 Prints one JSON line last:
 
 - ``rss_start_mb`` / ``rss_end_mb``: resident memory after the first frame and a warm-up query, and after the last
@@ -10,7 +11,8 @@ Prints one JSON line last:
 - ``map_start_mb`` / ``map_end_mb``: the map's own arrays (Gaussians with Adam moments, TSDF blocks, semantic
   voxels, keyframe images), MiB.
 - ``growth_per_100_frames_mb``: RSS growth per 100 frames; ``growth_beyond_map_per_100_frames_mb``: the same minus
-  the map's own growth (target: about 0, i.e. growth explained by the map alone; allocator slack makes it noisy).
+  the map's own growth (target: about 0, i.e. growth explained by the map alone; allocator slack makes it noisy:
+  repeated runs differ by a few MB / 100 frames). Where the rest went: docs/decisions.md (Viewer and commands).
 - ``errors``: the app's errors, failed queries and failed edits (target: 0), with ``error_samples``.
 - ``query_p95_s`` / ``query_max_s``: wall time of the queries, submit to result.
 - ``frames``, ``queries``, ``edits``, ``seconds``.
@@ -40,8 +42,9 @@ from viewer_clients import hold_client  # noqa: E402
 
 from app.autosave import AutosaveConfig, Autosaver  # noqa: E402
 from app.mapping_thread import MappingController  # noqa: E402
+from app.memory import configure_allocator  # noqa: E402
 from app.query_panel import QueryRequest  # noqa: E402
-from app.sources import SourceSpec, open_frames, source_factory
+from app.sources import SourceSpec, open_frames, source_factory  # noqa: E402
 from app.viewer import ViewerApp, ViewerConfig  # noqa: E402
 from opengs_fusion.edit import EditOp  # noqa: E402
 from opengs_fusion.map.hybrid import HybridMap  # noqa: E402
@@ -147,6 +150,7 @@ def wait_done(ctl: MappingController, driver: Driver, timeout: float):  # type: 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    configure_allocator()  # as serve does (app/commands.py)
     n_frames, n_q, n_e = (60, 5, 5) if quick else (1000, 50, 50)
     spec = SourceSpec(synthetic=dict(width=96, height=72, num_frames=n_frames))
     src = open_frames(spec)
@@ -158,7 +162,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="soak_"))
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(host="127.0.0.1", port=0, update_hz=2.0, export_dir=tmp))
     saver = Autosaver(ctl, AutosaveConfig(path=tmp / "map.ckpt", period_s=30.0))
-    saver.add_gui(app.server)
+    saver.add_gui(app.server, app.roles)
     app.start()
     stop = threading.Event()
     clients = [threading.Thread(target=hold_client, args=(app.port, stop), daemon=True) for _ in range(2)]

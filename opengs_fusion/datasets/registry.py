@@ -10,17 +10,22 @@ from pathlib import Path
 
 from opengs_fusion.datasets.base import DatasetError, FrameSource, SourceOptions
 
-__all__ = ["FORMATS", "open_source"]
+__all__ = ["FORMATS", "FILE_FORMATS", "LIVE_FORMATS", "open_source"]
 
-FORMATS: tuple[str, ...] = ("synthetic", "replica", "scannet", "tum", "7scenes", "folder")
-"""Dataset formats :func:`open_source` understands."""
+FORMATS: tuple[str, ...] = ("synthetic", "replica", "scannet", "tum", "7scenes", "folder", "rosbag", "r3d",
+                             "realsense")
+"""Dataset formats :func:`open_source` understands (docs/formats.md describes the recordings)."""
+FILE_FORMATS: tuple[str, ...] = ("rosbag", "r3d")
+"""Formats whose ``root`` may be a file (a ``.bag`` / ``.mcap`` / ``.db3`` bag, an ``.r3d`` recording)."""
+LIVE_FORMATS: tuple[str, ...] = ("realsense",)
+"""Formats read from a device, not a path: ``root`` names the device (a serial number, or "any")."""
 
 
 def open_source(root: Path | str, fmt: str, options: SourceOptions | None = None, **kwargs: object) -> FrameSource:
     """Open a dataset folder as a :class:`FrameSource`.
 
     Args:
-        root: dataset folder.
+        root: dataset folder; a file for :data:`FILE_FORMATS`; a device for :data:`LIVE_FORMATS`.
         fmt: one of :data:`FORMATS` (case-insensitive).
         options: shared loader options (start, stride, max_frames, resize); ``None`` = defaults.
         **kwargs: format-specific constructor arguments (e.g. ``intrinsics`` for Replica/TUM/7-Scenes).
@@ -30,8 +35,15 @@ def open_source(root: Path | str, fmt: str, options: SourceOptions | None = None
     key = fmt.strip().lower()
     if key not in FORMATS:
         raise DatasetError(f"unknown dataset format {fmt!r}; valid formats: {', '.join(FORMATS)}")
+    if key in LIVE_FORMATS:
+        from opengs_fusion.datasets.realsense import RealSenseSource
+
+        return RealSenseSource(str(root), options, **kwargs)  # type: ignore[arg-type]
     root = Path(root)
-    if not root.is_dir():
+    if key in FILE_FORMATS:
+        if not root.exists():
+            raise DatasetError(f"{root}: recording not found")
+    elif not root.is_dir():
         raise DatasetError(f"{root}: dataset root folder not found")
     if key == "synthetic":
         from opengs_fusion.datasets.synthetic import SyntheticDirSource
@@ -51,6 +63,14 @@ def open_source(root: Path | str, fmt: str, options: SourceOptions | None = None
         from opengs_fusion.datasets.tum import TUMSource
 
         return TUMSource(root, options, **kwargs)  # type: ignore[arg-type]
+    if key == "rosbag":
+        from opengs_fusion.datasets.rosbag import RosbagSource
+
+        return RosbagSource(root, options, **kwargs)  # type: ignore[arg-type]
+    if key == "r3d":
+        from opengs_fusion.datasets.r3d import R3DSource
+
+        return R3DSource(root, options, **kwargs)  # type: ignore[arg-type]
     if key == "folder":
         from opengs_fusion.datasets.rgbd_folder import RGBDFolderSource
 

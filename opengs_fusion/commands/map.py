@@ -30,7 +30,9 @@ log = logging.getLogger(__name__)
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from opengs_fusion.datasets.registry import FORMATS
 
-    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--data", required=True,
+                   help="dataset folder; a recording file for --format rosbag (.bag, .mcap, .db3 or a ROS 2 bag "
+                        "folder) and r3d (.r3d); the camera for realsense (a serial number or 'any')")
     p.add_argument("--format", required=True, choices=FORMATS, help="dataset layout")
     p.add_argument("--out", required=True, help="output folder (mesh.ply, map.ckpt, summary.json)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
@@ -47,6 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", default=None, help="continue from an earlier run: its --out folder or its map.ckpt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_poses_argument(p)
+    add_format_arguments(p)
 
 
 POSE_MODES: tuple[str, ...] = ("dataset", "track")
@@ -59,15 +62,89 @@ def add_poses_argument(p: argparse.ArgumentParser) -> None:
                         "when the source has poses, track when it has none, e.g. --format folder)")
 
 
+FORMAT_FLAGS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "color_topic": ("--color-topic", ("rosbag",)),
+    "depth_topic": ("--depth-topic", ("rosbag",)),
+    "info_topic": ("--info-topic", ("rosbag",)),
+    "pose_topic": ("--pose-topic", ("rosbag",)),
+    "fixed_frame": ("--fixed-frame", ("rosbag",)),
+    "sync_tolerance": ("--sync-tolerance", ("rosbag",)),
+    "intrinsics": ("--intrinsics", ("rosbag", "folder", "tum", "7scenes", "replica")),
+    "match": ("--r3d-size", ("r3d",)),
+    "min_confidence": ("--min-confidence", ("r3d",)),
+}
+"""Format-specific flags: ``open_source`` keyword -> (flag, the formats that take it)."""
+
+
+def add_format_arguments(p: argparse.ArgumentParser) -> None:
+    """The format-specific flags of :data:`FORMAT_FLAGS` (shared by the commands that open a source)."""
+    from opengs_fusion.datasets.r3d import MIN_CONFIDENCE
+    from opengs_fusion.datasets.rosbag import SYNC_TOLERANCE
+
+    g = p.add_argument_group("recording options (rosbag, r3d; --intrinsics also folder, tum, 7scenes, replica)")
+    g.add_argument("--color-topic", default=None, help="rosbag: colour Image/CompressedImage topic (default: the "
+                                                         "only one)")
+    g.add_argument("--depth-topic", default=None, help="rosbag: depth Image topic, 16UC1 mm or 32FC1 m (default: "
+                                                         "the only one)")
+    g.add_argument("--info-topic", default=None, help="rosbag: CameraInfo topic (default: the only one, or the one "
+                                                        "next to the depth topic)")
+    g.add_argument("--pose-topic", default=None, help="rosbag: PoseStamped topic of the camera pose (default: /tf)")
+    g.add_argument("--fixed-frame", default=None, help="rosbag: tf frame the poses are in (default: the root of the "
+                                                         "tf tree, e.g. map or odom)")
+    g.add_argument("--sync-tolerance", type=float, default=None,
+                   help=f"rosbag: max seconds between colour and depth stamps (default {SYNC_TOLERANCE:g})")
+    g.add_argument("--intrinsics", default=None, help="FX,FY,CX,CY in pixels, instead of the recording's")
+    g.add_argument("--r3d-size", choices=("depth", "color"), default=None,
+                   help="r3d: map at the depth size (default; colour resized) or the colour size (depth resized)")
+    g.add_argument("--min-confidence", type=int, choices=(0, 1, 2), default=None,
+                   help=f"r3d: lowest ARKit depth confidence kept (default {MIN_CONFIDENCE}; 0 keeps all)")
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """"FX,FY,CX,CY" (commas or spaces) -> 4 floats; ValueError naming ``--intrinsics`` otherwise."""
+    parts = text.replace(",", " ").split()
+    try:
+        vals = tuple(float(v) for v in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 4:
+        raise ValueError(f"--intrinsics must be FX,FY,CX,CY (4 numbers, pixels), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def format_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """The ``open_source`` keywords of the format-specific flags that were given; a flag the format does not take
+    is a ValueError naming it (attributes the namespace lacks count as not given)."""
+    fmt = str(args.format).lower()
+    out: dict[str, object] = {}
+    for key, (flag, formats) in FORMAT_FLAGS.items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"), None)
+        if value is None:
+            continue
+        if fmt not in formats:
+            raise ValueError(f"{flag} is not used by --format {fmt} (only {', '.join(formats)})")
+        out[key] = parse_intrinsics(value) if key == "intrinsics" else value
+    return out
+
+
 def resolve_poses(args: argparse.Namespace) -> str:
-    """The pose mode: ``--poses``, else "track" for a source without poses (a ``folder`` recording, a 7-Scenes
-    folder without ``frame-*.pose.txt``, a TUM folder without ``groundtruth.txt``), else "dataset"."""
+    """The pose mode: ``--poses``, else "track" for a source without poses (a ``folder`` recording, a live
+    ``realsense`` camera, a bag without /tf or pose topic, an ``.r3d`` without poses, a 7-Scenes folder without
+    ``frame-*.pose.txt``, a TUM folder without ``groundtruth.txt``), else "dataset"."""
     if getattr(args, "poses", None):
         return str(args.poses)
     root = Path(args.data)
     fmt = str(args.format).lower()
-    if fmt == "folder":
+    if fmt in ("folder", "realsense"):
         return "track"
+    if fmt == "rosbag" and root.exists():
+        from opengs_fusion.datasets.rosbag import probe_poses
+
+        return "dataset" if probe_poses(root, **format_kwargs(args)) else "track"
+    if fmt == "r3d" and root.is_file():
+        from opengs_fusion.datasets.r3d import R3DSource
+
+        return "dataset" if R3DSource(root).has_poses else "track"
     if fmt == "7scenes" and root.is_dir() and not any(root.glob("frame-*.pose.txt")):
         return "track"
     if fmt == "tum" and root.is_dir() and not (root / "groundtruth.txt").is_file():
@@ -99,7 +176,7 @@ def open_frames(args: argparse.Namespace) -> FrameSource:
     resize = None if args.resize is None else parse_size(args.resize, "--resize")
     opts = SourceOptions(stride=args.stride, max_frames=args.max_frames, resize=resize,
                          poses=resolve_poses(args) == "dataset")
-    return open_source(args.data, args.format, opts)
+    return open_source(args.data, args.format, opts, **format_kwargs(args))
 
 
 def config_overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -281,4 +358,5 @@ def run(args: argparse.Namespace) -> int:
 
 __all__ = ["add_arguments", "run", "open_frames", "config_overrides", "build_mapper", "map_frames", "save_outputs",
            "summary_line", "MappingRun", "MappingInterrupted", "POSE_MODES", "add_poses_argument", "resolve_poses",
-           "progress_fields", "write_trajectory"]
+           "progress_fields", "write_trajectory", "FORMAT_FLAGS", "add_format_arguments", "format_kwargs",
+           "parse_intrinsics"]

@@ -247,6 +247,43 @@ def read_image(path: Path, *, mode: str | None = None, max_pixels: int = MAX_IMA
     return arr
 
 
+def decode_image_bytes(data: bytes, where: str, *, mode: str | None = None,
+                       max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Decode an encoded image (JPEG, PNG, ...) held in memory, e.g. a zip member or a ROS ``CompressedImage``.
+
+    The same checks as :func:`read_image` (size in the header against ``max_pixels`` before decoding, Pillow's
+    decompression-bomb warning as an error).
+
+    Args:
+        data: the encoded bytes.
+        where: what the bytes are (file and member, topic and message), named in errors.
+        mode: Pillow mode to convert to ("RGB"), or None to keep (16-bit PNG stays uint16).
+    Raises:
+        DatasetError: undecodable or truncated data, or an image over the pixel limit.
+    """
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:
+                w, h = im.size
+                if w * h > max_pixels:
+                    raise DatasetError(f"{where}: image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
+                arr = np.array(im.convert(mode) if mode is not None else im)
+    except DatasetError:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise DatasetError(f"{where}: image is over the pixel limit of {max_pixels} ({e})") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise DatasetError(f"{where}: unreadable image ({e})") from None
+    if mode is None and arr.dtype == np.int32:
+        arr = arr.astype(np.uint16)
+    return arr
+
+
 def read_matrix(path: Path, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
     """Read a whitespace-separated matrix text file; raise :class:`DatasetError` naming the file on failure.
 

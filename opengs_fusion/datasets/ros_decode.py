@@ -13,12 +13,9 @@ number) the caller passes.
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
 
-from opengs_fusion.datasets.base import MAX_IMAGE_PIXELS, DatasetError
+from opengs_fusion.datasets.base import MAX_IMAGE_PIXELS, DatasetError, decode_image_bytes
 
 COLOR_ENCODINGS: tuple[str, ...] = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
 """``sensor_msgs/Image`` encodings read as colour."""
@@ -129,25 +126,8 @@ def _mm_to_m(raw: np.ndarray) -> np.ndarray:
 
 
 def decode_compressed(data: bytes, where: str, mode: str | None) -> np.ndarray:
-    """Decode JPEG/PNG bytes with Pillow (the size is checked before decoding, as ``base.read_image`` does)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data)) as im:
-                w, h = im.size
-                if w * h > MAX_IMAGE_PIXELS:
-                    raise DatasetError(f"{where}: image is {w}x{h}, over the limit of {MAX_IMAGE_PIXELS} pixels")
-                arr = np.array(im.convert(mode) if mode else im)
-    except DatasetError:
-        raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
-            Image.DecompressionBombWarning) as e:
-        raise DatasetError(f"{where}: unreadable compressed image ({e})") from None
-    if mode is None and arr.dtype == np.int32:
-        arr = arr.astype(np.uint16)
-    return arr
+    """Decode JPEG/PNG bytes (:func:`opengs_fusion.datasets.base.decode_image_bytes`)."""
+    return decode_image_bytes(data, where, mode=mode)
 
 
 def camera_info_K(msg: object, where: str) -> tuple[np.ndarray, tuple[int, int]]:
@@ -159,7 +139,7 @@ def camera_info_K(msg: object, where: str) -> tuple[np.ndarray, tuple[int, int]]
     """
     k = getattr(msg, "k", None)
     if k is None:
-        k = getattr(msg, "K")
+        k = msg.K  # type: ignore[attr-defined]
     K = np.asarray(k, dtype=np.float64).reshape(3, 3)
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DatasetError(f"{where}: camera_info K must be finite with positive focal lengths (uncalibrated?), "

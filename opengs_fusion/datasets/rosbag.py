@@ -47,6 +47,7 @@ POSE_TOLERANCE: float = 0.1
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 _IMAGE_TYPES = (rd.IMAGE_TYPE, rd.COMPRESSED_TYPE)
+_NAME = {"color": "colour", "depth": "depth"}
 
 
 def bag_paths(path: Path) -> list[Path]:
@@ -160,10 +161,10 @@ def _pick_image(path: Path, reader: Any, kind: str, given: str | None, flag: str
     images = _by_type(topics, _IMAGE_TYPES)
     if given is not None:
         if given not in topics:
-            raise DatasetError(f"{path}: {kind} topic {given!r} not in the bag (image topics: "
+            raise DatasetError(f"{path}: {_NAME[kind]} topic {given!r} not in the bag (image topics: "
                                f"{', '.join(images) or 'none'})")
         if topics[given].msgtype not in _IMAGE_TYPES:
-            raise DatasetError(f"{path}: {kind} topic {given!r} is {topics[given].msgtype}, not "
+            raise DatasetError(f"{path}: {_NAME[kind]} topic {given!r} is {topics[given].msgtype}, not "
                                f"sensor_msgs/Image or sensor_msgs/CompressedImage")
         return given, topics[given].msgtype
     firsts = first_messages(reader, images)
@@ -171,8 +172,9 @@ def _pick_image(path: Path, reader: Any, kind: str, given: str | None, flag: str
     if len(cands) == 1:
         return cands[0], topics[cands[0]].msgtype
     found = ", ".join(f"{t} ({rd.describe(*firsts[t])})" for t in images if t in firsts) or "none"
-    what = "no" if not cands else f"{len(cands)} ({', '.join(cands)})"
-    raise DatasetError(f"{path}: {what} {kind} image topics found; choose one with {flag} (image topics: {found})")
+    name = _NAME[kind]
+    what = f"no {name} image topic" if not cands else f"{len(cands)} {name} image topics ({', '.join(cands)})"
+    raise DatasetError(f"{path}: {what} found; choose one with {flag} (image topics: {found})")
 
 
 def _pick_info(path: Path, reader: Any, given: str | None, depth: str, color: str) -> str | None:
@@ -367,7 +369,7 @@ class RosbagSource:
         t = self.topics
         for role, topic in (("color", t.color), ("depth", t.depth)):
             if role not in firsts:
-                raise DatasetError(f"{self.path}: {role} topic {topic} has no messages")
+                raise DatasetError(f"{self.path}: {_NAME[role]} topic {topic} has no messages")
         where = f"{self.path} {t.color} message 0"
         rgb = rd.decode_color(t.color_type, firsts["color"], where)
         depth = rd.decode_depth(t.depth_type, firsts["depth"], f"{self.path} {t.depth} message 0")

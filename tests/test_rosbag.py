@@ -206,3 +206,42 @@ def test_map_a_ros_bag_end_to_end(tmp_path: Path, capsys) -> None:
     assert main(["map", "--data", str(posed), "--format", "rosbag", "--out", str(out), "--depth-topic", "/x"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "depth topic '/x' not in the bag" in err and "\n" not in err
+
+
+def test_every_supported_encoding_decodes() -> None:
+    import io
+
+    from PIL import Image
+
+    from opengs_fusion.datasets import ros_decode as rd
+
+    m = _Msgs(True)
+    rgb = FRAMES[0].rgb
+    alpha = np.full(rgb.shape[:2] + (1,), 255, np.uint8)
+    cases = {"rgba8": np.concatenate([rgb, alpha], 2), "bgra8": np.concatenate([rgb[:, :, ::-1], alpha], 2),
+             "bgr8": rgb[:, :, ::-1], "rgb8": rgb}
+    for enc, arr in cases.items():
+        assert np.array_equal(rd.decode_color(rd.IMAGE_TYPE, m.image(0.0, arr, enc), enc), rgb), enc
+    mono = rd.decode_color(rd.IMAGE_TYPE, m.image(0.0, rgb[:, :, 1], "mono8"), "mono8")
+    assert mono.shape == rgb.shape and np.array_equal(mono[:, :, 2], rgb[:, :, 1])
+    mm = np.round(FRAMES[0].depth * 1000).astype(np.uint16)
+    big = dataclasses.replace(m.image(0.0, mm.astype(">u2"), "16UC1"), is_bigendian=1)
+    assert np.allclose(rd.decode_depth(rd.IMAGE_TYPE, big, "be"), mm / 1000.0)
+    metres = FRAMES[0].depth.copy()
+    metres[0, :3] = [np.nan, np.inf, -1.0]
+    d = rd.decode_depth(rd.IMAGE_TYPE, m.image(0.0, metres, "32FC1"), "f")
+    assert np.all(d[0, :3] == 0) and np.array_equal(d[1:], FRAMES[0].depth[1:])
+    png = io.BytesIO()
+    Image.fromarray(mm).save(png, format="PNG")
+    cd = m.T["sensor_msgs/msg/CompressedImage"](header=m.header(0.0, "c"), format="16UC1; compressedDepth png",
+                                                data=np.frombuffer(b"\0" * 12 + png.getvalue(), np.uint8))
+    assert rd.image_kind(rd.COMPRESSED_TYPE, cd) == "depth"
+    assert np.allclose(rd.decode_depth(rd.COMPRESSED_TYPE, cd, "cd"), mm / 1000.0)
+    jpg = io.BytesIO()
+    Image.fromarray(rgb).save(jpg, format="JPEG", quality=98)
+    cj = m.T["sensor_msgs/msg/CompressedImage"](header=m.header(0.0, "c"), format="bgr8; jpeg compressed bgr8",
+                                                data=np.frombuffer(jpg.getvalue(), np.uint8))
+    assert rd.image_kind(rd.COMPRESSED_TYPE, cj) == "color"
+    assert np.abs(rd.decode_color(rd.COMPRESSED_TYPE, cj, "j").astype(float) - rgb).mean() < 3.0
+    with pytest.raises(DatasetError, match=r"^where: unreadable image"):
+        rd.decode_color(rd.COMPRESSED_TYPE, dataclasses.replace(cj, data=np.zeros(50, np.uint8)), "where")

@@ -167,7 +167,7 @@ def _pick_image(path: Path, reader: Any, kind: str, given: str | None, flag: str
             raise DatasetError(f"{path}: {_NAME[kind]} topic {given!r} is {topics[given].msgtype}, not "
                                f"sensor_msgs/Image or sensor_msgs/CompressedImage")
         return given, topics[given].msgtype
-    firsts = first_messages(reader, images)
+    firsts = first_messages(reader, [t for t in images if topics[t].msgcount])  # an empty topic would read it all
     cands = _prefer([t for t in images if t in firsts and rd.image_kind(*firsts[t]) == kind], kind)
     if len(cands) == 1:
         return cands[0], topics[cands[0]].msgtype

@@ -14,6 +14,7 @@ import dataclasses
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import viser
@@ -33,11 +34,14 @@ class AutosaveConfig:
         period_s: seconds between periodic saves; 0 = only on exit and from the button (assumption: 60 s, a lost
             minute of mapping is cheap, a save of a room-sized map takes about a second on 2 cores).
         extra: JSON-able metadata stored with the checkpoint (format, data folder, semantics).
+        after_save: called with the checkpoint path after each save (e.g. the live session's summary.json);
+            None = nothing.
     """
 
     path: Path
     period_s: float = 60.0
     extra: dict = dataclasses.field(default_factory=dict)
+    after_save: Callable[[Path], None] | None = None
 
 
 class Autosaver:
@@ -81,6 +85,8 @@ class Autosaver:
                    f"{time.perf_counter() - t0:.1f} s)")
             log.info("checkpoint %s: %s", self.config.path, msg)
             self._show(msg)
+            if self.config.after_save is not None:
+                self.config.after_save(self.config.path)
             return self.config.path
 
     def tick(self) -> None:

@@ -1,7 +1,10 @@
-"""``opengs-fusion serve`` and ``opengs-fusion demo``: the live web viewer.
+"""``opengs-fusion serve``, ``opengs-fusion demo`` and ``opengs-fusion view``: the live web viewer.
 
-``serve`` maps a dataset folder; ``demo`` maps the synthetic room (``SyntheticSource`` with its default config)
-with the label-oracle extractor and the offline judge (what ``make demo`` runs). Both print the URL
+``serve`` maps a dataset folder (``--data``), or with ``--ingest`` the frames other processes stream in
+(``app.live``; the map starts empty), and with ``--resume MAP`` continues mapping into a saved map; ``view MAP``
+shows a saved map (queries, edits, exports) without mapping; ``demo`` maps the synthetic room
+(``SyntheticSource`` with its default config) with the label-oracle extractor and the offline judge (what
+``make demo`` runs). All print the URL
 (``server.get_port()``: viser takes the next port when the asked one is busy) and run until Ctrl-C (or, with
 ``--exit-after-mapping``, until the last frame is mapped). The map is autosaved as a checkpoint (``--checkpoint``,
 every ``--autosave-s`` seconds, on Ctrl-C / SIGTERM and at exit; see ``app.autosave``).
@@ -17,29 +20,38 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from opengs_fusion.datasets.base import SourceOptions
+from opengs_fusion.datasets.base import Frame, FrameSource, SourceOptions
 from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
 from opengs_fusion.semantics.factory import SEMANTICS
 
 if TYPE_CHECKING:
     from app.auth import AccessConfig
+    from opengs_fusion.ingest.server import IngestServer
+    from opengs_fusion.mapping.mapper import Mapper
     from opengs_fusion.query.judges.factory import MLLMSettings
+    from opengs_fusion.semantics.base import RegionExtractor, TextEncoder
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 for the LAN)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
     p.add_argument("--max-frames", type=int, default=None, help="map at most this many frames")
-    p.add_argument("--export-dir", type=Path, default=Path("exports"), help="folder of the export buttons")
     p.add_argument("--paused", action="store_true", help="start with the mapper paused (press Resume/Step)")
-    p.add_argument("--exit-after-mapping", action="store_true", help="stop the server once all frames are mapped")
-    p.add_argument("--open-browser", action="store_true", help="open the viewer in the default web browser")
+    p.add_argument("--exit-after-mapping", action="store_true", help="stop the server once all frames are mapped "
+                   "(with --ingest: never; stop it with Ctrl-C / SIGTERM)")
     p.add_argument("--keyframe-every", type=int, default=None, help="mapper: a keyframe every N frames")
     p.add_argument("--iters-new", type=int, default=None, help="mapper: iterations on each new keyframe")
     p.add_argument("--iters-window", type=int, default=None, help="mapper: iterations on window keyframes")
+    _add_viewer_common(p)
+
+
+def _add_viewer_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 for the LAN)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
+    p.add_argument("--export-dir", type=Path, default=Path("exports"), help="folder of the export buttons")
+    p.add_argument("--open-browser", action="store_true", help="open the viewer in the default web browser")
     p.add_argument("--device", default="cpu", help="torch device of the Gaussians (cpu, cuda)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="autosave checkpoint file (default EXPORT_DIR/map.ckpt; map --resume, query, edit read it)")
@@ -66,11 +78,16 @@ def _add_security(p: argparse.ArgumentParser) -> None:
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", type=Path, required=True, help="dataset folder")
-    p.add_argument("--format", dest="fmt", required=True, help="dataset format (synthetic, replica, scannet, tum, "
-                   "7scenes, folder)")
-    p.add_argument("--semantics", default="oracle", choices=SEMANTICS,
-                   help="region extractor (default oracle: needs instance masks, e.g. synthetic data)")
+    from app.live import add_ingest_arguments
+
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (or --ingest)")
+    p.add_argument("--format", dest="fmt", default=None, help="dataset format of --data (synthetic, replica, "
+                   "scannet, tum, 7scenes, folder)")
+    p.add_argument("--resume", default=None, metavar="MAP", help="continue mapping into a saved map (a map --out "
+                   "folder or checkpoint); with --data the frames it has seen are skipped")
+    p.add_argument("--semantics", default=None, choices=SEMANTICS,
+                   help="region extractor (default oracle: needs instance masks, e.g. synthetic data; with "
+                        "--ingest: none unless --class-names)")
     p.add_argument("--clip-dir", type=Path, default=None, help="CLIP model folder (onnx / open_clip)")
     p.add_argument("--sam-dir", type=Path, default=None, help="SAM ONNX model folder (onnx / open_clip)")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
@@ -79,7 +96,15 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     from opengs_fusion.commands.map import add_poses_argument
 
     add_poses_argument(p)
+    add_ingest_arguments(p)
     _add_common(p)
+
+
+def add_view_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("map", metavar="MAP", help="a saved map: the folder map --out (or serve's --export-dir) wrote, "
+                   "or its checkpoint file")
+    p.add_argument("--clip-dir", default=None, help="CLIP model location (overrides the one recorded in MAP)")
+    _add_viewer_common(p)
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
@@ -118,37 +143,112 @@ def security_settings(args: argparse.Namespace) -> tuple[AccessConfig, MLLMSetti
     return AccessConfig(token=token, allowed_origins=tuple(o.strip() for o in args.allow_origin)), mllm
 
 
+@dataclasses.dataclass
+class _Session:
+    """What ``serve`` / ``demo`` / ``view`` run: the frames, how to build the mapper, checkpoint metadata, and
+    the ingest endpoint (None without ``--ingest``)."""
+
+    source: FrameSource
+    make_source: Callable[[], FrameSource]
+    make_mapper: Callable[[], Mapper]
+    extractor: RegionExtractor | None
+    extra: dict
+    skip_frames: int = 0
+    ingest: IngestServer | None = None
+    token_generated: bool = False
+    text_encoder: TextEncoder | None = None
+
+
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
-    from app.mapping_thread import MappingController
     from app.sources import open_frames, source_factory
-    from app.viewer import ViewerApp, ViewerConfig
-    from opengs_fusion.mapping.mapper import Mapper, MapperConfig
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
-    access, mllm = security_settings(args)
-    source = open_frames(spec)  # bad input fails here, before a server starts
-    fmt = spec.fmt if spec.data is not None else "synthetic"
+    security_settings(args)  # unsafe flags fail here, before any data is read
+    ingest = None
+    if getattr(args, "ingest", False):
+        from app.live import make_ingest
+
+        source, ingest, generated = make_ingest(args)
+        fmt, make_source = "ingest", (lambda: source)
+    else:
+        source = open_frames(spec)  # bad input fails here, before a server starts
+        fmt, make_source, generated = (spec.fmt if spec.data is not None else "synthetic"), source_factory(spec), False
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
-    mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args), poses=getattr(args, "resolved_poses", "dataset"))
+    make_mapper, skip = _mapper_factory(args, fmt, extractor)
+    extra = {"semantics": {"kind": semantics, "clip_dir": clip_dir, "sam_dir": sam_dir}, "format": fmt,
+             "data": spec.data}
+    session = _Session(source, make_source, make_mapper, extractor, extra, skip, ingest, generated,
+                       None if extractor is None else extractor.text_encoder)
+    return _serve(args, session)
+
+
+def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtractor | None
+                    ) -> tuple[Callable[[], Mapper], int]:
+    """(mapper factory, frames of the source to skip): a new mapper per the flags, or (``--resume``) the saved
+    map's mapper, reloaded on every restart (the first call uses the checkpoint read here to check it)."""
+    from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+
+    poses = getattr(args, "resolved_poses", "dataset")
+    if not getattr(args, "resume", None):
+        mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args), poses=poses)
+        return (lambda: Mapper(mcfg, extractor)), 0
+    from opengs_fusion.commands.common import load_map
+
+    path, first = load_map(args.resume)
+    pending = [first]
+
+    def make() -> Mapper:
+        ck = pending.pop() if pending else load_map(str(path))[1]
+        cfg = dataclasses.replace(ck.mapper_config or MapperConfig.for_format(fmt), **_mapper_overrides(args))
+        if getattr(args, "poses", None):
+            cfg = dataclasses.replace(cfg, poses=poses)
+        mapper = Mapper(cfg, extractor, hybrid_map=ck.hmap)
+        if ck.mapper_state:
+            mapper.load_state(ck.mapper_state)
+        return mapper
+
+    seen = int((first.mapper_state or {}).get("frames_seen", 0))
+    print(f"resuming {path} after {seen} frames", file=sys.stderr, flush=True)
+    return make, (0 if getattr(args, "ingest", False) else seen)
+
+
+def _serve(args: argparse.Namespace, session: _Session, *, mapping: bool = True) -> int:
+    """Start controller, viewer, autosave (and the ingest endpoint), print the URLs, run until stopped."""
+    from app.live import announce, write_session_summary
+    from app.mapping_thread import MappingController
+    from app.viewer import ViewerApp, ViewerConfig
+
+    access, mllm = security_settings(args)
     controller = MappingController(
-        source_factory(spec), lambda: Mapper(mcfg, extractor), start_paused=args.paused, max_frames=args.max_frames,
-        first_source=source,
+        session.make_source, session.make_mapper, start_paused=getattr(args, "paused", False),
+        max_frames=getattr(args, "max_frames", None), first_source=session.source, skip_frames=session.skip_frames,
+        refine_at_end=mapping,
     )
-    vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir, access=access, mllm=mllm)
-    app = ViewerApp(controller, None if extractor is None else extractor.text_encoder, vcfg)
-    saver = make_autosaver(args, controller, {"semantics": {"kind": semantics, "clip_dir": clip_dir,
-                                                            "sam_dir": sam_dir}, "format": fmt, "data": spec.data})
+    vcfg = ViewerConfig(host=args.host, port=args.port, export_dir=args.export_dir, access=access, mllm=mllm,
+                        mapping_controls=mapping)
+    app = ViewerApp(controller, session.text_encoder, vcfg)
+    saver = make_autosaver(args, controller, session.extra)
+    summary_path = saver.config.path.parent / "summary.json"
+    saver.config.after_save = lambda _p: write_session_summary(app, summary_path)
     saver.add_gui(app.server)
     app.start()
+    if session.ingest is not None:
+        session.ingest.start()
+        announce(session.ingest, session.token_generated)
     token_note = "; the page asks for the token" if access.token else ""
-    print(f"OpenGS-Fusion viewer: {app.url}  ({len(source)} frames{token_note}; Ctrl-C to stop)", flush=True)
+    what = "live input" if session.ingest is not None else (f"{len(session.source)} frames" if mapping else
+                                                             "saved map, no mapping")
+    print(f"OpenGS-Fusion viewer: {app.url}  ({what}{token_note}; Ctrl-C to stop)", flush=True)
     if mllm is not None:
         print(f"MLLM judge offered in the query panel: {mllm.describe()}", flush=True)
     if args.open_browser:
         import webbrowser
 
         webbrowser.open(app.url)
-    return serve_until_stopped(app, saver, args.exit_after_mapping)
+    try:
+        return serve_until_stopped(app, saver, getattr(args, "exit_after_mapping", False), session.ingest)
+    finally:
+        write_session_summary(app, summary_path)
 
 
 def make_autosaver(args: argparse.Namespace, controller, extra: dict):  # type: ignore[no-untyped-def]
@@ -164,9 +264,11 @@ def make_autosaver(args: argparse.Namespace, controller, extra: dict):  # type: 
     return Autosaver(controller, AutosaveConfig(path=path, period_s=args.autosave_s, extra=extra))
 
 
-def serve_until_stopped(app, saver, exit_after_mapping: bool = False) -> int:  # type: ignore[no-untyped-def]
-    """Run until Ctrl-C / SIGTERM (or the last frame with ``exit_after_mapping``), autosaving; then save the map
-    once more (the browser's last edits included) and stop the server. Returns the exit code (130 on a signal)."""
+def serve_until_stopped(app, saver, exit_after_mapping: bool = False,  # type: ignore[no-untyped-def]
+                        ingest: IngestServer | None = None) -> int:
+    """Run until Ctrl-C / SIGTERM (or the last frame with ``exit_after_mapping``), autosaving; then stop the ingest
+    endpoint (frames still queued are not mapped), save the map once more (the browser's last edits included)
+    and stop the server. Returns the exit code (130 on a signal)."""
     from opengs_fusion.commands.signals import StopSignals
 
     code = 0
@@ -185,6 +287,8 @@ def serve_until_stopped(app, saver, exit_after_mapping: bool = False) -> int:  #
                 print(f"{stop.name}: saving the map and stopping", file=sys.stderr, flush=True)
                 code = 130
             app.query.cancel()
+            if ingest is not None:
+                ingest.stop()
             path = saver.save_logged("exit")
             if path is not None:
                 print(f"map saved to {path}", file=sys.stderr, flush=True)
@@ -192,23 +296,68 @@ def serve_until_stopped(app, saver, exit_after_mapping: bool = False) -> int:  #
         print("stopping", file=sys.stderr)
         code = 130
     finally:
+        if ingest is not None:
+            ingest.stop()
         app.stop()
     return code
 
 
 def run_serve(args: argparse.Namespace) -> int:
     from app.sources import SourceSpec
+    from opengs_fusion.commands.common import parse_size
     from opengs_fusion.commands.map import resolve_poses
 
     if args.stride < 1:
         raise ValueError("--stride must be >= 1")
-    from opengs_fusion.commands.common import parse_size
-
+    if args.ingest:
+        if args.data is not None:
+            raise ValueError("--ingest maps the frames clients stream in: drop --data (or drop --ingest)")
+        args.resolved_poses = args.poses or "dataset"  # frames without a pose are tracked either way
+        semantics = args.semantics or ("oracle" if args.class_names else "none")
+        return _run(args, SourceSpec(), semantics, args.clip_dir, args.sam_dir)
+    if args.data is None or args.fmt is None:
+        raise ValueError("serve needs --data DIR --format F (or --ingest for live input)")
     resize = None if args.resize is None else parse_size(args.resize, "--resize")
     args.resolved_poses = resolve_poses(argparse.Namespace(poses=args.poses, data=args.data, format=args.fmt))
     spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(
         stride=args.stride, max_frames=args.max_frames, resize=resize, poses=args.resolved_poses == "dataset"))
-    return _run(args, spec, args.semantics, args.clip_dir, args.sam_dir)
+    return _run(args, spec, args.semantics or "oracle", args.clip_dir, args.sam_dir)
+
+
+def run_view(args: argparse.Namespace) -> int:
+    """``view MAP``: the saved map in the viewer with queries, edits and exports, no mapping (edits are saved to
+    ``--checkpoint``, default EXPORT_DIR/map.ckpt, never over MAP unless it is that file)."""
+    from opengs_fusion.commands.common import load_map
+    from opengs_fusion.commands.query import build_query_encoder, semantics_record
+    from opengs_fusion.mapping.mapper import Mapper, MapperConfig
+
+    path, ck = load_map(args.map)
+    encoder = None
+    if semantics_record(ck).get("kind") != "none" and len(ck.hmap.semantics) > 0:
+        encoder = build_query_encoder(semantics_record(ck), args.clip_dir)
+    mapper = Mapper(ck.mapper_config or MapperConfig(), None, hybrid_map=ck.hmap)
+    if ck.mapper_state:
+        mapper.load_state(ck.mapper_state)
+    extra = dict(ck.extra) if isinstance(ck.extra, dict) else {}
+    extra.setdefault("semantics", {"kind": "none"})
+    stats = ck.hmap.stats()
+    print(f"{path}: {stats['gaussians']:,} Gaussians, {stats['semantic_voxels']:,} semantic voxels, "
+          f"{stats['keyframes']} keyframes{'' if encoder else ' (no semantics: queries disabled)'}", flush=True)
+    session = _Session(_NoFrames(), _NoFrames, lambda: mapper, None, extra, text_encoder=encoder)
+    return _serve(args, session, mapping=False)
+
+
+class _NoFrames:
+    """The empty frame source of ``view`` (the controller finishes at once; nothing is mapped)."""
+
+    name = "saved map"
+    skipped = 0
+
+    def __len__(self) -> int:
+        return 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(())
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -3,6 +3,11 @@
 The thread owns the :class:`~opengs_fusion.mapping.mapper.Mapper` and its frame iterator. Readers (the viewer,
 queries, exports) only touch the map through ``HybridMap.snapshot()`` / ``stats()`` and :meth:`status`, which
 copy small values under a lock: the mapper is never waiting for the viewer.
+
+A *live* source (``source.live`` True, e.g. :class:`~opengs_fusion.ingest.queue.FrameQueue`) has no length and
+no end until it is closed: the thread takes its frames with ``source.get(timeout)`` outside the step lock (so
+saves, pauses and stops are not held up by a quiet camera), steps the mapper with ``hurry=source.behind()`` and
+reports each frame back with ``source.mapped(frame, lost, hurried)``.
 """
 
 from __future__ import annotations
@@ -91,6 +96,8 @@ class MappingController:
             is exhausted.
         first_source: an already opened source to use for the first generation (so bad input fails before a
             server starts).
+        skip_frames: frames of each generation's source not stepped (a map resumed after that many frames of
+            the same source; 0 = none). Ignored for a live source.
     """
 
     def __init__(
@@ -103,12 +110,15 @@ class MappingController:
         fps_window: int = 20,
         refine_at_end: bool = True,
         first_source: FrameSource | None = None,
+        skip_frames: int = 0,
     ) -> None:
         if max_frames is not None and max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {max_frames}")
         self._make_source = make_source
         self._make_mapper = make_mapper
         self._first_source = first_source
+        self.skip_frames = max(0, int(skip_frames))
+        self._live: FrameSource | None = None  # the current generation's source when it is live
         self.max_frames = max_frames
         self.refine_at_end = refine_at_end
         self._cond = threading.Condition()
@@ -223,6 +233,12 @@ class MappingController:
         with self._cond:
             return np.asarray(self._lost, bool)
 
+    @property
+    def live_source(self) -> FrameSource | None:
+        """The current generation's source when it is live (an ingest queue), else None."""
+        with self._cond:
+            return self._live
+
     def camera(self) -> CameraPose | None:
         with self._cond:
             return self._camera
@@ -237,6 +253,8 @@ class MappingController:
                 self._error = self._error or "the mapping thread ended unexpectedly"
             times = list(self._times)
             busy, err, info = self._busy_s, self._error, self._last_info
+            if self._live is not None:  # frames done + waiting; grows with the stream
+                total = done + int(getattr(self._live.counters(), "queued", 0))
         st = m.map.stats() if m is not None else {}
         fps = len(times) / sum(times) if times and sum(times) > 0 else 0.0
         return MappingStatus(
@@ -273,11 +291,19 @@ class MappingController:
         src = self._first_source if self._first_source is not None else self._make_source()
         self._first_source = None
         mapper = self._make_mapper()
-        total = len(src) if self.max_frames is None else min(len(src), self.max_frames)
+        live = src if getattr(src, "live", False) else None
+        n = len(src) if live is None else 0
+        it = iter(src) if live is None else None
+        for _ in range(self.skip_frames if live is None else 0):
+            if next(it, None) is None:  # type: ignore[arg-type]
+                break
+        n = max(0, n - self.skip_frames) if live is None else 0
+        total = n if self.max_frames is None else min(n, self.max_frames)
         with self._cond:
             self._generation += 1
             self._mapper = mapper
-            self._iter = iter(src)
+            self._live = live
+            self._iter = it
             self._total = total
             self._frames_done = 0
             self._busy_s = 0.0
@@ -342,34 +368,70 @@ class MappingController:
                 except Exception as e:
                     self._fail(e)
                 continue
-            assert mapper is not None and it is not None
-            try:
+            assert mapper is not None
+            stepped = self._next_step(mapper, it)
+            if stepped is not None:
+                self._record(mapper, *stepped)
+
+    def _next_step(self, mapper: Mapper, it: Iterator[Frame] | None) -> tuple[Frame, StepInfo, float] | None:
+        """Take the next frame and step the mapper: (frame, info, step seconds), or None (no frame yet from a live
+        source, the source exhausted and finished, or a failure recorded)."""
+        live = self._live
+        try:
+            if live is not None:
+                frame = live.get(0.2)  # type: ignore[attr-defined]
+                if frame is None:
+                    self._no_live_frame(mapper, live)
+                    return None
                 with self._step_lock:
-                    if self._frames_done >= self._total:
-                        raise StopIteration
-                    frame = next(it)
                     t0 = time.perf_counter()
-                    info = mapper.step(frame)
+                    hurry = bool(live.behind())  # type: ignore[attr-defined]
+                    info = mapper.step(frame, hurry=hurry)
                     dt = time.perf_counter() - t0
-            except StopIteration:
-                with self._step_lock:
-                    self._finish(mapper)
-                continue
-            except Exception as e:
-                self._fail(e)
-                continue
-            with self._cond:
-                if mapper is not self._mapper:  # restarted meanwhile
-                    continue
-                self._frames_done += 1
-                self._busy_s += dt
-                self._times.append(dt)
-                self._last_info = info
-                # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
-                T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
-                self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
-                self._lost.append(bool(info.lost))
-                self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
+                live.mapped(frame, info.lost, info.hurried)  # type: ignore[attr-defined]
+                return frame, info, dt
+            assert it is not None
+            with self._step_lock:
+                if self._frames_done >= self._total:
+                    raise StopIteration
+                frame = next(it)
+                t0 = time.perf_counter()
+                info = mapper.step(frame)
+                dt = time.perf_counter() - t0
+            return frame, info, dt
+        except StopIteration:
+            with self._step_lock:
+                self._finish(mapper)
+        except Exception as e:
+            if live is not None and live.counters().in_mapper:  # type: ignore[attr-defined]
+                live.mapped(frame, True)  # type: ignore[attr-defined]  # counted, so the counters add up
+            self._fail(e)
+        return None
+
+    def _no_live_frame(self, mapper: Mapper, live: FrameSource) -> None:
+        """No frame came: give back a consumed Step click; a closed live source is finished like a dataset."""
+        with self._cond:
+            if self._paused:
+                self._steps += 1
+        if live.closed:  # type: ignore[attr-defined]
+            with self._step_lock:
+                self._finish(mapper)
+
+    def _record(self, mapper: Mapper, frame: Frame, info: StepInfo, dt: float) -> None:
+        with self._cond:
+            if mapper is not self._mapper:  # restarted meanwhile
+                return
+            self._frames_done += 1
+            self._busy_s += dt
+            self._times.append(dt)
+            self._last_info = info
+            # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
+            T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
+            if T_wc is None:  # lost before any pose was known
+                return
+            self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
+            self._lost.append(bool(info.lost))
+            self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
 
     def _finish(self, mapper: Mapper) -> None:
         if self.refine_at_end and mapper.config.refine_iterations > 0:

@@ -36,6 +36,7 @@ from opengs_fusion.semantics.base import TextEncoder
 log = logging.getLogger(__name__)
 
 MAX_RECORDS = 1000  # latencies and errors kept (assumption: enough for the benchmarks' percentiles; bounded memory)
+LATENCY_RECORDS = 10_000  # ingest latencies kept (assumption: 5 minutes of a 30 Hz camera, 80 kB)
 
 
 @dataclasses.dataclass
@@ -60,6 +61,8 @@ class ViewerConfig:
         access: token and extra WebSocket origins (default: no token, the page's own origin only; fine on the
             default loopback bind, see ``app.auth.resolve_token`` for other hosts).
         mllm: the MLLM judge offered in the query panel, fixed at start (default None: the offline judge only).
+        mapping_controls: show Pause / Resume / Step / Restart (default True; False for ``opengs-fusion view``,
+            which shows a saved map without mapping).
     """
 
     host: str = "127.0.0.1"
@@ -76,6 +79,7 @@ class ViewerConfig:
     query: QueryConfig = dataclasses.field(default_factory=QueryConfig)
     access: AccessConfig = dataclasses.field(default_factory=AccessConfig)
     mllm: MLLMSettings | None = None
+    mapping_controls: bool = True
 
 
 def _logo_url() -> str | None:
@@ -119,6 +123,9 @@ class ViewerApp:
         self.errors: BoundedList[str] = BoundedList(MAX_RECORDS)
         self._export_lock = threading.Lock()  # one export at a time
         self._notified = ""  # the last error notified (a failure repeating every tick is notified once)
+        # live input: arrival -> visible in the viewer (the first tick after the frame was mapped), milliseconds
+        self.ingest_latency_ms: BoundedList[float] = BoundedList(LATENCY_RECORDS)
+        self._latency_cursor = 0
 
         self.gate = AccessGate(self.config.access, self.config.host)
         self.server = start_gated_server(self.gate, host=self.config.host, port=self.config.port, verbose=False)
@@ -224,10 +231,11 @@ class ViewerApp:
         with gui.add_folder("Mapping"):
             self.progress = gui.add_progress_bar(0.0, animated=True)
             self.stats_md = gui.add_markdown("starting ...")
-            self.pause_btn = gui.add_button("Pause")
-            self.resume_btn = gui.add_button("Resume")
-            self.step_btn = gui.add_button("Step")
-            self.restart_btn = gui.add_button("Restart")
+            visible = self.config.mapping_controls
+            self.pause_btn = gui.add_button("Pause", visible=visible)
+            self.resume_btn = gui.add_button("Resume", visible=visible)
+            self.step_btn = gui.add_button("Step", visible=visible)
+            self.restart_btn = gui.add_button("Restart", visible=visible)
             self.mesh_cb = gui.add_checkbox("TSDF mesh", False)
             self.splats_cb = gui.add_checkbox("Show splats", True)
         self.pause_btn.on_click(lambda _e: self._timed(self.controller.pause))
@@ -325,6 +333,8 @@ class ViewerApp:
 
     def tick(self) -> None:
         """One update: new map (restart) -> clear; new map version -> stream; stats; mesh at its lower rate."""
+        live = self.controller.live_source
+        mapped = live.mapped_since(self._latency_cursor) if live is not None else None  # before the snapshot
         st = self.controller.status()
         if not self.controller.is_current(self._shown_map):
             self._shown_map = self.current_map()
@@ -350,6 +360,11 @@ class ViewerApp:
             elif not self.mesh_cb.value and self.streamer.mesh_triangles:
                 self._mesh_version = -1
                 self.streamer.push_mesh(None, False)
+        if live is not None and mapped is not None:
+            self._latency_cursor, done = mapped
+            now = time.monotonic()
+            for arrival, _mapped_t in done:
+                self.ingest_latency_ms.append((now - arrival) * 1e3)
         self.progress.value = float(st.progress)
         err = f"  \n**error:** {escape_markdown(st.error, 500)}" if st.error else ""
         if st.state == "error":
@@ -359,7 +374,8 @@ class ViewerApp:
         self.stats_md.content = (
             f"**{escape_markdown(st.state)}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
-            f"{tracking_line(st)}RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
+            f"{tracking_line(st)}{ingest_line(live, self.ingest_latency_ms)}"
+            f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"
         )
         self.tick_count += 1
 
@@ -381,6 +397,27 @@ def tracking_line(st: MappingStatus) -> str:
         return ""
     state = escape_markdown(st.tracking or "-")
     return f"tracking: **{state}** · lost {st.lost_frames}  \n"
+
+
+def latency_percentiles(latency_ms: list[float], window: int = 300) -> tuple[float, float] | None:
+    """(p50, p95) in ms of the last ``window`` latencies (assumption: 300, ten seconds at 30 Hz), or None."""
+    if not latency_ms:
+        return None
+    import numpy as np
+
+    recent = np.asarray(latency_ms[-window:], np.float64)
+    return float(np.percentile(recent, 50)), float(np.percentile(recent, 95))
+
+
+def ingest_line(live: object | None, latency_ms: list[float]) -> str:
+    """The stats panel's live-input line ("ingest: received 120 · integrated 100 · dropped 18 ...") or ""."""
+    if live is None:
+        return ""
+    c = live.counters()  # type: ignore[attr-defined]
+    lat = latency_percentiles(latency_ms)
+    lat_s = "" if lat is None else f" · latency p50 {lat[0]:,.0f} ms · p95 {lat[1]:,.0f} ms"
+    return (f"ingest: received {c.received} · integrated {c.integrated} · dropped {c.dropped} · lost {c.lost} · "
+            f"queued {c.queued} · rejected {c.rejected} · clients {c.clients}{lat_s}  \n")
 
 
 def _slug(text: str) -> str:

@@ -24,8 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "edit": ("opengs_fusion.commands.edit", "edit a saved map with a language instruction"),
     "eval-traj": ("opengs_fusion.commands.eval_traj", "ATE / RPE of an estimated trajectory against ground truth"),
     "export-clip": ("opengs_fusion.commands.export_clip", "write a CLIP ONNX model folder from open_clip"),
-    "serve": ("app.commands", "start the live web viewer on a dataset"),
+    "serve": ("app.commands", "start the live web viewer on a dataset or on live input (--ingest)"),
     "demo": ("app.commands", "start the live web viewer on the synthetic room"),
+    "view": ("app.commands", "open a saved map in the web viewer (queries, edits, exports; no mapping)"),
+    "stream": ("opengs_fusion.commands.stream", "push a dataset folder's frames into a running serve --ingest"),
 }
 
 

@@ -187,6 +187,8 @@ class StepInfo:
         tracking: the tracking result when the pose was estimated (None with dataset poses).
         lost: the tracker lost the frame: nothing was integrated or added (``tracking.reason`` says why).
         T_wc: the camera-to-world pose the frame was mapped with (None when lost).
+        hurried: the step was asked to hurry (a live source behind the camera): a keyframe skipped its window
+            iterations.
     """
 
     frame_index: int
@@ -202,6 +204,7 @@ class StepInfo:
     tracking: TrackResult | None = None
     lost: bool = False
     T_wc: np.ndarray | None = None
+    hurried: bool = False
 
 
 class Mapper:
@@ -234,9 +237,12 @@ class Mapper:
         self.lost_reasons: dict[str, int] = {}
 
     # ------------------------------------------------------------------------------------------------------------
-    def step(self, frame: Frame) -> StepInfo:
+    def step(self, frame: Frame, *, hurry: bool = False) -> StepInfo:
         """Process one frame: its pose (the dataset's, or tracked), TSDF fusion; on keyframes densify, fuse
-        semantics, optimise, prune. A lost frame returns ``StepInfo.lost`` and changes nothing in the map."""
+        semantics, optimise, prune. A lost frame returns ``StepInfo.lost`` and changes nothing in the map.
+
+        ``hurry`` (a live source whose backlog grows): a keyframe runs only its ``iters_new`` iterations on itself,
+        not the ``iters_window`` iterations on past keyframes, so the mapper catches up with the camera."""
         frame.validate(f"frame {frame.index}")
         t0 = time.perf_counter()
         tracking = self._track(frame) if self.tracks(frame) else None
@@ -255,7 +261,7 @@ class Mapper:
         self.trajectory.append((float(frame.timestamp), frame.T_wc.copy()))
         is_kf = self._is_keyframe(frame)
         info = StepInfo(frame_index=frame.index, keyframe=is_kf, seconds=secs, tracking=tracking,
-                        T_wc=frame.T_wc.copy())
+                        T_wc=frame.T_wc.copy(), hurried=hurry)
         if not is_kf:
             self._since_kf += 1
             return info
@@ -305,7 +311,10 @@ class Mapper:
         info.seconds["densify"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        info.loss = self.optimise(*self._schedule(kf_index))
+        keyframes, scales = self._schedule(kf_index)
+        if info.hurried:
+            keyframes, scales = keyframes[: self.config.iters_new], scales[: self.config.iters_new]
+        info.loss = self.optimise(keyframes, scales)
         info.seconds["optimise"] = time.perf_counter() - t
 
         t = time.perf_counter()

@@ -117,7 +117,7 @@ def check_hello(msg: dict[str, Any]) -> str:
     if msg.get("type") != "hello":
         raise ProtocolError("bad_message", f"the first message must be a 'hello', got {str(msg['type'])[:40]!r}")
     if msg.get("version") != PROTOCOL_VERSION:
-        raise ProtocolError("version", f"protocol version {str(msg.get('version'))[:20]!r} is not supported; "
+        raise ProtocolError("version", f"protocol version {str(msg.get('version'))[:20]} is not supported; "
                                        f"this server speaks version {PROTOCOL_VERSION}")
     token = msg.get("token")
     if not isinstance(token, str):

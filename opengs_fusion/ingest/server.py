@@ -80,12 +80,13 @@ class IngestServer:
         self.config = config
         self._server: Server | None = None
         self._thread: threading.Thread | None = None
+        self._port: int | None = None
 
     @property
     def port(self) -> int:
-        if self._server is None:
+        if self._port is None:
             raise RuntimeError("the ingest server is not started")
-        return int(self._server.socket.getsockname()[1])
+        return self._port
 
     @property
     def url(self) -> str:
@@ -98,6 +99,7 @@ class IngestServer:
         self._server = serve(self._handle, self.config.host, self.config.port,
                              max_size=self.config.limits.max_message_bytes, compression=None,
                              logger=_WS_LOG)
+        self._port = int(self._server.socket.getsockname()[1])
         self._thread = threading.Thread(target=self._server.serve_forever, name="ingest", daemon=True)
         self._thread.start()
         return self

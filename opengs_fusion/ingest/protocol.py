@@ -214,7 +214,7 @@ def _image(data: object, name: str, limits: Limits, mode: str | None = None) -> 
                                                   f"{limits.max_pixels}")
                 if im.format not in ("PNG", "JPEG"):
                     raise ProtocolError("decode", f"'{name}' must be PNG or JPEG, got {im.format}")
-                if mode is not None:
+                if mode is not None and im.mode != mode:
                     im = im.convert(mode)
                 arr = np.array(im)
     except ProtocolError:
@@ -290,7 +290,7 @@ def _depth_m(msg: dict[str, Any], limits: Limits) -> np.ndarray:
     raw = _plane16(msg.get("depth"), "depth", limits) if fmt == "png" else _raw16(msg, limits)
     depth = (raw.astype(np.float64) / scale).astype(np.float32)  # as the synthetic reader converts
     try:
-        check_depth_scale(depth, "depth", scale)
+        check_depth_scale(depth[::4, ::4], "depth", scale)  # the loaders' median test, on every 16th pixel
     except DatasetError as e:
         raise ProtocolError("depth", str(e)) from None
     return depth

@@ -37,8 +37,9 @@ def add_ingest_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--queue-frames", type=int, default=QueueConfig.capacity,
                    help=f"frames held between endpoint and mapper (default {QueueConfig.capacity}); the oldest "
                         "non-keyframe frames are dropped first when it is full")
-    g.add_argument("--no-hurry", action="store_true", help="never skip keyframe window iterations when behind "
-                   "(the map then equals an offline run of the same frames when nothing is dropped)")
+    g.add_argument("--no-hurry", action="store_true", help="never skip keyframe window iterations when behind nor "
+                   "integrate frames between a keyframe's iterations (the map then equals an offline run of the same "
+                   "frames when nothing is dropped)")
     g.add_argument("--class-names", default=None, help="class names for --semantics oracle on streamed label "
                    "masks: a comma-separated list (index = class id, 0 first) or a JSON file with a list or a "
                    "'class_names' key (a synthetic folder's meta.json)")
@@ -72,7 +73,7 @@ def make_ingest(args: argparse.Namespace) -> tuple[FrameQueue, IngestServer, boo
     if not 0 <= args.ingest_port <= 65535:
         raise ValueError("--ingest-port must be 0..65535")
     qcfg = QueueConfig(capacity=args.queue_frames, hurry_backlog=None if args.no_hurry else QueueConfig.hurry_backlog,
-                       keyframe_every=args.keyframe_every or QueueConfig.keyframe_every)
+                       interleave=not args.no_hurry, keyframe_every=args.keyframe_every or QueueConfig.keyframe_every)
     queue = FrameQueue(qcfg, class_names=parse_class_names(args.class_names))
     token, generated = resolve_ingest_token(args.ingest_token)
     return queue, IngestServer(queue, IngestConfig(host=args.ingest_host, port=args.ingest_port, token=token)), \

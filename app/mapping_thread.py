@@ -7,7 +7,9 @@ copy small values under a lock: the mapper is never waiting for the viewer.
 A *live* source (``source.live`` True, e.g. :class:`~opengs_fusion.ingest.queue.FrameQueue`) has no length and
 no end until it is closed: the thread takes its frames with ``source.get(timeout)`` outside the step lock (so
 saves, pauses and stops are not held up by a quiet camera), steps the mapper with ``hurry=source.behind()`` and
-reports each frame back with ``source.mapped(frame, lost, hurried)``.
+reports each frame back with ``source.mapped(frame, lost, hurried)``. Between two optimisation iterations of a
+keyframe (``Mapper.interleave``) it TSDF-integrates the frames ``source.take_now()`` hands over
+(``Mapper.integrate_only``), so a long keyframe does not hold the camera's frames up.
 """
 
 from __future__ import annotations
@@ -299,6 +301,8 @@ class MappingController:
                 break
         n = max(0, n - self.skip_frames) if live is None else 0
         total = n if self.max_frames is None else min(n, self.max_frames)
+        if live is not None:
+            mapper.interleave = lambda: self._interleave(mapper, live)
         with self._cond:
             self._generation += 1
             self._mapper = mapper
@@ -407,6 +411,22 @@ class MappingController:
                 live.mapped(frame, True)  # type: ignore[attr-defined]  # counted, so the counters add up
             self._fail(e)
         return None
+
+    def _interleave(self, mapper: Mapper, live: FrameSource) -> None:
+        """Inside ``mapper.step`` (the step lock held), between two optimisation iterations: integrate the frames
+        that came meanwhile (not while paused, stopping, or after a restart replaced this mapper)."""
+        while not (self._paused or self._stop) and self._live is live:
+            frame = live.take_now()  # type: ignore[attr-defined]
+            if frame is None:
+                return
+            t0 = time.perf_counter()
+            try:
+                info = mapper.integrate_only(frame)
+            except Exception:
+                live.mapped(frame, True)  # type: ignore[attr-defined]  # counted, so the counters add up
+                raise
+            live.mapped(frame, info.lost, True)  # type: ignore[attr-defined]
+            self._record(mapper, frame, info, time.perf_counter() - t0)
 
     def _no_live_frame(self, mapper: Mapper, live: FrameSource) -> None:
         """No frame came: give back a consumed Step click; a closed live source is finished like a dataset."""

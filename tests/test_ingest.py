@@ -60,7 +60,7 @@ class Live:
 @pytest.fixture()
 def live():
     """An endpoint on a free loopback port, its queue feeding a running mapper thread (geometry only)."""
-    queue = FrameQueue(QueueConfig(capacity=64, hurry_backlog=None))
+    queue = FrameQueue(QueueConfig(capacity=64, hurry_backlog=None, interleave=False))
     server = IngestServer(queue, IngestConfig(port=0, token=TOKEN)).start()
     ctl = MappingController(lambda: queue, lambda: Mapper(fast_config()), first_source=queue).start()
     yield Live(queue, server, ctl)
@@ -289,6 +289,27 @@ def test_hurry_skips_window_iterations(frames: list[Frame]) -> None:
         m.step(f)
     info = m.step(frames[4], hurry=True)
     assert info.keyframe and info.hurried and counts == [3, 2]  # iters_new only
+
+
+def test_frames_arriving_during_a_keyframe_are_integrated_between_its_iterations(frames: list[Frame]) -> None:
+    """8 frames wait when the mapper starts: the first becomes a keyframe, the other 7 are TSDF-integrated after
+    its first optimisation iteration (never keyframes themselves), so the TSDF is not held up by the optimiser."""
+    queue = FrameQueue(QueueConfig(capacity=16))
+    for f in frames[:8]:
+        queue.put(f)
+    ctl = MappingController(lambda: queue, lambda: Mapper(fast_config()), first_source=queue).start()
+    try:
+        end = time.monotonic() + 120
+        while queue.counters().integrated < 8:
+            assert time.monotonic() < end, queue.counters()
+            time.sleep(0.05)
+        c = queue.counters()
+        st = ctl.wait_for(lambda s: s.frames_done == 8, 30)
+        assert st.keyframes == 1 and c.balanced and c.dropped == 0
+        assert c.hurried == 8  # the keyframe itself hurried too (7 waiting >= hurry_backlog 4)
+        assert ctl.mapper.frames_seen == 8 and len(ctl.mapper.trajectory) == 8
+    finally:
+        ctl.stop()
 
 
 # ---------------------------------------------------------------------------------------------------------------

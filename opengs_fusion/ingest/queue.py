@@ -4,8 +4,10 @@ The endpoint's connection threads :meth:`FrameQueue.put` decoded frames; the map
 :meth:`FrameQueue.get` (a live source: it never blocks the mapper's lock for long) and reports each one back with
 :meth:`FrameQueue.mapped`. When the mapper is slower than the camera:
 
-- every frame the mapper takes is TSDF-integrated; while the backlog is at least ``hurry_backlog`` the mapper is
-  told to hurry (:meth:`behind`: keyframes skip their window optimisation, see ``Mapper.step``);
+- every frame the mapper takes is TSDF-integrated; frames that arrive while a keyframe is being optimised are
+  integrated between its iterations (:meth:`take_now`, ``Mapper.interleave`` / ``integrate_only``: they are never
+  keyframes themselves); while the backlog is at least ``hurry_backlog`` the mapper is told to hurry
+  (:meth:`behind`: keyframes skip their window optimisation, see ``Mapper.step``);
 - when the queue is full, the oldest frame that is not a keyframe candidate is dropped (a candidate: every
   ``keyframe_every``-th frame received, or a camera that moved or turned past the keyframe thresholds since the
   last candidate, the mapper's own keyframe rule applied on arrival); only a queue full of candidates drops its
@@ -37,6 +39,8 @@ class QueueConfig:
             bounded latency, about 40 MB of 640x480 frames with labels).
         hurry_backlog: the mapper hurries (skips keyframe window iterations) while at least this many frames wait
             (assumption: 4; None = never hurry, for runs that must equal an offline run).
+        interleave: integrate frames that arrive during a keyframe's optimisation between its iterations
+            (assumption: on; off for runs that must equal an offline run).
         keyframe_every, keyframe_translation, keyframe_rotation_deg: the keyframe-candidate rule of the drop policy
             (the mapper's defaults: every 10 frames, 0.5 m, 30 degrees).
         mapped_log: arrival / mapped times kept for the latency figures (assumption: 4096, bounded).
@@ -44,6 +48,7 @@ class QueueConfig:
 
     capacity: int = 16
     hurry_backlog: int | None = 4
+    interleave: bool = True
     keyframe_every: int = 10
     keyframe_translation: float = 0.5
     keyframe_rotation_deg: float = 30.0
@@ -122,7 +127,7 @@ class FrameQueue:
         self._next_index = 0
         self._since_candidate = 0
         self._last_candidate_pose: np.ndarray | None = None
-        self._taken: _Entry | None = None
+        self._taken: dict[int, _Entry] = {}  # id(frame) -> entry of the frames the mapper holds
         self._mapped: deque[tuple[int, float, float]] = deque(maxlen=self.config.mapped_log)
         self._mapped_n = 0
         self._c = dict(received=0, integrated=0, lost=0, dropped=0, rejected=0, clients=0, hurried=0, peak_queued=0)
@@ -218,8 +223,16 @@ class FrameQueue:
                 self._cond.wait(timeout)
             if not self._q:
                 return None
-            self._taken = self._q.popleft()
-            return self._taken.frame
+            e = self._q.popleft()
+            self._taken[id(e.frame)] = e
+            return e.frame
+
+    def take_now(self) -> Frame | None:
+        """The oldest queued frame without waiting, for ``Mapper.interleave``; None when none waits or
+        ``interleave`` is off."""
+        if not self.config.interleave:
+            return None
+        return self.get(0.0) if self._q else None
 
     def behind(self) -> bool:
         """Whether the mapper should hurry: at least ``hurry_backlog`` frames wait."""
@@ -228,13 +241,13 @@ class FrameQueue:
             return hb is not None and len(self._q) >= hb
 
     def mapped(self, frame: Frame, lost: bool = False, hurried: bool = False) -> None:
-        """The mapper is done with ``frame`` (the last one :meth:`get` returned): integrated, or lost by tracking."""
+        """The mapper is done with ``frame`` (one :meth:`get` returned): integrated, or lost by tracking."""
         now = time.monotonic()
         with self._cond:
-            e, self._taken = self._taken, None
+            e = self._taken.pop(id(frame), None)
             self._c["lost" if lost else "integrated"] += 1
             self._c["hurried"] += int(hurried)
-            if e is not None and e.frame is frame and not lost:
+            if e is not None and not lost:
                 self._mapped_n += 1
                 self._mapped.append((self._mapped_n, e.arrival, now))
 
@@ -247,7 +260,7 @@ class FrameQueue:
 
     def counters(self) -> IngestCounters:
         with self._cond:
-            return IngestCounters(queued=len(self._q), in_mapper=int(self._taken is not None),
+            return IngestCounters(queued=len(self._q), in_mapper=len(self._taken),
                                   sequences=tuple(self._sequences), **self._c)
 
     # ------------------------------------------------------------------------------------------------------------

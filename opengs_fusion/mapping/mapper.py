@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -235,6 +236,9 @@ class Mapper:
         self.trajectory: list[tuple[float, np.ndarray]] = []  # (timestamp s, T_wc) of every mapped frame
         self.lost_frames = 0
         self.lost_reasons: dict[str, int] = {}
+        # called between two optimisation iterations (None = nothing): a live source integrates the frames that
+        # arrived meanwhile (``integrate_only``), so a keyframe's optimisation does not hold the TSDF up
+        self.interleave: Callable[[], None] | None = None
 
     # ------------------------------------------------------------------------------------------------------------
     def step(self, frame: Frame, *, hurry: bool = False) -> StepInfo:
@@ -243,6 +247,30 @@ class Mapper:
 
         ``hurry`` (a live source whose backlog grows): a keyframe runs only its ``iters_new`` iterations on itself,
         not the ``iters_window`` iterations on past keyframes, so the mapper catches up with the camera."""
+        frame, info = self._pose_and_fuse(frame, hurry)
+        if info.lost:
+            return info
+        info.keyframe = self._is_keyframe(frame)
+        if not info.keyframe:
+            self._since_kf += 1
+            return info
+        self._since_kf = 1
+        self._last_kf_pose = frame.T_wc.copy()
+        self._keyframe(frame, info)
+        return info
+
+    def integrate_only(self, frame: Frame) -> StepInfo:
+        """A frame that arrived while a keyframe is being optimised (``interleave``, a live source behind the
+        camera): its pose and TSDF fusion only, never a keyframe; it counts as a non-keyframe, so the next
+        :meth:`step` takes a keyframe when one is due."""
+        frame, info = self._pose_and_fuse(frame, True)
+        if not info.lost:
+            self._since_kf += 1
+        return info
+
+    def _pose_and_fuse(self, frame: Frame, hurry: bool) -> tuple[Frame, StepInfo]:
+        """Validate, pose (tracked when needed) and TSDF-fuse the frame, record it in the trajectory: (the posed
+        frame, its StepInfo with ``keyframe`` False); a lost frame changes nothing (``info.lost``)."""
         frame.validate(f"frame {frame.index}")
         t0 = time.perf_counter()
         tracking = self._track(frame) if self.tracks(frame) else None
@@ -251,24 +279,16 @@ class Mapper:
                 self.frames_seen += 1  # seen (a resumed run skips it), not mapped
                 self.lost_frames += 1
                 self.lost_reasons[tracking.reason] = self.lost_reasons.get(tracking.reason, 0) + 1
-                return StepInfo(frame_index=frame.index, keyframe=False, seconds={"track": tracking.ms / 1e3},
-                                tracking=tracking, lost=True)
+                return frame, StepInfo(frame_index=frame.index, keyframe=False, seconds={"track": tracking.ms / 1e3},
+                                       tracking=tracking, lost=True, hurried=hurry)
             frame = dataclasses.replace(frame, T_wc=tracking.T_wc)
         t1 = time.perf_counter()
         self.map.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
         secs = {"track": t1 - t0, "tsdf": time.perf_counter() - t1}
         self.frames_seen += 1
         self.trajectory.append((float(frame.timestamp), frame.T_wc.copy()))
-        is_kf = self._is_keyframe(frame)
-        info = StepInfo(frame_index=frame.index, keyframe=is_kf, seconds=secs, tracking=tracking,
-                        T_wc=frame.T_wc.copy(), hurried=hurry)
-        if not is_kf:
-            self._since_kf += 1
-            return info
-        self._since_kf = 1
-        self._last_kf_pose = frame.T_wc.copy()
-        self._keyframe(frame, info)
-        return info
+        return frame, StepInfo(frame_index=frame.index, keyframe=False, seconds=secs, tracking=tracking,
+                               T_wc=frame.T_wc.copy(), hurried=hurry)
 
     def tracks(self, frame: Frame) -> bool:
         """Whether this frame's pose comes from the tracker (``poses="track"`` or no pose)."""
@@ -456,6 +476,8 @@ class Mapper:
                 loss.backward()
                 m.adam_step(c.adam)
                 loss_v = float(loss.detach())
+            if self.interleave is not None:
+                self.interleave()
         return loss_v
 
     def _target(self, k: int, scale: int) -> tuple[Camera, torch.Tensor, torch.Tensor]:

@@ -163,7 +163,7 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
     from app.sources import open_frames, source_factory
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
-    security_settings(args)  # unsafe flags fail here, before any data is read
+    security = security_settings(args)  # unsafe flags fail here, before any data is read
     ingest = None
     if getattr(args, "ingest", False):
         from app.live import make_ingest
@@ -179,7 +179,7 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
              "data": spec.data}
     session = _Session(source, make_source, make_mapper, extractor, extra, skip, ingest, generated,
                        None if extractor is None else extractor.text_encoder)
-    return _serve(args, session)
+    return _serve(args, session, security)
 
 
 def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtractor | None
@@ -212,13 +212,14 @@ def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtract
     return make, (0 if getattr(args, "ingest", False) else seen)
 
 
-def _serve(args: argparse.Namespace, session: _Session, *, mapping: bool = True) -> int:
+def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessConfig, MLLMSettings | None], *,
+           mapping: bool = True) -> int:
     """Start controller, viewer, autosave (and the ingest endpoint), print the URLs, run until stopped."""
     from app.live import announce, write_session_summary
     from app.mapping_thread import MappingController
     from app.viewer import ViewerApp, ViewerConfig
 
-    access, mllm = security_settings(args)
+    access, mllm = security
     controller = MappingController(
         session.make_source, session.make_mapper, start_paused=getattr(args, "paused", False),
         max_frames=getattr(args, "max_frames", None), first_source=session.source, skip_frames=session.skip_frames,
@@ -331,6 +332,7 @@ def run_view(args: argparse.Namespace) -> int:
     from opengs_fusion.commands.query import build_query_encoder, semantics_record
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 
+    security = security_settings(args)
     path, ck = load_map(args.map)
     encoder = None
     if semantics_record(ck).get("kind") != "none" and len(ck.hmap.semantics) > 0:
@@ -344,7 +346,7 @@ def run_view(args: argparse.Namespace) -> int:
     print(f"{path}: {stats['gaussians']:,} Gaussians, {stats['semantic_voxels']:,} semantic voxels, "
           f"{stats['keyframes']} keyframes{'' if encoder else ' (no semantics: queries disabled)'}", flush=True)
     session = _Session(_NoFrames(), _NoFrames, lambda: mapper, None, extra, text_encoder=encoder)
-    return _serve(args, session, mapping=False)
+    return _serve(args, session, security, mapping=False)
 
 
 class _NoFrames:

@@ -75,6 +75,10 @@ def make_ingest(args: argparse.Namespace) -> tuple[FrameQueue, IngestServer, boo
     qcfg = QueueConfig(capacity=args.queue_frames, hurry_backlog=None if args.no_hurry else QueueConfig.hurry_backlog,
                        interleave=not args.no_hurry, keyframe_every=args.keyframe_every or QueueConfig.keyframe_every)
     queue = FrameQueue(qcfg, class_names=parse_class_names(args.class_names))
+    if args.ingest_host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: --ingest-host {args.ingest_host} takes frames from the network: only the token guards it "
+              "and frames travel unencrypted (put a TLS proxy in front for anything but a trusted LAN)",
+              file=sys.stderr, flush=True)
     token, generated = resolve_ingest_token(args.ingest_token)
     return queue, IngestServer(queue, IngestConfig(host=args.ingest_host, port=args.ingest_port, token=token)), \
         generated

@@ -260,7 +260,7 @@ def main() -> None:
     live = live_run(seconds, a.rate)
     r = lambda v, d=1: None if v is None else round(float(v), d)  # noqa: E731
     print(json.dumps({
-        "bench": "ingest", "quick": a.quick, "cpus": os.cpu_count(),
+        "bench": "ingest", "quick": a.quick, "cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 1),
         "fps_320x240": r(small["fps"]), "fps_640x480": r(large["fps"]), "fps_640x480_jpeg_nolabels": r(jpeg["fps"]),
         "latency_p50_ms": r(live["latency_p50_ms"], 0), "latency_p95_ms": r(live["latency_p95_ms"], 0),
         "peak_rss_mb": r(live["peak_rss_mb"]), "rss_first10s_mb": r(live["rss_first10s_mb"]),

@@ -383,6 +383,8 @@ class MappingController:
         live = self._live
         try:
             if live is not None:
+                if self.max_frames is not None and self._frames_done >= self.max_frames:
+                    raise StopIteration  # --max-frames of a live source: the rest stays queued, unmapped
                 frame = live.get(0.2)  # type: ignore[attr-defined]
                 if frame is None:
                     self._no_live_frame(mapper, live)

@@ -19,7 +19,7 @@ from opengs_fusion.datasets.base import SourceOptions
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("source", metavar="SOURCE", help="dataset folder (any --format the project reads)")
+    p.add_argument("source", metavar="SOURCE", help="dataset folder or recording (any --format the project reads)")
     p.add_argument("--to", required=True, metavar="URL", help="the server's 'ingest: ws://...' address")
     p.add_argument("--token", default=None, help="the server's ingest token (default: env OPENGS_INGEST_TOKEN)")
     p.add_argument("--format", default=None, help="dataset format (default: guessed; synthetic folders only)")
@@ -37,8 +37,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequence", default=None, help="sequence name sent with every frame (default: SOURCE's name)")
 
 
+# recordings told by their suffix, once the registry reads them (issue 17 part 2: rosbag, r3d)
+SUFFIX_FORMATS = {".bag": "rosbag", ".mcap": "rosbag", ".db3": "rosbag", ".r3d": "r3d"}
+
+
 def guess_format(source: Path) -> str:
-    """The registry format of SOURCE when it can be told from its files (a synthetic folder's meta.json)."""
+    """The registry format of SOURCE when it can be told from its files: a synthetic folder's meta.json, or a
+    recording's suffix (:data:`SUFFIX_FORMATS`) when the registry knows that format."""
+    from opengs_fusion.datasets.registry import FORMATS
+
+    by_suffix = SUFFIX_FORMATS.get(source.suffix.lower())
+    if by_suffix in FORMATS:
+        return by_suffix  # type: ignore[return-value]
     meta = source / "meta.json"
     if meta.is_file():
         try:

@@ -222,6 +222,9 @@ def test_client_gone_mid_message_keeps_what_it_sent(live: Live, frames: list[Fra
     with IngestClient(live.server.url, TOKEN, depth_scale=5000.0) as c:
         c.send(frames[2])
     live.wait_integrated(3)
+    deadline = time.monotonic() + 10
+    while live.queue.counters().clients and time.monotonic() < deadline:  # the server sees the close a bit later
+        time.sleep(0.05)
     assert live.queue.counters().received == 3 and live.queue.counters().clients == 0
 
 

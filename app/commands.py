@@ -315,6 +315,9 @@ def run_serve(args: argparse.Namespace) -> int:
             raise ValueError("--ingest maps the frames clients stream in: drop --data (or drop --ingest)")
         args.resolved_poses = args.poses or "dataset"  # frames without a pose are tracked either way
         semantics = args.semantics or ("oracle" if args.class_names else "none")
+        if semantics == "oracle" and not args.class_names:
+            raise ValueError("--semantics oracle with --ingest needs --class-names (the streamed label masks' "
+                             "class names); for a real camera use --semantics onnx --sam-dir ... --clip-dir ...")
         return _run(args, SourceSpec(), semantics, args.clip_dir, args.sam_dir)
     if args.data is None or args.fmt is None:
         raise ValueError("serve needs --data DIR --format F (or --ingest for live input)")

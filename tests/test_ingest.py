@@ -228,6 +228,20 @@ def test_client_gone_mid_message_keeps_what_it_sent(live: Live, frames: list[Fra
     assert live.queue.counters().received == 3 and live.queue.counters().clients == 0
 
 
+def test_oracle_server_refuses_frames_without_labels(frames: list[Frame]) -> None:
+    queue = FrameQueue(class_names=["none", "chair"])
+    server = IngestServer(queue, IngestConfig(port=0, token=TOKEN)).start()
+    try:
+        with IngestClient(server.url, TOKEN, depth_scale=5000.0) as c:
+            unlabelled = dataclasses.replace(frames[0], instance_mask=None, class_mask=None)
+            with pytest.raises(IngestRejected, match="label-oracle semantics"):
+                c.send(unlabelled)
+            assert c.send(frames[0]).frame >= 0
+        assert queue.counters().received == 1 and queue.counters().rejected == 1
+    finally:
+        server.stop()
+
+
 def test_oversized_text_and_version_messages(frames: list[Frame]) -> None:
     queue = FrameQueue()
     server = IngestServer(queue, IngestConfig(port=0, token=TOKEN,
@@ -346,5 +360,7 @@ def test_serve_flag_rules(tmp_path, capsys) -> None:
     assert "drop --data" in capsys.readouterr().err
     assert main(["serve"]) == 2
     assert "--ingest for live input" in capsys.readouterr().err
+    assert main(["serve", "--ingest", "--semantics", "oracle"]) == 2
+    assert "needs --class-names" in capsys.readouterr().err
     assert main(["view", str(tmp_path)]) == 2
     assert "has no map.ckpt" in capsys.readouterr().err

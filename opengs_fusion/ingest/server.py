@@ -179,6 +179,9 @@ class IngestServer:
             seq = msg.get("seq") if isinstance(msg.get("seq"), (int, str)) else None
             index = self.queue.next_index()
             frame = P.decode_frame(msg, index, self.config.limits)
+            if self.queue.class_names and (frame.instance_mask is None or frame.class_mask is None):
+                raise P.ProtocolError("bad_message", "this server maps with label-oracle semantics: every frame "
+                                                     "needs its 'instance' and 'class' planes")
             seqname = msg.get("sequence") if isinstance(msg.get("sequence"), str) else None
             queued, dropped = self.queue.put(frame, arrival, seqname)
             return P.ack(seq, index, queued, dropped)

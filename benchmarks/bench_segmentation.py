@@ -27,19 +27,15 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-from oracle_masks import gt_mask_fn  # noqa: E402
 
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource  # noqa: E402
-from opengs_fusion.eval.segmentation import PointLink, evaluate_predictions, link_points  # noqa: E402
+from opengs_fusion.eval.protocol import METHODS, LabelledPoints, score_methods  # noqa: E402
+from opengs_fusion.eval.segmentation import PointLink  # noqa: E402
 from opengs_fusion.map.snapshot import MapSnapshot  # noqa: E402
 from opengs_fusion.map.tsdf import TSDFConfig  # noqa: E402
 from opengs_fusion.mapping.mapper import Mapper, MapperConfig  # noqa: E402
-from opengs_fusion.query import QueryEngine  # noqa: E402
-from opengs_fusion.query.judges import OfflineJudge, OracleJudge  # noqa: E402
 from opengs_fusion.query.similarity import cosine_similarity, minmax, normalized_embeddings  # noqa: E402
 from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa: E402
-
-METHODS = ("fixed", "adaptive_offline", "adaptive_oracle")
 
 
 def map_room(seed: int, frames: int, cfg: MapperConfig) -> tuple[SyntheticSource, MapSnapshot, OracleExtractor, float]:
@@ -54,29 +50,12 @@ def map_room(seed: int, frames: int, cfg: MapperConfig) -> tuple[SyntheticSource
 
 def evaluate_room(src: SyntheticSource, snap: MapSnapshot, ex: OracleExtractor,
                   methods: tuple[str, ...] = METHODS) -> tuple[dict, PointLink, dict]:
+    """The library protocol (opengs_fusion.eval.protocol.score_methods) on one mapped room."""
     gt = src.gt_points()
-    link = link_points(gt.points, gt.class_ids, snap.gaussians.means, snap.voxel_size)
-    classes = [int(c) for c in link.present_classes(min_points=50)]
-    preds: dict[str, dict[int, np.ndarray]] = {m: {} for m in methods}
-    times: dict[str, list[float]] = {m: [] for m in methods}
-    offline = QueryEngine(ex.text_encoder, OfflineJudge())
-    for c in classes:
-        name = src.class_names[c]
-        for m in methods:
-            if m == "fixed":
-                eng, mode = offline, "fixed"
-            elif m == "adaptive_offline":
-                eng, mode = offline, "adaptive"
-            else:
-                judge = OracleJudge(gt_mask_fn(src, [c], gt.points, gt.instance_ids, gt.class_ids))
-                eng, mode = QueryEngine(ex.text_encoder, judge), "adaptive"
-            t = time.perf_counter()
-            res = eng.query(snap, name, mode=mode, threshold=0.6 if mode == "fixed" else None)
-            times[m].append(time.perf_counter() - t)
-            idx = [o.gaussian_index for o in res.objects]
-            preds[m][c] = np.unique(np.concatenate(idx)) if idx else np.zeros(0, np.int64)
-    scores = {m: evaluate_predictions(link, preds[m], np.array(classes)) for m in methods}
-    return scores, link, {m: float(np.mean(v)) for m, v in times.items()}
+    labelled = LabelledPoints(gt.points, gt.class_ids, src.class_names, gt.instance_ids,
+                              lambda K, T, w, h: src.render_view(K, T, w, h).instance)
+    res = score_methods(snap, ex.text_encoder, labelled, methods)
+    return res.scores, res.link, res.query_seconds
 
 
 def similarity_latency(n: int, d: int, reps: int = 5) -> float:

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("opengs_fusion.commands.export", "export splats, mesh or objects from a saved map"),
     "edit": ("opengs_fusion.commands.edit", "edit a saved map with a language instruction"),
     "eval-traj": ("opengs_fusion.commands.eval_traj", "ATE / RPE of an estimated trajectory against ground truth"),
+    "batch": ("opengs_fusion.commands.batch", "map and evaluate many scenes (local processes or Ray) with a report"),
     "export-clip": ("opengs_fusion.commands.export_clip", "write a CLIP ONNX model folder from open_clip"),
     "serve": ("app.commands", "start the live web viewer on a dataset"),
     "demo": ("app.commands", "start the live web viewer on the synthetic room"),

@@ -1,0 +1,85 @@
+"""A scene's mesh thumbnail drawn without a GPU: the TSDF mesh projected with matplotlib (Agg backend).
+
+The camera looks down at the mesh's centre from above and to the side (45 degrees elevation, 30 degrees azimuth),
+orthographic; triangles are painted back to front (painter's algorithm) in their vertex colours, shaded by the
+angle between their normal and the view direction so that walls and floor stay apart.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+MAX_TRIANGLES = 60_000  # assumption: enough for a room-scale mesh at thumbnail size, about 2 s to draw on one core
+
+
+def view_rotation(elevation_deg: float = 45.0, azimuth_deg: float = 30.0) -> np.ndarray:
+    """float64 [3, 3] world-to-view rotation (rows: screen right, screen up, towards the viewer), world z up."""
+    el, az = np.radians(elevation_deg), np.radians(azimuth_deg)
+    toward = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])  # from the centre to the eye
+    right = np.cross([0.0, 0.0, 1.0], toward)
+    right /= np.linalg.norm(right)
+    up = np.cross(toward, right)
+    return np.stack([right, up, toward])
+
+
+def _up_axis(vertices: np.ndarray) -> int:
+    """The axis the room is thinnest along (its height), as the up axis: the synthetic room is z-up, ScanNet
+    meshes are z-up, other layouts may be y-up."""
+    return int(np.argmin(np.ptp(vertices, axis=0)))
+
+
+def draw_mesh(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None, path: Path,
+              size: tuple[int, int] = (320, 240)) -> Path:
+    """Draw a triangle mesh to a PNG.
+
+    Args:
+        vertices: float [V, 3] world metres. triangles: int [F, 3]. colors: float [V, 3] in [0, 1] or None (grey).
+        path: the PNG to write. size: (width, height) pixels.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.collections import PolyCollection
+    from matplotlib.figure import Figure
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if f.shape[0] > MAX_TRIANGLES:
+        f = f[np.random.default_rng(0).choice(f.shape[0], MAX_TRIANGLES, replace=False)]
+    up = _up_axis(v) if len(v) else 2
+    perm = [a for a in range(3) if a != up] + [up]
+    p = (v[:, perm] - v.mean(0)[perm]) @ view_rotation().T if len(v) else v
+    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.set_facecolor("white")
+    if f.shape[0]:
+        tri = p[f]  # [F, 3, 3] view coordinates
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        shade = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+        base = colors[f].mean(1) if colors is not None and len(colors) == len(v) else np.full((f.shape[0], 3), 0.7)
+        rgb = np.clip(base * (0.35 + 0.65 * shade[:, None]), 0, 1)
+        order = np.argsort(tri[:, :, 2].mean(1))  # far first
+        ax.add_collection(PolyCollection(tri[order, :, :2], facecolors=rgb[order], edgecolors="none"))
+        lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+        pad = 0.05 * float(np.max(hi - lo) or 1.0)
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal", adjustable="datalim")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, facecolor="white")
+    return path
+
+
+def write_thumbnail(mesh_path: Path, png_path: Path, size: tuple[int, int] = (320, 240)) -> Path:
+    """Draw the mesh file (PLY, read with open3d) to ``png_path``."""
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
+    return draw_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors, png_path, size)
+
+
+__all__ = ["MAX_TRIANGLES", "view_rotation", "draw_mesh", "write_thumbnail"]

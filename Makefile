@@ -7,8 +7,9 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench bench-quick install clean
 
+# extras: the tests' tools and Ray (tests/test_batch.py runs the Ray engine; CI installs both through this)
 $(STAMP): pyproject.toml scripts/install.sh
-	VENV=$(VENV) PYTHON=$(PYTHON) TORCH_SPEC="$(TORCH_SPEC)" EXTRAS=test bash scripts/install.sh
+	VENV=$(VENV) PYTHON=$(PYTHON) TORCH_SPEC="$(TORCH_SPEC)" EXTRAS=test,ray bash scripts/install.sh
 	touch $(STAMP)
 
 install: $(STAMP)

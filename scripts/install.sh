@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The one install recipe: used by the Makefile and by both Dockerfiles.
-# Env: VENV (default .venv; "system" installs into the current interpreter), PYTHON, TORCH_SPEC, EXTRAS.
+# Env: VENV (default .venv; "system" installs into the current interpreter), PYTHON, TORCH_SPEC, EXTRAS (e.g.
+# "test,ray": the Makefile's default, what CI installs).
 set -euo pipefail
 VENV="${VENV:-.venv}"
 PYTHON="${PYTHON:-python3}"

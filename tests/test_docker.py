@@ -77,9 +77,9 @@ def test_install_script_syntax_and_logic(tmp_path):
     fake.write_text(f'#!/bin/sh\necho "$@" >> "{log}"\n')
     fake.chmod(0o755)
     mk = (ROOT / "Makefile").read_text()
-    assert re.search(r"VENV=\$\(VENV\) PYTHON=\$\(PYTHON\) TORCH_SPEC=\"\$\(TORCH_SPEC\)\" EXTRAS=test bash "
+    assert re.search(r"VENV=\$\(VENV\) PYTHON=\$\(PYTHON\) TORCH_SPEC=\"\$\(TORCH_SPEC\)\" EXTRAS=test,ray bash "
                      r"scripts/install\.sh", mk)
-    for spec, extras in ((_makefile_torch_spec(), "test"), (_env(DOCKERFILES[1])["TORCH_SPEC"], "cuda")):
+    for spec, extras in ((_makefile_torch_spec(), "test,ray"), (_env(DOCKERFILES[1])["TORCH_SPEC"], "cuda")):
         log.unlink(missing_ok=True)
         env = {**os.environ, "VENV": "system", "PYTHON": str(fake), "TORCH_SPEC": spec, "EXTRAS": extras}
         subprocess.run([bash, str(script)], check=True, cwd=ROOT, env=env, capture_output=True)

@@ -178,13 +178,14 @@ def _scene(table: object, where: str, defaults: dict[str, object], checks: dict[
     if not isinstance(table, dict):
         raise SpecError(f"{where}: must be a table ([[scene]])")
     merged = {**defaults, **table}
+    if isinstance(merged.get("name"), str) and _NAME.fullmatch(merged["name"]):
+        where = f'{where} "{merged["name"]}"'
     unknown = sorted(set(merged) - set(checks))
     if unknown:
         raise SpecError(f"{where}.{unknown[0]}: unknown field (valid: {', '.join(checks)})")
     for key in ("name", "data", "format"):
         if key not in merged:
             raise SpecError(f"{where}.{key}: missing (every scene needs name, data and format)")
-    where = f'{where} "{merged["name"]}"' if isinstance(merged["name"], str) else where
     values: dict[str, object] = {}
     for key, value in merged.items():
         try:

@@ -292,3 +292,15 @@ def test_report_page_renders_in_chromium(local_batch: tuple[Path, int], browser)
     page.set_viewport_size({"width": 1200, "height": 1600})
     page.screenshot(path="/tmp/batch_report.png", full_page=True)
     page.close()
+
+
+def test_job_plan_keeps_jobs_times_threads_within_the_cores() -> None:
+    from opengs_fusion.batch.engines import plan_jobs
+
+    assert (plan_jobs(4, cores=2).jobs, plan_jobs(4, cores=2).threads) == (2, 1)
+    assert (plan_jobs(4, jobs=1, cores=2).jobs, plan_jobs(4, jobs=1, cores=2).threads) == (1, 2)
+    assert (plan_jobs(1, cores=16).jobs, plan_jobs(1, cores=16).threads) == (1, 16)
+    assert (plan_jobs(8, threads=4, cores=16).jobs, plan_jobs(8, threads=4, cores=16).threads) == (4, 4)
+    assert (plan_jobs(3, cores=16).jobs, plan_jobs(3, cores=16).threads) == (3, 5)
+    with pytest.raises(ValueError, match="--jobs must be >= 1"):
+        plan_jobs(2, jobs=0)

@@ -52,8 +52,10 @@ def cpu_cores() -> int:
 
 
 def plan_jobs(scenes: int, jobs: int | None = None, threads: int | None = None, cores: int | None = None) -> Plan:
-    """Jobs at once (default: one per core, at most one per scene) and threads per job (default: the cores shared
-    evenly, at least 1). An explicit ``jobs`` above the cores is kept (then 1 thread each).
+    """Jobs at once and threads per job, so that ``jobs * threads <= cores`` unless both are given.
+
+    Default jobs: one per core (one per ``threads`` cores when ``threads`` is given), at most one per scene. Default
+    threads: the cores shared evenly, at least 1. An explicit ``jobs`` above the cores is kept (1 thread each).
 
     Raises:
         ValueError: ``jobs`` or ``threads`` below 1.
@@ -63,7 +65,7 @@ def plan_jobs(scenes: int, jobs: int | None = None, threads: int | None = None, 
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
     if threads is not None and threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
-    n = jobs or max(1, min(scenes, cores))
+    n = jobs or max(1, min(scenes, cores // (threads or 1)))
     return Plan(n, threads or max(1, cores // n), cores)
 
 

@@ -23,7 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None,
                    help="Ray cluster to join: 'auto' (the running cluster) or ray://HOST:PORT; none starts a local "
                         "Ray instance (--engine ray)")
-    p.add_argument("--jobs", type=int, default=None, help="scenes at once (default: one per core, at most the scenes)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="scenes at once (default: one per core, at most the scenes); with --engine ray it sizes the "
+                        "threads per task, and Ray runs as many tasks as the declared CPUs allow")
     p.add_argument("--threads", type=int, default=None,
                    help="torch / OpenMP threads per job (default: cores / jobs, so jobs do not oversubscribe)")
     p.add_argument("--retries", type=int, default=2, help="re-runs of a scene whose worker process dies (default 2)")

@@ -9,8 +9,9 @@ oracle semantics, 4 iterations per keyframe: reduced for time) into a fresh fold
 
 Prints the per-run lines on stderr and ONE JSON line last: wall seconds of each run, ``speedup_jobs2`` (sequential
 / jobs2; target >= 1.6 on 2 cores), ``ray_overhead_pct`` ((ray - jobs2) / jobs2; target <= 10) and
-``ray_overhead_per_scene_s``, the largest PSNR difference between the runs (the same figures), the load average
-while it ran. ``--quick``: 4 rooms of 30 frames at 96x72 (a before/after check).
+``ray_overhead_per_scene_s``, the largest PSNR difference between the runs (the same figures), the CPU seconds of
+the local runs' workers and the load average around each run (on a shared machine the wall times follow the
+load). ``--quick``: 4 rooms of 30 frames at 96x72 (a before/after check).
 """
 
 from __future__ import annotations
@@ -51,14 +52,20 @@ def write_rooms(root: Path, seeds: list[int], frames: int, size: tuple[int, int]
 
 
 def timed_run(spec_path: Path, out: Path, engine: str, jobs: int, threads: int | None) -> dict:
+    import resource
+
     from opengs_fusion.batch import load_spec, run_batch
 
     shutil.rmtree(out, ignore_errors=True)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     res = run_batch(load_spec(spec_path), out, engine=engine, jobs=jobs, threads=threads, progress=False)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     bad = [r for r in res.rows if r["status"] != "ok"]
     if bad:
         raise SystemExit(f"{engine} run failed: {bad}")
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)  # the exited pool workers
     row = {"engine": engine, "jobs": res.plan.jobs, "threads": res.plan.threads, "wall_s": round(res.seconds, 2),
+           "cpu_s": round(cpu, 1) if engine == "local" else None, "loadavg_1m": round(os.getloadavg()[0], 2),
            "psnr": [r["psnr"] for r in res.rows], "job_s": [r["job_seconds"] for r in res.rows]}
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
@@ -101,6 +108,8 @@ def main() -> None:
         "ray_overhead_per_scene_s": round((ray["wall_s"] - par["wall_s"]) / args.rooms, 2) if ray else None,
         "max_psnr_diff_db": round(psnr_diff, 4),
         "threads": {"sequential": seq["threads"], "jobs2": par["threads"]},
+        "cpu_s": {"sequential": seq["cpu_s"], "jobs2": par["cpu_s"]},
+        "loadavg_1m_after_each": [r["loadavg_1m"] for r in runs],
         "loadavg_before": [round(x, 2) for x in load0], "loadavg_after": [round(x, 2) for x in os.getloadavg()],
     }  # fmt: skip
     out["targets"] = {"speedup_jobs2>=1.6": out["speedup_jobs2"] >= 1.6,  # type: ignore[operator]

@@ -304,3 +304,22 @@ def test_job_plan_keeps_jobs_times_threads_within_the_cores() -> None:
     assert (plan_jobs(3, cores=16).jobs, plan_jobs(3, cores=16).threads) == (3, 5)
     with pytest.raises(ValueError, match="--jobs must be >= 1"):
         plan_jobs(2, jobs=0)
+
+
+@pytest.mark.slow
+def test_ate_is_reported_when_tracking_ran(tmp_path: Path) -> None:
+    """A scene mapped with ``poses = "track"`` gets ATE / RPE against the dataset's poses in its row and the
+    report's table."""
+    from opengs_fusion.batch.report import table_html
+    from opengs_fusion.datasets.base import SourceOptions
+
+    src = SyntheticSource(SyntheticConfig(seed=0, num_frames=300, width=96, height=72), SourceOptions(max_frames=20))
+    write_synthetic(src, tmp_path / "rooms" / "slow")  # the first 20 frames of the 300-frame walk: small steps
+    (tmp_path / "spec.toml").write_text('[[scene]]\nname = "slow"\ndata = "rooms/slow"\nformat = "synthetic"\n'
+                                        'poses = "track"\niters = 2\n')
+    scene = load_spec(tmp_path / "spec.toml").scenes[0]
+    row = run_scene(scene, tmp_path / "out")
+    assert row["status"] == "ok" and row["poses"] == "track" and row["steps"] == ["map", "metrics"]
+    assert row["lost_frames"] <= 2 and row["ate_rmse_cm"] is not None and 0 <= row["ate_rmse_cm"] < 10
+    assert row["rpe_trans_cm"] is not None
+    assert "ATE cm" in table_html([row])

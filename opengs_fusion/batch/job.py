@@ -16,6 +16,7 @@ uninterrupted run gives. Any error is caught and returned as ``{"status": "faile
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -336,6 +337,8 @@ def run_steps(scene: SceneSpec, folder: Path, config: JobConfig) -> dict[str, An
     steps = resolve_steps(scene)
     t0 = time.perf_counter()
     mapper, summary = map_scene(scene, folder, config)
+    seconds = {"map": round(time.perf_counter() - t0, 2)}
+    log.info("%s: mapped %d frames in %.1f s", scene.name, mapper.frames_seen, seconds["map"])
     result: dict[str, Any] = {
         "name": scene.name, "status": "ok", "steps": list(steps), "frames": mapper.frames_seen,
         "fps": summary["fps"], "gaussians": summary["gaussians"], "keyframes": summary["keyframes"],
@@ -344,16 +347,29 @@ def run_steps(scene: SceneSpec, folder: Path, config: JobConfig) -> dict[str, An
         "resumed_after": summary.get("resumed_after", 0), "threads": config.threads,
     }  # fmt: skip
     if "metrics" in steps:
-        _stage(folder, mapper.frames_seen, "metrics")
-        result.update(view_figures(mapper))
-        result.update(ate_figures(scene, mapper))
+        with _timed(seconds, "metrics", scene.name):
+            _stage(folder, mapper.frames_seen, "metrics")
+            result.update(view_figures(mapper))
+            result.update(ate_figures(scene, mapper))
     if "segmentation" in steps:
-        _stage(folder, mapper.frames_seen, "segmentation")
-        result.update(segmentation_figures(scene, mapper))
-    write_thumbnail(folder / "mesh.ply", folder / "thumbnail.png")
+        with _timed(seconds, "segmentation", scene.name):
+            _stage(folder, mapper.frames_seen, "segmentation")
+            result.update(segmentation_figures(scene, mapper))
+    with _timed(seconds, "thumbnail", scene.name):
+        write_thumbnail(folder / "mesh.ply", folder / "thumbnail.png")
     result["job_seconds"] = round(time.perf_counter() - t0, 2)
+    result["step_seconds"] = seconds
     result["spec"] = scene.to_json()
     return result
+
+
+@contextlib.contextmanager
+def _timed(seconds: dict[str, float], step: str, name: str) -> Iterator[None]:
+    """Record the block's wall seconds as ``seconds[step]`` and in the job log."""
+    t0 = time.perf_counter()
+    yield
+    seconds[step] = round(time.perf_counter() - t0, 2)
+    log.info("%s: %s in %.1f s", name, step, seconds[step])
 
 
 def _stage(folder: Path, n: int, stage: str) -> None:

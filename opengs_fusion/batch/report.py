@@ -50,8 +50,8 @@ def mean_row(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
 
 def summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The ``summary.json`` object (per-scene rows without their bulky curve / per-class entries)."""
-    slim = [{k: v for k, v in r.items() if k not in ("threshold_curve", "spec") and not k.endswith("per_class_iou")}
-            for r in rows]
+    slim = [{k: v for k, v in r.items() if k not in ("threshold_curve", "spec", "skipped")
+             and not k.endswith("per_class_iou")} for r in rows]
     failed = [{"name": r["name"], "reason": r.get("reason", "")} for r in rows if r.get("status") != "ok"]
     return {"scenes": slim, "mean": mean_row(rows), "failed": failed}
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-MAX_TRIANGLES = 60_000  # assumption: enough for a room-scale mesh at thumbnail size, about 2 s to draw on one core
+MAX_TRIANGLES = 60_000  # assumption: enough for a room at thumbnail size, about 2 s to draw on one core; larger
+# meshes are simplified by vertex clustering (a grid of 1/160 of the mesh's extent, about 4 cm in a 6 m room)
 
 
 def view_rotation(elevation_deg: float = 45.0, azimuth_deg: float = 30.0) -> np.ndarray:
@@ -62,12 +63,13 @@ def draw_mesh(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | 
         base = colors[f].mean(1) if colors is not None and len(colors) == len(v) else np.full((f.shape[0], 3), 0.7)
         rgb = np.clip(base * (0.35 + 0.65 * shade[:, None]), 0, 1)
         order = np.argsort(tri[:, :, 2].mean(1))  # far first
-        ax.add_collection(PolyCollection(tri[order, :, :2], facecolors=rgb[order], edgecolors="none"))
-        lo, hi = p[:, :2].min(0), p[:, :2].max(0)
-        pad = 0.05 * float(np.max(hi - lo) or 1.0)
-        ax.set_xlim(lo[0] - pad, hi[0] + pad)
-        ax.set_ylim(lo[1] - pad, hi[1] + pad)
-        ax.set_aspect("equal", adjustable="datalim")
+        # edges in the face colour: anti-aliased seams between triangles would let the white background through
+        ax.add_collection(PolyCollection(tri[order, :, :2], facecolors=rgb[order], edgecolors=rgb[order],
+                                         linewidths=0.4))
+        ax.update_datalim(p[:, :2])
+        ax.set_aspect("equal", adjustable="datalim")  # the data limits grow to the figure's aspect
+        ax.margins(0.03)
+        ax.autoscale_view()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, facecolor="white")
     return path
@@ -78,6 +80,9 @@ def write_thumbnail(mesh_path: Path, png_path: Path, size: tuple[int, int] = (32
     import open3d as o3d
 
     mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    if len(mesh.triangles) > MAX_TRIANGLES:  # merge vertices on a coarser grid: fewer triangles, no holes
+        extent = float(np.max(mesh.get_max_bound() - mesh.get_min_bound()))
+        mesh = mesh.simplify_vertex_clustering(voxel_size=extent / 160)
     colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
     return draw_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors, png_path, size)
 

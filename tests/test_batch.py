@@ -317,8 +317,8 @@ def test_ate_is_reported_when_tracking_ran(tmp_path: Path) -> None:
     write_synthetic(src, tmp_path / "rooms" / "slow")  # the first 20 frames of the 300-frame walk: small steps
     (tmp_path / "spec.toml").write_text('[[scene]]\nname = "slow"\ndata = "rooms/slow"\nformat = "synthetic"\n'
                                         'poses = "track"\niters = 2\n')
-    scene = load_spec(tmp_path / "spec.toml").scenes[0]
-    row = run_scene(scene, tmp_path / "out")
+    res = run_batch(load_spec(tmp_path / "spec.toml"), tmp_path / "out", jobs=1, progress=False)
+    row = res.rows[0]
     assert row["status"] == "ok" and row["poses"] == "track" and row["steps"] == ["map", "metrics"]
     assert row["lost_frames"] <= 2 and row["ate_rmse_cm"] is not None and 0 <= row["ate_rmse_cm"] < 10
     assert row["rpe_trans_cm"] is not None

@@ -107,6 +107,9 @@ def test_cli_reports_a_bad_spec_in_one_line(tmp_path: Path, capsys: pytest.Captu
     assert main(["batch", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: ") and 'scene[0] "a".stride' in err[-1]
+    (tmp_path / "s.toml").write_text('[[scene]]\nname = "a"\ndata = "x"\nformat = "synthetic"\n')
+    assert main(["batch", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--address", "auto"]) == 2
+    assert "use it with --engine ray" in capsys.readouterr().err
 
 
 @pytest.mark.slow

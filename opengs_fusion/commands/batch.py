@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     if args.retries < 0 or args.checkpoint_every < 1:
         raise ValueError("--retries must be >= 0 and --checkpoint-every >= 1")
+    if args.address and args.engine != "ray":
+        raise ValueError(f"--address {args.address} names a Ray cluster: use it with --engine ray")
     res = run_batch(spec, args.out, engine=args.engine, jobs=args.jobs, threads=args.threads, address=args.address,
                     max_retries=args.retries, checkpoint_every=args.checkpoint_every,
                     gpus_per_job=args.gpus_per_job, progress=not args.no_progress)

@@ -54,8 +54,9 @@ def _add_security(p: argparse.ArgumentParser) -> None:
                    help="access token the page asks for once (default: env OPENGS_VIEWER_TOKEN); read-only (watch, "
                    "query) when --editor-token is set, else full access. A non-loopback --host needs a token or "
                    "--no-auth")
-    p.add_argument("--editor-token", default=None, help="token of the editors (default: env OPENGS_EDITOR_TOKEN): "
-                   "only its clients may edit, delete, restart, export and save")
+    p.add_argument("--editor-token", default=None, metavar="TOKEN",
+                   help="token of the editors (default: env OPENGS_EDITOR_TOKEN): only its clients may edit, delete, "
+                   "restart, export and save")
     p.add_argument("--no-auth", action="store_true", help="serve a non-loopback --host without a token (unsafe)")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="extra WebSocket origin to accept, e.g. https://lab.example behind a proxy (repeatable)")

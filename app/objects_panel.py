@@ -326,6 +326,9 @@ class ObjectsPanel:
                 self._client_gizmos[client.client_id] = self._add_gizmo(client.scene, vo)
 
     def _gizmos(self) -> list[viser.TransformControlsHandle]:
+        if self._client_gizmos:  # forget the gizmos of clients that left (their scene is gone with them)
+            live = set(self.server.get_clients())
+            self._client_gizmos = {cid: g for cid, g in self._client_gizmos.items() if cid in live}
         return ([self._gizmo] if self._gizmo is not None else []) + list(self._client_gizmos.values())
 
     def _detach_gizmo(self) -> None:

@@ -60,6 +60,25 @@ def test_tokens_from_flags_and_environment() -> None:
         resolve_tokens("0.0.0.0", None, None, False, env={})
 
 
+def test_the_serve_flags_give_the_two_tokens(monkeypatch) -> None:
+    import argparse
+
+    from app.commands import add_demo_arguments, security_settings
+
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    monkeypatch.delenv(EDITOR_TOKEN_ENV, raising=False)
+    p = argparse.ArgumentParser()
+    add_demo_arguments(p)
+    access, _ = security_settings(p.parse_args(["--host", "0.0.0.0", "--viewer-token", VIEWER,
+                                                "--editor-token", EDITOR]))
+    assert (access.token, access.editor_token, access.split_roles) == (VIEWER, EDITOR, True)
+    access, _ = security_settings(p.parse_args(["--host", "0.0.0.0", "--token", VIEWER]))  # the old flag
+    assert (access.token, access.editor_token, access.split_roles) == (VIEWER, None, False)
+    monkeypatch.setenv(EDITOR_TOKEN_ENV, EDITOR)
+    access, _ = security_settings(p.parse_args(["--host", "0.0.0.0"]))
+    assert (access.token, access.editor_token) == (None, EDITOR)
+
+
 def test_the_gate_tells_the_roles_apart() -> None:
     split = AccessGate(AccessConfig(token=VIEWER, editor_token=EDITOR), "127.0.0.1")
     assert split.role_of(_request(f"/?token={EDITOR}")) == "editor"

@@ -76,6 +76,10 @@ def test_tf_chain_through_a_fixed_frame_below_the_root(tmp_path: Path) -> None:
 
     assert src.pose_source == "tf base_link -> camera_color_optical_frame"
     assert all(np.allclose(f.T_wc, T_BASE_CAM, atol=1e-9) for f in src)
+    with pytest.raises(DatasetError, match=r"rec.bag: no tf transform from the fixed frame 'world' to the image frame "
+                                           r"'camera_color_optical_frame' \(tf tree of the image frame: map -> "
+                                           r"base_link -> camera_color_optical_frame\)"):
+        RosbagSource(tmp_path / "rec.bag", fixed_frame="world")
 
 
 def test_transform_track_interpolates_between_samples() -> None:

@@ -23,6 +23,7 @@ source the frames carry ``T_wc=None`` and the mapper tracks (``has_poses`` False
 from __future__ import annotations
 
 import dataclasses
+import logging
 import posixpath
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -36,6 +37,8 @@ from opengs_fusion.datasets import ros_decode as rd
 from opengs_fusion.datasets.base import DatasetError, Frame, SourceOptions
 from opengs_fusion.datasets.ros_tf import TransformTrack, TransformTree, transform_matrix
 from opengs_fusion.datasets.tum import nearest
+
+log = logging.getLogger(__name__)
 
 SYNC_TOLERANCE: float = 0.02
 """Default max |colour stamp - depth stamp| in seconds for a pair (assumption: 20 ms, under the 33 ms between frames
@@ -256,9 +259,14 @@ def read_transforms(reader: Any, topics: BagTopics) -> tuple[TransformTree, Tran
     return tree, track
 
 
-def find_pose_source(reader: Any, topics: BagTopics, frame_id: str, fixed_frame: str | None) -> PoseSource | None:
+def find_pose_source(path: Path, reader: Any, topics: BagTopics, frame_id: str,
+                     fixed_frame: str | None) -> PoseSource | None:
     """The pose source of the frames (a pose topic when given, else tf when it links the fixed frame to
-    ``frame_id``, else a single PoseStamped topic of the bag), or None."""
+    ``frame_id``, else a single PoseStamped topic of the bag), or None.
+
+    Raises:
+        DatasetError naming the bag: ``fixed_frame`` given but not linked to ``frame_id`` by the tf tree.
+    """
     tree, track = read_transforms(reader, topics)
     if topics.pose is not None and track is not None:
         return PoseSource(track=track, what=f"pose topic {topics.pose}")
@@ -267,8 +275,14 @@ def find_pose_source(reader: Any, topics: BagTopics, frame_id: str, fixed_frame:
         fixed = TransformTree.frame_name(fixed_frame) if fixed_frame else tree.root_of(frame)
         if tree.connected(fixed, frame):
             return PoseSource(tree=tree, fixed=fixed, what=f"tf {fixed} -> {frame}")
+    if fixed_frame:
+        chain = " -> ".join(reversed(tree.ancestors(frame)))
+        raise DatasetError(f"{path}: no tf transform from the fixed frame {fixed_frame!r} to the image frame {frame!r} "
+                           f"(tf tree of the image frame: {chain})")
+    if topics.tf:
+        log.info("the tf tree has no transform to the image frame %r", frame)
     poses = _by_type(reader.topics, (POSE_TYPE,))
-    if len(poses) == 1 and not fixed_frame:
+    if len(poses) == 1:
         auto = dataclasses.replace(topics, pose=poses[0])
         _, track = read_transforms(reader, dataclasses.replace(auto, tf=()))
         return PoseSource(track=track, what=f"pose topic {poses[0]}")
@@ -359,7 +373,7 @@ class RosbagSource:
             self._check_first(firsts, intrinsics)
             poses = None
             if self.options.poses:
-                poses = find_pose_source(reader, self.topics, depths[0].frame_id, fixed_frame)
+                poses = find_pose_source(self.path, reader, self.topics, depths[0].frame_id, fixed_frame)
         self.has_poses = poses is not None
         self.pose_source = poses.what if poses is not None else "none"
         self._pairs = self._associate(colors, depths, poses)
@@ -479,7 +493,7 @@ def probe_poses(path: Path | str, *, color_topic: str | None = None, depth_topic
         if topics.depth not in first:
             return False
         frame_id = str(first[topics.depth][1].header.frame_id)
-        return find_pose_source(reader, topics, frame_id, fixed_frame) is not None
+        return find_pose_source(p, reader, topics, frame_id, fixed_frame) is not None
 
 
 __all__ = ["RosbagSource", "BagTopics", "choose_topics", "probe_poses", "bag_paths", "open_bag", "SYNC_TOLERANCE",

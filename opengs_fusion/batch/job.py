@@ -202,8 +202,7 @@ def map_scene(scene: SceneSpec, folder: Path, config: JobConfig) -> tuple[Mapper
     summary = save_outputs(args, mapper, source, mapped, refine_loss)
     if mapped.stopped is not None:
         raise DatasetError(str(mapped.stopped))
-    if mapped.skipped:  # FPS of a resumed scene: frames of this run over its time (save_outputs counts the same)
-        summary["resumed_after"] = mapped.skipped
+    summary["resumed_after"] = mapped.skipped  # frames mapped before an interruption (FPS counts this run's only)
     return mapper, summary
 
 
@@ -344,7 +343,7 @@ def run_steps(scene: SceneSpec, folder: Path, config: JobConfig) -> dict[str, An
         "fps": summary["fps"], "gaussians": summary["gaussians"], "keyframes": summary["keyframes"],
         "semantic_voxels": summary["semantic_voxels"], "mesh_triangles": summary["mesh_triangles"],
         "poses": summary["poses"], "lost_frames": summary["lost_frames"], "map_seconds": summary["seconds"],
-        "resumed_after": summary.get("resumed_after", 0), "threads": config.threads,
+        "resumed_after": summary["resumed_after"], "threads": config.threads,
     }  # fmt: skip
     if "metrics" in steps:
         with _timed(seconds, "metrics", scene.name):

@@ -55,9 +55,10 @@ def _psnr(mapper: Mapper, config: MapperConfig) -> float:
     return round(evaluate_views(mapper.map, views, settings=RasterSettings(depth_mode=config.depth_mode)).psnr, 2)
 
 
-def map_tracked(frames: list[Frame], config: MapperConfig, tracker_config: TrackerConfig) -> dict:
-    """Map with poses from the tracker (``MapperConfig.poses="track"``); trajectory figures, timings, PSNR."""
-    mapper = Mapper(dataclasses.replace(config, poses="track", tracker=tracker_config))
+def map_tracked(frames: list[Frame], config: MapperConfig) -> dict:
+    """Map with poses from the tracker (``MapperConfig.poses="track"``, the format's ``config.tracker``); trajectory
+    figures, timings (wall time of ``Tracker.track``), PSNR."""
+    mapper = Mapper(dataclasses.replace(config, poses="track"))
     ms = []
     t0 = time.perf_counter()
     for f in frames:
@@ -105,15 +106,26 @@ def frame_to_frame(frames: list[Frame]) -> float:
     return round(100 * e.ate_rmse_m, 2)
 
 
-def run(frames: list[Frame], fmt: str, tracker_config: TrackerConfig) -> dict:
+def run(frames: list[Frame], fmt: str) -> dict:
     config = MapperConfig.for_format(fmt)
-    out = map_tracked(frames, config, tracker_config)
+    out = {"tracker": dataclasses.asdict(config.tracker)}
+    out.update(map_tracked(frames, config))
     out.update(map_dataset(frames, config))
     out["baseline_ate_rmse_cm"] = frame_to_frame(frames)
     out["frames"] = len(frames)
     out["psnr_gap_db"] = round(out["psnr_dataset"] - out["psnr_tracked"], 2)
     out["fps_ratio"] = round(out["fps_tracked"] / out["fps_dataset"], 3)
     return out
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()} x {os.cpu_count()}"
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores"
 
 
 def main() -> int:
@@ -128,14 +140,13 @@ def main() -> int:
     quiet_open3d()
     from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
 
-    tcfg = TrackerConfig()
-    res: dict = {"threads": torch.get_num_threads(), "tracker": dataclasses.asdict(tcfg)}
+    res: dict = {"threads": torch.get_num_threads(), "cpu": _cpu_name(), "loadavg_start": os.getloadavg()[0]}
     if args.only in (None, "7scenes"):
         if SEVEN.is_dir():
             from opengs_fusion.datasets.sevenscenes import SevenScenesSource
 
             seven = list(SevenScenesSource(SEVEN, SourceOptions(max_frames=args.frames, resize=(320, 240))))
-            res["7scenes"] = run(seven, "7scenes", tcfg)
+            res["7scenes"] = run(seven, "7scenes")
             del seven
         else:
             res["7scenes"] = f"skipped: {SEVEN} not present"
@@ -143,8 +154,9 @@ def main() -> int:
         # the trajectory is always the 300-frame one (fewer frames would mean larger steps); --frames cuts it
         syn_cfg = SyntheticConfig(num_frames=300, width=320, height=240, depth_noise=True)
         syn = list(SyntheticSource(syn_cfg, SourceOptions(max_frames=args.frames)))
-        res["synthetic"] = run(syn, "synthetic", tcfg)
+        res["synthetic"] = run(syn, "synthetic")
         del syn
+    res["loadavg_end"] = os.getloadavg()[0]  # the machine is shared: timings scale with the load
     res["peak_rss_mb"] = round(peak_rss_mb(), 1)
     res["targets"] = TARGETS
     print(json.dumps(res, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o)))

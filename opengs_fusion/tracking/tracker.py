@@ -20,6 +20,7 @@ when ``TrackResult.ok``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 from typing import Protocol
@@ -27,6 +28,7 @@ from typing import Protocol
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+from scipy.spatial.transform import Rotation
 
 from opengs_fusion.datasets.base import Frame, invert_pose
 from opengs_fusion.map.raycast import ModelView
@@ -78,6 +80,21 @@ class TrackerConfig:
             only a wall and the floor, point-to-plane against the model slid along them and diverged.
         frame_method: loss of that first registration, as ``method`` (assumption: "point_to_plane"; hybrid from
             6 cm / 5 degrees away converged into a wrong minimum on the synthetic room's textures).
+        frame_refine_iterations: in a degenerate view (``degenerate_ratio``), iterations per level of a hybrid
+            (photometric + geometric) registration to the last frame, started from the point-to-plane result (() =
+            off; assumption: (5, 5)). Where the view holds only planes that leave a direction free (a wall and the
+            floor: the slide along their corner line) only the texture fixes it: on the synthetic room
+            point-to-plane slid 3-30 cm there in two frames (the 58.8 cm ATE of the first full benchmark run).
+        degenerate_ratio: a view counts as degenerate when the smallest eigenvalue of its point-to-plane
+            information (:func:`point_to_plane_information` of the last frame) is below this fraction of the
+            largest (:func:`weakest_ratio`; assumption: 1.0 = every view, as colour and depth are registered;
+            ``MapperConfig.for_format("7scenes")`` sets 0.012, see there). Measured: the synthetic room's
+            wall-and-floor views 0.008-0.011, its other views 0.012-0.07; 7-Scenes 0.014-0.032.
+        constrained_ratio: in a degenerate view the model stage's correction is kept only along the eigen-directions
+            of the model view's information with at least this fraction of the largest eigenvalue (assumption: 0.1;
+            0 = keep all). In the weak directions the solve follows noise and the frame stages, texture included,
+            set them. Synthetic room, tracker alone, hybrid refinement in every view: ATE 2.2 cm with 0, 1.4 / 1.1
+            / 1.5 cm at 0.05 / 0.1 / 0.2.
         depth_max: source pixels farther than this are ignored, metres (assumption: 8.0, as ``TSDFConfig``).
         depth_outlier_trunc: a source pixel whose depth differs more than this from the model at its projection
             is not a correspondence, metres (assumption: 0.07 = the TSDF truncation, Open3D's default too).
@@ -117,6 +134,9 @@ class TrackerConfig:
     iterations: tuple[int, ...] = (10, 5)
     frame_iterations: tuple[int, ...] = (10, 5)
     frame_method: str = "point_to_plane"
+    frame_refine_iterations: tuple[int, ...] = (5, 5)
+    degenerate_ratio: float = 1.0
+    constrained_ratio: float = 0.1
     depth_max: float = 8.0
     depth_outlier_trunc: float = 0.07
     depth_huber_delta: float = 0.05
@@ -196,6 +216,11 @@ class _Input:
     @property
     def height(self) -> int:
         return int(self.depth.shape[0])
+
+    @functools.cached_property
+    def information(self) -> np.ndarray:
+        """float64 [6, 6] point-to-plane information of this frame's depth (:func:`point_to_plane_information`)."""
+        return point_to_plane_information(self.depth, self.K)
 
     @property
     def K_project(self) -> np.ndarray:
@@ -299,6 +324,70 @@ def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_dist
     inl = inside & (zm > 0) & (diff < inlier_distance)
     k = int(inl.sum())
     return k / n, float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
+
+
+def point_to_plane_information(depth: np.ndarray, K: np.ndarray, max_jump: float = 0.1) -> np.ndarray:
+    """Information matrix of point-to-plane registration against a depth view (its Gauss-Newton J^T J per point).
+
+    Args:
+        depth: float32 [h, w] z-depth, metres (0 = none), e.g. a model view. K: float64 [3, 3] for that size in
+            Open3D's convention (pixel (u, v) at position (u, v)). max_jump: a pixel whose neighbours differ more
+            than this in depth (metres) has no normal (a silhouette).
+    Returns:
+        float64 [6, 6] mean of J^T J over the pixels with a normal, J = [(p x n)^T, s n^T] for the camera-frame
+        point p (metres), its unit normal n (central differences) and s the median depth (metres): the twist is
+        (rotation in radians, translation in units of s), so both blocks measure motion at the surface and their
+        eigenvalues compare. Zero when no pixel has a normal.
+    """
+    h, w = depth.shape
+    z = depth.astype(np.float64)
+    v, u = np.mgrid[0:h, 0:w]
+    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    dx = P[1:-1, 2:] - P[1:-1, :-2]
+    dy = P[2:, 1:-1] - P[:-2, 1:-1]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1)
+    ok = (z[1:-1, 1:-1] > 0) & (z[1:-1, 2:] > 0) & (z[1:-1, :-2] > 0) & (z[2:, 1:-1] > 0) & (z[:-2, 1:-1] > 0)
+    ok &= (np.abs(dx[..., 2]) < max_jump) & (np.abs(dy[..., 2]) < max_jump) & (norm > 1e-12)
+    if not ok.any():
+        return np.zeros((6, 6))
+    p = P[1:-1, 1:-1][ok]
+    n = n[ok] / norm[ok][:, None]
+    J = np.concatenate([np.cross(p, n), n * np.median(p[:, 2])], 1)  # d(residual) / d(translation / s)
+    return J.T @ J / J.shape[0]
+
+
+def weakest_ratio(info: np.ndarray) -> float:
+    """Smallest over largest eigenvalue of an information matrix (0 when it is zero): how well the registration
+    problem constrains its least constrained direction."""
+    w = np.linalg.eigvalsh(info)
+    return float(max(w[0], 0.0) / w[-1]) if w[-1] > 0 else 0.0
+
+
+def constrained_part(T: np.ndarray, info: np.ndarray, ratio: float, scale_m: float) -> np.ndarray:
+    """The part of a small rigid correction that a registration problem constrains.
+
+    Args:
+        T: float64 [4, 4] correction (e.g. the model stage's source-to-target). info: float64 [6, 6] information
+            matrix of that problem (:func:`point_to_plane_information`, twist = rotation vector, translation /
+            ``scale_m``). ratio: keep the eigen-directions of ``info`` whose eigenvalue is at least ``ratio`` x the
+            largest (0 = return ``T``). scale_m: that translation unit, metres.
+    Returns:
+        float64 [4, 4]: the twist of ``T`` projected onto those directions, as a rigid transform (the identity
+        when ``info`` is zero).
+    """
+    if ratio <= 0:
+        return T
+    w, V = np.linalg.eigh(info)
+    if w[-1] <= 0:
+        return np.eye(4)
+    keep = V[:, w >= ratio * w[-1]]
+    xi = np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3] / scale_m])
+    xi = keep @ (keep.T @ xi)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+    out[:3, 3] = xi[3:] * scale_m
+    return out
 
 
 class Tracker:
@@ -426,7 +515,7 @@ class Tracker:
         if view.valid_fraction < c.min_model_fraction:
             return fail, EMPTY_MODEL
         warm = use_frame and self._tracked < c.model_warmup and T_start is not T_pred
-        T = np.eye(4) if warm else rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), c)
+        T = np.eye(4) if warm else self._model_correction(inp, view, free=use_frame and T_start is not T_pred)
         if T is None:
             return fail, LOW_FITNESS
         T_wc = T_start @ T
@@ -453,7 +542,31 @@ class Tracker:
         init = invert_pose(self._last) @ T_pred
         T = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, init, c, c.frame_method,
                           c.frame_iterations)
-        return T_pred if T is None else self._last @ T
+        if T is None:
+            return T_pred
+        if c.frame_refine_iterations and self._degenerate:
+            T_hybrid = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, T, c, "hybrid",
+                                     c.frame_refine_iterations)
+            T = T if T_hybrid is None else T_hybrid
+        return self._last @ T
+
+    @property
+    def _degenerate(self) -> bool:
+        """The last good frame's view leaves a direction nearly free for point-to-plane (``degenerate_ratio``)."""
+        prev = self._last_input
+        return prev is not None and weakest_ratio(prev.information) < self.config.degenerate_ratio
+
+    def _model_correction(self, inp: _Input, view: ModelView, free: bool) -> np.ndarray | None:
+        """Register the frame to the model view (source-to-target, float64 [4, 4]; None when singular); with
+        ``free`` (the pose came from the frame stages) in a degenerate view only the part the model view
+        constrains is kept (``constrained_ratio``)."""
+        c = self.config
+        T = rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), c)
+        if T is None or not free or c.constrained_ratio <= 0 or not self._degenerate:
+            return T
+        valid = view.depth[view.depth > 0]
+        return constrained_part(T, point_to_plane_information(view.depth, inp.K), c.constrained_ratio,
+                                float(np.median(valid)))
 
     def _accept(self, T_wc: np.ndarray, reason: str, fitness: float, rmse: float, t0: float,
                 inp: _Input | None = None) -> TrackResult:

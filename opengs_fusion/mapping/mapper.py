@@ -172,13 +172,12 @@ class MapperConfig:
         """Defaults per dataset family: keyframe every 8 frames on ScanNet-like data, 10 elsewhere (paper).
 
         7-Scenes: its colour and depth cameras are not registered (no calibration between them is published), so the
-        tracker uses colour only in views whose geometry leaves a direction nearly free
-        (``TrackerConfig.degenerate_ratio`` 0.012, below every view of the 7-Scenes sample): with colour in every
-        view the sample's ATE rose from 3.2 to 4.0 cm (docs/decisions.md).
+        tracker uses geometry only (``TrackerConfig`` with no hybrid refinement and the whole model correction,
+        ``constrained_ratio`` 0): with colour the sample's ATE rose from 3.2 to 4.0 cm (docs/decisions.md).
         """
         cfg = MapperConfig(keyframe_every=8 if fmt in ("scannet", "tum", "7scenes") else 10)
         if fmt == "7scenes":
-            cfg = dataclasses.replace(cfg, tracker=TrackerConfig(degenerate_ratio=0.012))
+            cfg = dataclasses.replace(cfg, tracker=TrackerConfig(frame_refine_iterations=(), constrained_ratio=0.0))
         return dataclasses.replace(cfg, **overrides)
 
 

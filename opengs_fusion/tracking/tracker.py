@@ -80,21 +80,21 @@ class TrackerConfig:
             only a wall and the floor, point-to-plane against the model slid along them and diverged.
         frame_method: loss of that first registration, as ``method`` (assumption: "point_to_plane"; hybrid from
             6 cm / 5 degrees away converged into a wrong minimum on the synthetic room's textures).
-        frame_refine_iterations: in a degenerate view (``degenerate_ratio``), iterations per level of a hybrid
-            (photometric + geometric) registration to the last frame, started from the point-to-plane result (() =
-            off; assumption: (5, 5)). Where the view holds only planes that leave a direction free (a wall and the
-            floor: the slide along their corner line) only the texture fixes it: on the synthetic room
-            point-to-plane slid 3-30 cm there in two frames (the 58.8 cm ATE of the first full benchmark run).
-        degenerate_ratio: a view counts as degenerate when the smallest eigenvalue of its point-to-plane
-            information (:func:`point_to_plane_information` of the last frame) is below this fraction of the
-            largest (:func:`weakest_ratio`; assumption: 1.0 = every view, as colour and depth are registered;
-            ``MapperConfig.for_format("7scenes")`` sets 0.012, see there). Measured: the synthetic room's
-            wall-and-floor views 0.008-0.011, its other views 0.012-0.07; 7-Scenes 0.014-0.032.
-        constrained_ratio: in a degenerate view the model stage's correction is kept only along the eigen-directions
-            of the model view's information with at least this fraction of the largest eigenvalue (assumption: 0.1;
-            0 = keep all). In the weak directions the solve follows noise and the frame stages, texture included,
-            set them. Synthetic room, tracker alone, hybrid refinement in every view: ATE 2.2 cm with 0, 1.4 / 1.1
-            / 1.5 cm at 0.05 / 0.1 / 0.2.
+        frame_refine_iterations: iterations per level of a hybrid (photometric + geometric) registration to the
+            last frame, started from the point-to-plane result; its change is kept only in the directions that
+            point-to-plane leaves weak (``constrained_ratio``) (() = off; assumption: (5, 5)). Where the view holds
+            only planes that leave a direction free (a wall and the floor: the slide along their corner line) only
+            the texture fixes it: on the synthetic room point-to-plane slid 3-30 cm there in two frames (the 58.8 cm
+            ATE of the first full benchmark run). Not the whole hybrid result: Open3D's hybrid (and intensity-only)
+            odometry is biased on the synthetic room, 0.5-0.9 cm off a noise-free 1.5 cm step from the true pose,
+            where point-to-plane is 0.04 cm off.
+        constrained_ratio: a direction (eigenvector of the point-to-plane information,
+            :func:`point_to_plane_information`) counts as constrained when its eigenvalue is at least this fraction
+            of the largest (assumption: 0.1; 0 = all directions constrained: no colour, whole model correction).
+            The frame stage takes the weak directions from the hybrid registration; the model stage keeps its
+            correction only in the directions the model view constrains (in the others the solve follows noise,
+            and would undo the colour). Synthetic room, tracker alone, hybrid result kept whole: ATE 2.2 cm with 0,
+            1.4 / 1.1 / 1.5 cm at 0.05 / 0.1 / 0.2 (docs/decisions.md).
         depth_max: source pixels farther than this are ignored, metres (assumption: 8.0, as ``TSDFConfig``).
         depth_outlier_trunc: a source pixel whose depth differs more than this from the model at its projection
             is not a correspondence, metres (assumption: 0.07 = the TSDF truncation, Open3D's default too).
@@ -135,7 +135,6 @@ class TrackerConfig:
     frame_iterations: tuple[int, ...] = (10, 5)
     frame_method: str = "point_to_plane"
     frame_refine_iterations: tuple[int, ...] = (5, 5)
-    degenerate_ratio: float = 1.0
     constrained_ratio: float = 0.1
     depth_max: float = 8.0
     depth_outlier_trunc: float = 0.07
@@ -218,9 +217,15 @@ class _Input:
         return int(self.depth.shape[0])
 
     @functools.cached_property
+    def scale_m(self) -> float:
+        """Median valid depth, metres (the translation unit of :attr:`information`)."""
+        valid = self.depth[self.depth > 0]
+        return float(np.median(valid)) if valid.size else 1.0
+
+    @functools.cached_property
     def information(self) -> np.ndarray:
         """float64 [6, 6] point-to-plane information of this frame's depth (:func:`point_to_plane_information`)."""
-        return point_to_plane_information(self.depth, self.K)
+        return point_to_plane_information(self.depth, self.K, self.scale_m)
 
     @property
     def K_project(self) -> np.ndarray:
@@ -326,16 +331,18 @@ def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_dist
     return k / n, float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
 
 
-def point_to_plane_information(depth: np.ndarray, K: np.ndarray, max_jump: float = 0.1) -> np.ndarray:
+def point_to_plane_information(depth: np.ndarray, K: np.ndarray, scale_m: float,
+                               max_jump: float = 0.1) -> np.ndarray:
     """Information matrix of point-to-plane registration against a depth view (its Gauss-Newton J^T J per point).
 
     Args:
         depth: float32 [h, w] z-depth, metres (0 = none), e.g. a model view. K: float64 [3, 3] for that size in
-            Open3D's convention (pixel (u, v) at position (u, v)). max_jump: a pixel whose neighbours differ more
+            Open3D's convention (pixel (u, v) at position (u, v)). scale_m: s below, metres (e.g. the median
+            depth). max_jump: a pixel whose neighbours differ more
             than this in depth (metres) has no normal (a silhouette).
     Returns:
         float64 [6, 6] mean of J^T J over the pixels with a normal, J = [(p x n)^T, s n^T] for the camera-frame
-        point p (metres), its unit normal n (central differences) and s the median depth (metres): the twist is
+        point p (metres) and its unit normal n (central differences): the twist is
         (rotation in radians, translation in units of s), so both blocks measure motion at the surface and their
         eigenvalues compare. Zero when no pixel has a normal.
     """
@@ -353,35 +360,29 @@ def point_to_plane_information(depth: np.ndarray, K: np.ndarray, max_jump: float
         return np.zeros((6, 6))
     p = P[1:-1, 1:-1][ok]
     n = n[ok] / norm[ok][:, None]
-    J = np.concatenate([np.cross(p, n), n * np.median(p[:, 2])], 1)  # d(residual) / d(translation / s)
+    J = np.concatenate([np.cross(p, n), n * scale_m], 1)  # d(residual) / d(translation / s)
     return J.T @ J / J.shape[0]
 
 
-def weakest_ratio(info: np.ndarray) -> float:
-    """Smallest over largest eigenvalue of an information matrix (0 when it is zero): how well the registration
-    problem constrains its least constrained direction."""
-    w = np.linalg.eigvalsh(info)
-    return float(max(w[0], 0.0) / w[-1]) if w[-1] > 0 else 0.0
-
-
-def constrained_part(T: np.ndarray, info: np.ndarray, ratio: float, scale_m: float) -> np.ndarray:
-    """The part of a small rigid correction that a registration problem constrains.
+def constrained_part(T: np.ndarray, info: np.ndarray, ratio: float, scale_m: float, weak: bool = False) -> np.ndarray:
+    """The part of a small rigid correction that a registration problem constrains (or, ``weak``, the rest).
 
     Args:
         T: float64 [4, 4] correction (e.g. the model stage's source-to-target). info: float64 [6, 6] information
             matrix of that problem (:func:`point_to_plane_information`, twist = rotation vector, translation /
             ``scale_m``). ratio: keep the eigen-directions of ``info`` whose eigenvalue is at least ``ratio`` x the
-            largest (0 = return ``T``). scale_m: that translation unit, metres.
+            largest (``weak``: the others; 0 = return ``T``, or the identity when ``weak``). scale_m: that
+            translation unit, metres.
     Returns:
         float64 [4, 4]: the twist of ``T`` projected onto those directions, as a rigid transform (the identity
         when ``info`` is zero).
     """
     if ratio <= 0:
-        return T
+        return np.eye(4) if weak else T
     w, V = np.linalg.eigh(info)
     if w[-1] <= 0:
-        return np.eye(4)
-    keep = V[:, w >= ratio * w[-1]]
+        return T if weak else np.eye(4)
+    keep = V[:, (w < ratio * w[-1]) if weak else (w >= ratio * w[-1])]
     xi = np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3] / scale_m])
     xi = keep @ (keep.T @ xi)
     out = np.eye(4)
@@ -544,29 +545,25 @@ class Tracker:
                           c.frame_iterations)
         if T is None:
             return T_pred
-        if c.frame_refine_iterations and self._degenerate:
+        if c.frame_refine_iterations and c.constrained_ratio > 0:
             T_hybrid = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, T, c, "hybrid",
                                      c.frame_refine_iterations)
-            T = T if T_hybrid is None else T_hybrid
+            if T_hybrid is not None:  # its change, in the directions point-to-plane leaves weak
+                T = T @ constrained_part(invert_pose(T) @ T_hybrid, prev.information, c.constrained_ratio,
+                                         prev.scale_m, weak=True)
         return self._last @ T
-
-    @property
-    def _degenerate(self) -> bool:
-        """The last good frame's view leaves a direction nearly free for point-to-plane (``degenerate_ratio``)."""
-        prev = self._last_input
-        return prev is not None and weakest_ratio(prev.information) < self.config.degenerate_ratio
 
     def _model_correction(self, inp: _Input, view: ModelView, free: bool) -> np.ndarray | None:
         """Register the frame to the model view (source-to-target, float64 [4, 4]; None when singular); with
-        ``free`` (the pose came from the frame stages) in a degenerate view only the part the model view
-        constrains is kept (``constrained_ratio``)."""
+        ``free`` (the pose came from the frame stages) only the part the model view constrains is kept
+        (``constrained_ratio``)."""
         c = self.config
         T = rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), c)
-        if T is None or not free or c.constrained_ratio <= 0 or not self._degenerate:
+        if T is None or not free or c.constrained_ratio <= 0:
             return T
         valid = view.depth[view.depth > 0]
-        return constrained_part(T, point_to_plane_information(view.depth, inp.K), c.constrained_ratio,
-                                float(np.median(valid)))
+        s = float(np.median(valid))
+        return constrained_part(T, point_to_plane_information(view.depth, inp.K, s), c.constrained_ratio, s)
 
     def _accept(self, T_wc: np.ndarray, reason: str, fitness: float, rmse: float, t0: float,
                 inp: _Input | None = None) -> TrackResult:

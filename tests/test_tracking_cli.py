@@ -41,7 +41,11 @@ def test_lost_frames_are_not_mapped_and_change_nothing() -> None:
     noise = dataclasses.replace(frames[6], depth=rng.uniform(0.5, 4.0, frames[6].depth.shape).astype(np.float32),
                                 rgb=rng.integers(0, 256, frames[6].rgb.shape, dtype=np.uint8))
     empty = dataclasses.replace(frames[6], depth=np.zeros_like(frames[6].depth))
-    for bad in (noise, empty):
+    T_jump = frames[6].T_wc.copy()  # the view from 1 m beside the true camera (towards the room centre)
+    T_jump[:3, 3] += np.array([-0.3, -1.0, 0.0]) * (1.0 / np.linalg.norm([-0.3, -1.0, 0.0]))
+    view = room.render_view(frames[6].K, T_jump, frames[6].width, frames[6].height)
+    jump = dataclasses.replace(frames[6], rgb=view.rgb, depth=view.depth)
+    for bad in (noise, empty, jump):
         before = mapper.map.stats()
         n_traj = len(mapper.trajectory)
         info = mapper.step(bad)
@@ -49,7 +53,7 @@ def test_lost_frames_are_not_mapped_and_change_nothing() -> None:
         after = mapper.map.stats()
         assert after["gaussians"] == before["gaussians"] and after["tsdf_blocks"] == before["tsdf_blocks"]
         assert after["frames"] == before["frames"] and len(mapper.trajectory) == n_traj
-    assert mapper.lost_frames == 2 and sum(mapper.lost_reasons.values()) == 2
+    assert mapper.lost_frames == 3 and sum(mapper.lost_reasons.values()) == 3
     info = mapper.step(frames[6])  # resumes
     assert not info.lost
     gt = np.linalg.inv(frames[0].T_wc) @ frames[6].T_wc
@@ -57,7 +61,7 @@ def test_lost_frames_are_not_mapped_and_change_nothing() -> None:
     state = mapper.state()  # the trajectory and the loss counts survive a checkpoint
     other = _small_mapper(keyframe_every=3)
     other.load_state(state)
-    assert len(other.trajectory) == 7 and other.lost_frames == 2
+    assert len(other.trajectory) == 7 and other.lost_frames == 3
 
 
 def test_dataset_poses_still_mapped_as_given() -> None:

@@ -7,7 +7,9 @@ Per frame (like kiss-icp's ``register_frame``, in named steps):
 3. register the frame to that model view with Open3D's multi-scale RGB-D odometry
    (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``; point-to-plane or hybrid photometric + geometric),
    source = the new frame, target = the model view, so the estimated source-to-target transform ``T`` gives
-   ``T_wc = T_wc_predicted @ T``;
+   ``T_wc = T_wc_predicted @ T``; before it, the frame is registered to the last good frame (point-to-plane, then
+   hybrid for the directions point-to-plane leaves weak, e.g. the slide along a wall-and-floor corner), and the
+   model correction is kept only in the directions the model view constrains (:func:`constrained_part`);
 4. check the result against the model (inlier fraction, residual, size of the correction) and report a lost
    frame with its reason instead of a pose when a check fails;
 5. after repeated losses, try again from the poses of older keyframes (relocalisation against the model).

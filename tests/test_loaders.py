@@ -496,8 +496,8 @@ def test_empty_folder_is_not_a_dataset(tmp_path: Path) -> None:
 
 
 def test_registry_formats_and_errors(tmp_path: Path) -> None:
-    assert FORMATS == ("synthetic", "replica", "scannet", "tum", "7scenes")
-    with pytest.raises(DatasetError, match="unknown dataset format 'kitti'.*synthetic, replica, scannet, tum, 7scenes"):
+    assert FORMATS == ("synthetic", "replica", "scannet", "tum", "7scenes", "folder")  # folder: unposed RGB-D
+    with pytest.raises(DatasetError, match="unknown dataset format .kitti.*scannet, tum, 7scenes, folder"):
         open_source(tmp_path, "kitti")
     missing = tmp_path / "nope"
     with pytest.raises(DatasetError, match=rf"{missing}: dataset root folder not found"):

@@ -16,10 +16,7 @@ afterwards the quartiles were -0.3 / +0.7 cm.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import threading
-from collections.abc import Iterator
 
 import numpy as np
 import open3d as o3d
@@ -151,26 +148,6 @@ class _DenseTSDF:
         return np.where(observed, val.astype(np.float64) * self.trunc, self.trunc), observed
 
 
-_THREADS_LOCK = threading.Lock()
-
-
-@contextlib.contextmanager
-def _one_thread() -> Iterator[None]:
-    """Open3D limited to one thread for the duration (process-wide, restored after).
-
-    Open3D 0.20's ``VoxelBlockGrid.ray_cast`` was seen to spin without end in its range-map estimate after the
-    "Could not generate full range map" reallocation when run multi-threaded on a loaded 2-core machine (the
-    tracking CLI tests, docs/decisions.md "Tracking"); single-threaded the same calls finish.
-    """
-    with _THREADS_LOCK:
-        prev = int(o3d.utility.get_max_threads())
-        o3d.utility.set_max_threads(1)
-        try:
-            yield
-        finally:
-            o3d.utility.set_max_threads(prev)
-
-
 def _refine_depth(tsdf: TSDFVolume, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray,
                   config: RaycastConfig) -> np.ndarray:
     """Move Open3D's hits onto the trilinear TSDF zero crossing along each ray (secant method).
@@ -245,14 +222,13 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
     K_o3d[1, 2] -= 0.5
     intr = o3c.Tensor(K_o3d)
     extr = o3c.Tensor(np.linalg.inv(np.asarray(T_wc, np.float64)))
-    with _one_thread():
+    r = g.ray_cast(keys, intr, extr, W, H, attrs, 1.0, c.depth_min, c.depth_max, wt, trunc_mult, 8)
+    depth = np.ascontiguousarray(r["depth"].cpu().numpy().reshape(H, W), dtype=np.float32)
+    if float((depth > 0).mean()) < c.retry_below:
+        # Open3D sizes its range-map buffer from the previous call: a call that needs more leaves parts of the
+        # image without a range (no hits there) and grows the buffer for the next one, so cast again
         r = g.ray_cast(keys, intr, extr, W, H, attrs, 1.0, c.depth_min, c.depth_max, wt, trunc_mult, 8)
         depth = np.ascontiguousarray(r["depth"].cpu().numpy().reshape(H, W), dtype=np.float32)
-        if float((depth > 0).mean()) < c.retry_below:
-            # Open3D sizes its range-map buffer from the previous call: a call that needs more leaves parts of the
-            # image without a range (no hits there) and grows the buffer for the next one, so cast again
-            r = g.ray_cast(keys, intr, extr, W, H, attrs, 1.0, c.depth_min, c.depth_max, wt, trunc_mult, 8)
-            depth = np.ascontiguousarray(r["depth"].cpu().numpy().reshape(H, W), dtype=np.float32)
     if c.refine_steps > 0:
         depth = _refine_depth(tsdf, depth, K_o3d, np.asarray(T_wc, np.float64), c)
     valid = depth > 0

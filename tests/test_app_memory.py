@@ -51,6 +51,9 @@ def test_the_mapper_thread_trims_after_keyframes() -> None:
     ctl = MappingController(lambda: src, lambda: Mapper(MapperConfig(keyframe_every=2, iters_new=1, iters_window=0)))
     ctl.memory = MemoryReleaser(AllocatorConfig(trim_interval_s=0.0))
     ctl.start()
-    st = ctl.wait_for(lambda s: s.state in ("done", "error"), 300)
+    try:
+        st = ctl.wait_for(lambda s: s.state in ("done", "error"), 300)
+    finally:
+        ctl.stop()  # a controller left running keeps its map alive at exit (Open3D then reports leaks, exit 1)
     assert st.state == "done" and st.keyframes >= 3
     assert ctl.memory.trims == st.keyframes

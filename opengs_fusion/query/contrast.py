@@ -29,6 +29,8 @@ import re
 
 import numpy as np
 
+from opengs_fusion.query.clustering import dbscan_clusters
+
 PREPOSITIONS: frozenset[str] = frozenset(
     "on in at by near under over above below beside behind next against to for with of from between inside "
     "beneath along across around onto into upon".split())
@@ -117,8 +119,6 @@ def surface_split(indices: np.ndarray, claimed: np.ndarray, means: np.ndarray, e
         indices: int64 [n] the object's Gaussian rows. claimed: bool [N] per Gaussian (:func:`claimed_gaussians`).
         means: float [N, 3] Gaussian centres, world metres. eps: DBSCAN radius, metres. min_samples: DBSCAN.
     """
-    from opengs_fusion.query.clustering import dbscan_clusters
-
     c = claimed[indices]
     if indices.size == 0 or c.mean() < config.surface_fraction:
         return None

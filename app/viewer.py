@@ -186,6 +186,20 @@ class ViewerApp:
                 self._editor = None if hm is None else SceneEditor(hm)
             return self._editor
 
+    def wait_shown(self, timeout_s: float = 30.0) -> bool:
+        """Wait until the scene shows the current map at its current version (the update thread has run a tick
+        since the last write); False on timeout. Objects put into the registry before then would be cleared by
+        that tick when it sees the map for the first time."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            hm = self.current_map()
+            if hm is not None and self.controller.is_current(self._shown_map) \
+                    and self._map_version == hm.stats()["version"]:
+                return True
+            self._wake.set()
+            time.sleep(0.02)
+        return False
+
     def request_update(self) -> None:
         """Ask the update thread to stream now (after an edit), without waiting for the next period."""
         self._map_version = -1
@@ -347,10 +361,12 @@ class ViewerApp:
         mapped = live.mapped_since(self._latency_cursor) if live is not None else None  # before the snapshot
         st = self.controller.status()
         if not self.controller.is_current(self._shown_map):
+            restarted = self._shown_map is not None  # the first map replaces nothing: its objects are kept
             self._shown_map = self.current_map()
             self._map_version = -1
-            self.objects.clear()
-            self.query.clear()
+            if restarted:
+                self.objects.clear()
+                self.query.clear()
             self.streamer.clear()
         hm = self.current_map()
         if hm is not None:

@@ -198,9 +198,7 @@ def mapped_app():
     app = ViewerApp(ctl, ext.text_encoder, ViewerConfig(port=0, update_hz=5.0)).start()
     try:
         ctl.wait_for(lambda s: s.state == "done", 300)
-        deadline = time.monotonic() + 20
-        while app._map_version != ctl.hybrid_map.stats()["version"] and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert app.wait_shown(60), "the viewer never showed the mapped room"
         yield app
     finally:
         app.stop()

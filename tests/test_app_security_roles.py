@@ -132,6 +132,7 @@ def viewer():
     vcfg = ViewerConfig(port=0, update_hz=2.0, access=AccessConfig(token=VIEWER, editor_token=EDITOR))
     app = ViewerApp(ctl, ext.text_encoder, vcfg).start()
     ctl.wait_for(lambda s: s.state == "done", 300)
+    assert app.wait_shown(60), "the viewer never showed the mapped room"  # else its first tick clears the object
     g = ctl.hybrid_map.snapshot(semantics=False, keyframes=False).gaussians
     obj = QueryObject(id=0, query="thing", gaussian_ids=g.ids[:40], voxel_ids=np.unique(g.voxel_ids[:40]),
                       box=fit_oriented_box(g.means[:40]), score=1.0, threshold=0.5, threshold_source="fixed")

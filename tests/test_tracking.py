@@ -51,12 +51,13 @@ class _Run:
         return r
 
 
-def _screw_frames(room: SyntheticSource, n: int, step_m: float = 0.015, step_deg: float = 0.6) -> list[Frame]:
-    """Views of the room along a known rigid motion: frame 0's camera moved by the same screw every frame
+def _screw_frames(room: SyntheticSource, n: int, step_m: float = 0.015, step_deg: float = 0.6,
+                  start: int = 0) -> list[Frame]:
+    """Views of the room along a known rigid motion: frame ``start``'s camera moved by the same screw every frame
     (``step_m`` along its x and z axes, ``step_deg`` about its y axis), rendered without noise."""
     from scipy.spatial.transform import Rotation
 
-    f0 = room.frame(0)
+    f0 = room.frame(start)
     D = np.eye(4)
     D[:3, :3] = Rotation.from_euler("y", step_deg, degrees=True).as_matrix()
     D[:3, 3] = np.array([1.0, 0.0, 1.0]) * step_m / np.sqrt(2)
@@ -79,9 +80,13 @@ GEOMETRY_ONLY = TrackerConfig(frame_refine_iterations=(), constrained_ratio=0.0)
         "Open3D's hybrid odometry is biased on the synthetic room (0.5-0.7 cm off a noise-free 1.5 cm step from "
         "the true pose, point-to-plane 0.04 cm), and the default tracker takes the weak directions from it"))),
 ])
-def test_known_rigid_motion_is_recovered(room: SyntheticSource, config: TrackerConfig) -> None:
+@pytest.mark.parametrize("start", [30, 90, 150])
+def test_known_rigid_motion_is_recovered(room: SyntheticSource, config: TrackerConfig, start: int) -> None:
+    """Ten frames of a known screw from three of the room's views. (Frame 0's view, mostly one wall, constrains the
+    motion along it weakly: there the model-based frames slid 1.5-2.8 cm with either ray-cast, docs/decisions.md
+    "Tracking"; the views used here see floor, furniture and two walls.)"""
     run = _Run(config)
-    frames = _screw_frames(room, 6)
+    frames = _screw_frames(room, 10, start=start)
     results = [run.step(f) for f in frames]
     assert [r.reason for r in results[:2]] == ["init", "tracked"]
     assert all(r.ok for r in results)
@@ -91,7 +96,7 @@ def test_known_rigid_motion_is_recovered(room: SyntheticSource, config: TrackerC
         assert rotation_deg(gt[:3, :3].T @ r.T_wc[:3, :3]) < 1.0  # sub-degree
     # the camera really moved: a tracker that returned the first pose would fail the checks above
     moved = _relative(frames[0].T_wc, frames[-1].T_wc)
-    assert np.linalg.norm(moved[:3, 3]) > 0.07 and rotation_deg(moved[:3, :3]) > 2.9
+    assert np.linalg.norm(moved[:3, 3]) > 0.13 and rotation_deg(moved[:3, :3]) > 5.3
 
 
 def test_default_trajectory_is_tracked(room: SyntheticSource) -> None:
@@ -183,6 +188,25 @@ def test_raycast_depth_matches_the_surface(room: SyntheticSource) -> None:
     assert np.all(np.isfinite(n)) and (n > 0.5).mean() > 0.95 and np.allclose(n[n > 0.5], 1.0, atol=1e-3)
     empty = raycast_tsdf(TSDFVolume(TSDFConfig()), f.K, f.T_wc, f.width, f.height)
     assert empty.valid_fraction == 0.0
+
+
+def test_raycast_returns_the_whole_view(room: SyntheticSource) -> None:
+    """Every part of the image that sees a fused surface gets a depth (Open3D's ray-cast left block-shaped parts of
+    the view empty whenever its range-map buffer grew, 71 % of the pixels here), and the depth agrees with a
+    rendering of the room at that pose; a thin surface is not stepped over."""
+    frames = _screw_frames(room, 6)
+    tsdf = TSDFVolume(TSDFConfig())
+    for f in frames[:5]:
+        tsdf.integrate(f.depth, f.K, _relative(frames[0].T_wc, f.T_wc), f.rgb)
+    f = frames[5]
+    K = f.K.copy()
+    K[:2] /= 2
+    view = raycast_tsdf(tsdf, K, _relative(frames[0].T_wc, f.T_wc), 160, 120)
+    truth = room.render_view(K, f.T_wc, 160, 120).depth
+    assert view.valid_fraction > 0.8
+    ok = (view.depth > 0) & (truth > 0)
+    err = np.abs(view.depth[ok] - truth[ok])
+    assert np.median(err) < 0.002 and (err < 0.01).mean() > 0.95 and (err > 0.03).mean() < 0.01
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -30,14 +29,7 @@ SEVEN = next((p / "shared/data/7scenes_redkitchen" for p in (_REPO.parent, _REPO
 def _small_mapper(**kw: object) -> Mapper:
     return Mapper(MapperConfig(iters_new=2, iters_window=2, poses="track", **kw))  # type: ignore[arg-type]
 
-RAYCAST_HANG = pytest.mark.skipif(
-    os.environ.get("OPENGS_RUN_RAYCAST_HANG_TESTS") != "1",
-    reason="Open3D 0.20 VoxelBlockGrid.ray_cast can spin without end on a growing map (seen in these tests, multi- "
-           "and single-threaded; docs/decisions.md 'Tracking', issue 16 open): set OPENGS_RUN_RAYCAST_HANG_TESTS=1 "
-           "to run them")
 
-
-@RAYCAST_HANG
 def test_lost_frames_are_not_mapped_and_change_nothing() -> None:
     room = SyntheticSource(SyntheticConfig(num_frames=300, width=160, height=120))
     mapper = _small_mapper(keyframe_every=3)
@@ -90,7 +82,6 @@ def _seven_without_poses(dst: Path, n: int) -> Path:
     return dst
 
 
-@RAYCAST_HANG
 @pytest.mark.skipif(not SEVEN.is_dir(), reason="7-Scenes sample not present")
 def test_map_track_on_7scenes_without_pose_files(tmp_path: Path, capsys) -> None:
     data = _seven_without_poses(tmp_path / "seq", 20)
@@ -130,7 +121,6 @@ def _write_folder(root: Path, n: int) -> SyntheticSource:
     return room
 
 
-@RAYCAST_HANG
 def test_unposed_folder_source_and_map(tmp_path: Path) -> None:
     room = _write_folder(tmp_path / "rec", 6)
     src = RGBDFolderSource(tmp_path / "rec", SourceOptions(max_frames=4))
@@ -167,7 +157,6 @@ def test_eval_traj_reports_bad_files_in_one_line(tmp_path: Path, capsys) -> None
     assert err.count("\n") == 0 and "a.txt:1" in err
 
 
-@RAYCAST_HANG
 def test_viewer_controller_reports_tracking_and_lost_frames() -> None:
     from app.mapping_thread import MappingController
     from app.sources import SourceSpec, source_factory

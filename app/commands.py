@@ -87,8 +87,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     from app.live import add_ingest_arguments
 
     p.add_argument("--data", type=Path, default=None, help="dataset folder (or --ingest)")
-    p.add_argument("--format", dest="fmt", default=None, help="dataset format of --data (synthetic, replica, "
-                   "scannet, tum, 7scenes, folder)")
+    from opengs_fusion.datasets.registry import FORMATS
+
+    p.add_argument("--format", dest="fmt", default=None, help=f"dataset format of --data ({', '.join(FORMATS)})")
     p.add_argument("--resume", default=None, metavar="MAP", help="continue mapping into a saved map (a map --out "
                    "folder or checkpoint); with --data the frames it has seen are skipped")
     p.add_argument("--semantics", default=None, choices=SEMANTICS,
@@ -99,9 +100,10 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
     p.add_argument("--resize", default=None, help="resize frames to WxH (as map --resize; e.g. 320x240 for "
                    "640x480 data at a usable rate in the viewer)")
-    from opengs_fusion.commands.map import add_poses_argument
+    from opengs_fusion.commands.map import add_format_arguments, add_poses_argument
 
     add_poses_argument(p)
+    add_format_arguments(p)
     add_ingest_arguments(p)
     _add_common(p)
 
@@ -316,7 +318,7 @@ def serve_until_stopped(app, saver, exit_after_mapping: bool = False,  # type: i
 def run_serve(args: argparse.Namespace) -> int:
     from app.sources import SourceSpec
     from opengs_fusion.commands.common import parse_size
-    from opengs_fusion.commands.map import resolve_poses
+    from opengs_fusion.commands.map import format_kwargs, resolve_poses
 
     if args.stride < 1:
         raise ValueError("--stride must be >= 1")
@@ -332,9 +334,11 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.data is None or args.fmt is None:
         raise ValueError("serve needs --data DIR --format F (or --ingest for live input)")
     resize = None if args.resize is None else parse_size(args.resize, "--resize")
-    args.resolved_poses = resolve_poses(argparse.Namespace(poses=args.poses, data=args.data, format=args.fmt))
+    as_map = argparse.Namespace(**{**vars(args), "format": args.fmt})  # the map command's flag names
+    args.resolved_poses = resolve_poses(as_map)
     spec = SourceSpec(data=args.data, fmt=args.fmt, options=SourceOptions(
-        stride=args.stride, max_frames=args.max_frames, resize=resize, poses=args.resolved_poses == "dataset"))
+        stride=args.stride, max_frames=args.max_frames, resize=resize, poses=args.resolved_poses == "dataset"),
+        format_args=format_kwargs(as_map))
     return _run(args, spec, args.semantics or "oracle", args.clip_dir, args.sam_dir)
 
 

@@ -21,12 +21,15 @@ class SourceSpec:
         fmt: dataset format (``opengs_fusion.datasets.registry.FORMATS``); ignored when ``data`` is None.
         options: shared loader options (stride, max_frames, resize).
         synthetic: keyword arguments of ``SyntheticConfig`` for the in-memory room (e.g. width, height, num_frames).
+        format_args: the format's own keywords of ``open_source`` (a bag's topics, an ``.r3d``'s confidence, ...:
+            ``opengs_fusion.commands.map.format_kwargs``).
     """
 
     data: Path | None = None
     fmt: str = "synthetic"
     options: SourceOptions = dataclasses.field(default_factory=SourceOptions)
     synthetic: dict = dataclasses.field(default_factory=dict)
+    format_args: dict = dataclasses.field(default_factory=dict)
 
 
 def open_frames(spec: SourceSpec) -> FrameSource:
@@ -37,7 +40,7 @@ def open_frames(spec: SourceSpec) -> FrameSource:
         return SyntheticSource(SyntheticConfig(**spec.synthetic), spec.options)
     from opengs_fusion.datasets.registry import open_source
 
-    return open_source(spec.data, spec.fmt, spec.options)
+    return open_source(spec.data, spec.fmt, spec.options, **spec.format_args)
 
 
 def source_factory(spec: SourceSpec) -> Callable[[], FrameSource]:

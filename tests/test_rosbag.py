@@ -212,6 +212,29 @@ def test_map_a_ros_bag_end_to_end(tmp_path: Path, capsys) -> None:
     assert err.startswith("error: ") and "depth topic '/x' not in the bag" in err and "\n" not in err
 
 
+def test_serve_takes_the_recording_flags(tmp_path: Path, capsys) -> None:
+    """``serve`` opens a bag with the same topic flags as ``map``: without --color-topic a two-camera bag is a
+    one-line error naming the flag, with it the viewer maps the chosen camera's frames; a flag of another format is
+    refused by name."""
+    m = _Msgs(False)
+    second = [("/cam2/image", T0 + i / 30.0, m.image(T0 + i / 30.0, f.rgb, "rgb8")) for i, f in enumerate(FRAMES)]
+    path = _write_custom(tmp_path / "two.bag", second, BagSpec())
+    base = ["serve", "--data", str(path), "--format", "rosbag", "--port", "0", "--host", "127.0.0.1",
+            "--semantics", "none", "--exit-after-mapping", "--export-dir", str(tmp_path / "exp")]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "choose one with --color-topic" in err
+    assert main([*base, "--min-confidence", "1"]) == 2
+    assert "--min-confidence is not used by --format rosbag" in capsys.readouterr().err
+    assert main([*base, "--color-topic", "/cam2/image"]) == 0
+    ck = tmp_path / "exp" / "map.ckpt"
+    assert ck.is_file()
+    from opengs_fusion.commands.common import load_map
+
+    _, loaded = load_map(ck)
+    assert loaded.hmap.stats()["frames"] == len(FRAMES)
+
+
 def test_every_supported_encoding_decodes() -> None:
     import io
 

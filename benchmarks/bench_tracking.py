@@ -106,13 +106,19 @@ def frame_to_frame(frames: list[Frame]) -> float:
     return round(100 * e.ate_rmse_m, 2)
 
 
-def run(frames: list[Frame], fmt: str) -> dict:
+def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline: bool = True) -> dict:
     config = MapperConfig.for_format(fmt)
+    if photometric is not None:
+        tracker = dataclasses.replace(config.tracker, photometric=dataclasses.replace(
+            config.tracker.photometric, iterations=photometric))
+        config = dataclasses.replace(config, tracker=tracker)
     out = {"tracker": dataclasses.asdict(config.tracker)}
     out.update(map_tracked(frames, config))
+    out["frames"] = len(frames)
+    if not baseline:
+        return out
     out.update(map_dataset(frames, config))
     out["baseline_ate_rmse_cm"] = frame_to_frame(frames)
-    out["frames"] = len(frames)
     out["psnr_gap_db"] = round(out["psnr_dataset"] - out["psnr_tracked"], 2)
     out["fps_ratio"] = round(out["fps_tracked"] / out["fps_dataset"], 3)
     return out
@@ -133,6 +139,11 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--quick", action="store_true", help="60 frames per sequence (a before/after check)")
     ap.add_argument("--only", choices=("7scenes", "synthetic"), default=None)
+    ap.add_argument("--photometric", type=int, default=None, metavar="N",
+                    help="photometric refinement steps per frame (TrackerConfig.photometric.iterations; default: "
+                         "the format's config, off)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the dataset-pose mapping run and the "
+                    "frame-to-frame baseline (a tracker variant against an earlier full run)")
     args = ap.parse_args()
     if args.quick:
         args.frames = 60
@@ -146,7 +157,7 @@ def main() -> int:
             from opengs_fusion.datasets.sevenscenes import SevenScenesSource
 
             seven = list(SevenScenesSource(SEVEN, SourceOptions(max_frames=args.frames, resize=(320, 240))))
-            res["7scenes"] = run(seven, "7scenes")
+            res["7scenes"] = run(seven, "7scenes", args.photometric, not args.no_baseline)
             del seven
         else:
             res["7scenes"] = f"skipped: {SEVEN} not present"
@@ -154,7 +165,7 @@ def main() -> int:
         # the trajectory is always the 300-frame one (fewer frames would mean larger steps); --frames cuts it
         syn_cfg = SyntheticConfig(num_frames=300, width=320, height=240, depth_noise=True)
         syn = list(SyntheticSource(syn_cfg, SourceOptions(max_frames=args.frames)))
-        res["synthetic"] = run(syn, "synthetic")
+        res["synthetic"] = run(syn, "synthetic", args.photometric, not args.no_baseline)
         del syn
     res["loadavg_end"] = os.getloadavg()[0]  # the machine is shared: timings scale with the load
     res["peak_rss_mb"] = round(peak_rss_mb(), 1)

@@ -306,7 +306,18 @@ class Mapper:
             self.tracker = Tracker(self.config.tracker)
             if self.trajectory:  # resumed from a checkpoint: go on from the last mapped pose
                 self.tracker.resume(self.trajectory[-1][1])
-        return self.tracker.track(frame, self.map.raycast)
+        photo = self.config.tracker.photometric
+        refine = self._refine_photometric if photo.iterations > 0 and len(self.map.gaussians) > 0 else None
+        return self.tracker.track(frame, self.map.raycast, refine)
+
+    def _refine_photometric(self, frame: Frame, T_wc: np.ndarray) -> np.ndarray:
+        """The tracker's photometric step: the pose refined against the map's Gaussians (a read snapshot)."""
+        from opengs_fusion.tracking.photometric import refine_pose
+
+        with self.map.read() as m:
+            g = {k: v.detach() for k, v in m.gaussians.activated().items()}
+        T, _, _ = refine_pose(g, frame.rgb, frame.depth, frame.K, T_wc, self.config.tracker.photometric)
+        return T
 
     def _is_keyframe(self, frame: Frame) -> bool:
         c = self.config

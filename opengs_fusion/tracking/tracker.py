@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from opengs_fusion.datasets.base import Frame, invert_pose
 from opengs_fusion.map.raycast import ModelView
+from opengs_fusion.tracking.photometric import PhotometricConfig
 
 _OD = o3d.t.pipelines.odometry
 
@@ -47,6 +48,12 @@ class ModelRaycast(Protocol):
     """
 
     def __call__(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView: ...
+
+
+class PoseRefiner(Protocol):
+    """A last step on a registered pose: ``(frame, T_wc float64 [4, 4] camera-to-world) -> T_wc``."""
+
+    def __call__(self, frame: Frame, T_wc: np.ndarray) -> np.ndarray: ...
 
 # reasons of a TrackResult
 INIT = "init"
@@ -129,6 +136,8 @@ class TrackerConfig:
         max_keyframes: relocalisation candidates kept (oldest dropped; assumption: 200).
         initial_pose: float64 [4, 4] camera-to-world of the first frame (None = identity; e.g. a gravity-aligned
             start when the source gives one).
+        photometric: the optional refinement against the Gaussians after a successful registration
+            (:class:`~opengs_fusion.tracking.photometric.PhotometricConfig`; off by default).
     """
 
     scale: int = 2
@@ -155,6 +164,7 @@ class TrackerConfig:
     keyframe_every: int = 10
     max_keyframes: int = 200
     initial_pose: np.ndarray | None = None
+    photometric: PhotometricConfig = dataclasses.field(default_factory=PhotometricConfig)
 
     def __post_init__(self) -> None:
         if self.scale < 1:
@@ -437,12 +447,14 @@ class Tracker:
         self._tracked = max(self._tracked, self.config.model_warmup)
 
     # ------------------------------------------------------------------------------------------------------------
-    def track(self, frame: Frame, raycast: ModelRaycast) -> TrackResult:
+    def track(self, frame: Frame, raycast: ModelRaycast, refine: PoseRefiner | None = None) -> TrackResult:
         """Estimate the pose of ``frame`` against the model (``frame.T_wc`` is ignored).
 
         Args:
             frame: the new RGB-D frame (rgb, depth, K used).
             raycast: the map's model view (see :class:`ModelRaycast`).
+            refine: a last step on a registered pose, ``refine(frame, T_wc) -> T_wc`` (the mapper's photometric
+                refinement against its Gaussians); None keeps the geometric pose.
         Returns:
             :class:`TrackResult`; the tracker's state is updated (last pose, velocity, keyframe poses, loss counts).
         """
@@ -460,7 +472,8 @@ class Tracker:
             reason = reason or reloc_reason
         if best is None:
             return self._lost(reason or LOW_FITNESS, t0)
-        return self._accept(best.T_wc, TRACKED, best.fitness, best.rmse, t0, inp)
+        T_wc = best.T_wc if refine is None else refine(frame, best.T_wc)
+        return self._accept(T_wc, TRACKED, best.fitness, best.rmse, t0, inp)
 
     # ------------------------------------------------------------------------------------------------------------
     def _prepare(self, frame: Frame) -> _Input:

@@ -82,6 +82,24 @@ class RaycastConfig:
     cell: int = 4
 
 
+def _in_view(keys: np.ndarray, block_m: float, K: np.ndarray, T_wc: np.ndarray, width: int, height: int
+             ) -> np.ndarray:
+    """bool [B]: blocks (int64 [B, 3] block coordinates, ``block_m`` metres a side) that may touch the view of a
+    camera (K float64 [3, 3] pixels, T_wc float64 [4, 4] camera-to-world): in front of it, or around it, and
+    inside the image widened by the block's radius at its depth."""
+    r = 0.5 * np.sqrt(3.0) * block_m
+    pc = ((keys + 0.5) * block_m - T_wc[:3, 3]) @ T_wc[:3, :3]  # block centres, camera frame
+    z = pc[:, 2]
+    zc = np.maximum(z, 1e-6)
+    xn, yn = pc[:, 0] / zc, pc[:, 1] / zc
+    u, v = K[0, 0] * xn + K[0, 2], K[1, 1] * yn + K[1, 2]
+    # a point of the block (within r of its centre, depth >= z - r) projects within this of the centre's projection
+    near_z = np.maximum(z - r, 1e-6)
+    mu, mv = K[0, 0] * r * (1 + np.abs(xn)) / near_z, K[1, 1] * r * (1 + np.abs(yn)) / near_z
+    inside = (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv)
+    return (z > -r) & (inside | (z < 2 * r))  # a block at the camera can cover any pixel
+
+
 class _DenseTSDF:
     """Trilinear TSDF (metres) and colour reads from a dense copy of the blocks around the camera.
 
@@ -95,7 +113,8 @@ class _DenseTSDF:
     """
 
     def __init__(self, tsdf: TSDFVolume, center: np.ndarray, radius: float, min_weight: float = 1e-6,
-                 color: bool = False, cell: int = 4) -> None:
+                 color: bool = False, cell: int = 4,
+                 view: tuple[np.ndarray, np.ndarray, int, int] | None = None) -> None:
         c = tsdf.config
         res = c.block_resolution
         hm = tsdf.grid.hashmap()
@@ -103,6 +122,8 @@ class _DenseTSDF:
         keys = hm.key_tensor()[o3c.Tensor(active)].cpu().numpy().astype(np.int64).reshape(-1, 3)
         block_m = res * c.voxel_size
         near = np.abs((keys + 0.5) * block_m - center).max(1) <= radius + block_m
+        if view is not None:
+            near &= _in_view(keys, block_m, *view)
         keys, active = keys[near], active[near]
         self.voxel = c.voxel_size
         self.trunc = c.truncation
@@ -214,7 +235,7 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
     T_wc = np.asarray(T_wc, np.float64)
     o = T_wc[:3, 3]
     wt = min(c.weight_threshold, float(tsdf.frames_integrated))
-    dense = _DenseTSDF(tsdf, o, c.depth_max, min_weight=wt, color=True, cell=c.cell)
+    dense = _DenseTSDF(tsdf, o, c.depth_max, min_weight=wt, color=True, cell=c.cell, view=(K, T_wc, W, H))
     if dense.empty:
         return empty
     v, u = np.divmod(np.arange(H * W), W)

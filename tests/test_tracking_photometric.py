@@ -16,7 +16,8 @@ from opengs_fusion.tracking.tracker import TrackerConfig
 
 def _errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     E = np.linalg.inv(truth) @ T
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())))
+    angle = np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(angle))
 
 
 @pytest.fixture(scope="module")

@@ -101,15 +101,15 @@ def _in_view(keys: np.ndarray, block_m: float, K: np.ndarray, T_wc: np.ndarray, 
 
 
 class _DenseTSDF:
-    """Trilinear TSDF (metres) and colour reads from a dense copy of the blocks around the camera.
+    """A dense copy of the blocks in view (TSDF, observed flags, colour) and trilinear TSDF reads from it.
 
     The active blocks within ``radius`` of the camera centre are scattered into a dense voxel array over their
     bounding box once per ray-cast; a read is then eight gathers with computed indices and no hashing (trilinear,
     renormalised over the observed corners like :meth:`TSDFVolume.lookup` with ``interpolate=True``; a corner is
     observed with weight >= ``min_weight``). Voxel centres are at integer multiples of the voxel size.
     Assumption: room-scale scenes (a 6 x 5 x 2.5 m room at 5 cm voxels is 0.3 M voxels, 1.2 MB a channel). The
-    scatter and the march are numba kernels (:mod:`~opengs_fusion.map.raymarch`); the reads here (colour and
-    normals at the hits) are plain numpy.
+    scatter and the march (with the colour at the hits) are numba kernels (:mod:`~opengs_fusion.map.raymarch`);
+    the reads here (for normals at the hits) are plain numpy.
     """
 
     def __init__(self, tsdf: TSDFVolume, center: np.ndarray, radius: float, min_weight: float = 1e-6,
@@ -180,16 +180,6 @@ class _DenseTSDF:
         val = acc / np.maximum(den, 1e-6)
         return np.where(observed, val.astype(np.float64) * self.trunc, self.trunc), observed
 
-    def color(self, p: np.ndarray) -> np.ndarray:
-        """Fused RGB in [0, 1] at points ``p`` float64 [P, 3]: float32 [P, 3] (0 where unobserved or no colour)."""
-        P = p.shape[0]
-        if self.empty or P == 0 or self.color_obs is None:
-            return np.zeros((P, 3), np.float32)
-        base, fr, inside = self._corners(p)
-        *rgb, den = self._gather(base, fr, [self.color_obs[0], self.color_obs[1], self.color_obs[2], self.obs])
-        ok = inside & (den > 1e-3)
-        out = np.stack(rgb, 1) / np.maximum(den, 1e-6)[:, None]
-        return np.where(ok[:, None], out, 0.0).astype(np.float32)
 
 
 def _normals(dense: _DenseTSDF, p: np.ndarray, R_wc: np.ndarray) -> np.ndarray:
@@ -242,15 +232,14 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
     d_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)
     d = d_cam @ T_wc[:3, :3].T  # world direction per metre of z-depth
     L = np.linalg.norm(d, axis=1)
-    t = march_rays(dense.tsdf_obs, dense.obs, dense.dims, dense.cell_kind, dense.block_kind, dense.cell, dense.res,
-                   dense.origin, dense.voxel, dense.trunc, o, d, L, c.depth_min, c.depth_max, c.max_steps,
-                   c.refine_steps, c.max_residual, c.max_shift, c.min_coverage)
+    t, rgb = march_rays(dense.tsdf_obs, dense.obs, dense.dims, dense.cell_kind, dense.block_kind, dense.cell,
+                        dense.res, dense.origin, dense.voxel, dense.trunc, o, d, L, c.depth_min, c.depth_max,
+                        c.max_steps, c.refine_steps, c.max_residual, c.max_shift, c.min_coverage, dense.color_obs)
     hit = np.flatnonzero(t > 0)
     depth = np.zeros(H * W, np.float32)
     depth[hit] = t[hit]
+    color = rgb if rgb is not None else np.zeros((H * W, 3), np.float32)
     p = o + t[hit, None] * d[hit]
-    color = np.zeros((H * W, 3), np.float32)
-    color[hit] = dense.color(p)
     normal = None
     if normals:
         normal = np.zeros((H * W, 3), np.float32)

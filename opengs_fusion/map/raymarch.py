@@ -7,16 +7,23 @@ surface band is left in one step; inside a band the step is the TSDF value, at l
 truncation (the negative band behind a surface is a truncation thick, so none is stepped over). The Python API is
 :func:`march_rays`, its arrays come from :func:`scatter_blocks`.
 
-The first call in a process compiles the kernel (about 2-4 s); ``cache=True`` keeps the machine code next to this
-file (in ``__pycache__``) for later processes.
+The rays are shared among numba's threads (``NUMBA_NUM_THREADS``, default: every core; its OpenMP layer, which may
+be called from several Python threads at once). The first call in a process compiles the kernels (a few seconds);
+``cache=True`` keeps the machine code next to this file (in ``__pycache__``) for later processes.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
+
+if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    # OpenMP first: numba tries TBB first and warns when it finds an older TBB than it needs (one ships with other
+    # packages in the same environment), then falls back to OpenMP anyway
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", inline="always")
@@ -41,6 +48,31 @@ def _phi(tsdf_obs: np.ndarray, obs: np.ndarray, X: int, Y: int, Z: int, ux: floa
     if den <= 1e-3:
         return trunc, 0.0
     return acc / den * trunc, den
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", inline="always")
+def _color_at(color: np.ndarray, obs: np.ndarray, X: int, Y: int, Z: int, ux: float, uy: float, uz: float,
+              out: np.ndarray) -> None:
+    """Trilinear colour over the observed corners at voxel coordinates u into ``out`` [3] (0 if unobserved)."""
+    x0, y0, z0 = int(math.floor(ux)), int(math.floor(uy)), int(math.floor(uz))
+    out[0] = out[1] = out[2] = 0.0
+    if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= X - 1 or y0 >= Y - 1 or z0 >= Z - 1:
+        return
+    fx, fy, fz = ux - x0, uy - y0, uz - z0
+    den = 0.0
+    for i in range(2):
+        wx = fx if i else 1.0 - fx
+        for j in range(2):
+            wxy = wx * (fy if j else 1.0 - fy)
+            for k in range(2):
+                idx = ((x0 + i) * Y + y0 + j) * Z + z0 + k
+                w = wxy * (fz if k else 1.0 - fz) * obs[idx]
+                den += w
+                for ch in range(3):
+                    out[ch] += w * color[ch, idx]
+    if den > 1e-3:
+        for ch in range(3):
+            out[ch] /= den
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", inline="always")
@@ -70,18 +102,18 @@ def _log2(n: int) -> int:
     return k
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
+@numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", parallel=True)
 def _march_kernel(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kind: np.ndarray,
                   block_kind: np.ndarray, cell: int, res: int, origin: np.ndarray, voxel: float, trunc: float,
                   o: np.ndarray, d: np.ndarray, L: np.ndarray, t_start: float, t_stop: float, max_steps: int,
                   refine_steps: int, max_residual: float, max_shift: float, min_coverage: float,
-                  out: np.ndarray) -> None:
+                  color: np.ndarray, out: np.ndarray, out_color: np.ndarray) -> None:
     X, Y, Z = dims[0], dims[1], dims[2]
     res_shift, cell_shift = _log2(res), _log2(cell)
     CX, CY, CZ = cell_kind.shape
     BX, BY, BZ = block_kind.shape
     half = 0.5 * voxel
-    for r in range(d.shape[0]):
+    for r in numba.prange(d.shape[0]):  # rays are independent: one per thread at a time
         out[r] = 0.0
         # voxel-space origin and direction (per metre of z-depth)
         ox, oy, oz = o[0] / voxel - origin[0], o[1] / voxel - origin[1], o[2] / voxel - origin[2]
@@ -158,13 +190,16 @@ def _march_kernel(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_
                 continue
             hit = tb
         out[r] = hit
+        if color.shape[1] > 0:
+            _color_at(color, obs, X, Y, Z, ox + hit * dx, oy + hit * dy, oz + hit * dz, out_color[r])
 
 
 def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kind: np.ndarray,
                block_kind: np.ndarray, cell: int, res: int, origin: np.ndarray, voxel: float, trunc: float,
                o: np.ndarray, d: np.ndarray, L: np.ndarray, depth_min: float, depth_max: float, max_steps: int,
-               refine_steps: int, max_residual: float, max_shift: float, min_coverage: float) -> np.ndarray:
-    """z-depth of the first surface along each ray ``o + t d``.
+               refine_steps: int, max_residual: float, max_shift: float, min_coverage: float,
+               color: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """z-depth (and fused colour) of the first surface along each ray ``o + t d``.
 
     Args:
         tsdf_obs: float32 [X*Y*Z] normalised TSDF times the observed flag, C order over (x, y, z).
@@ -175,20 +210,25 @@ def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kin
         voxel, trunc: metres. o: float64 [3] camera centre, world. d: float64 [P, 3] world direction per metre
             of z-depth. L: float64 [P] ``|d|``. depth_min, depth_max: search range, z-depth metres.
         max_steps, refine_steps, max_residual, max_shift, min_coverage: as ``RaycastConfig``.
+        color: float32 [3, X*Y*Z] fused colour times the observed flag, or None.
     Returns:
-        float64 [P] z-depth in metres, 0 where no surface was found.
+        (float64 [P] z-depth in metres, 0 where no surface was found; float32 [P, 3] trilinear colour at the hits,
+        0 elsewhere, or None without ``color``).
     """
     for name, n in (("res", res), ("cell", cell)):
         if n < 1 or n & (n - 1):
             raise ValueError(f"march_rays: {name} must be a power of two, got {n}")
     out = np.zeros(d.shape[0], np.float64)
+    col = np.zeros((3, 0), np.float32) if color is None else np.ascontiguousarray(color, np.float32)
+    out_color = np.zeros((d.shape[0] if color is not None else 0, 3), np.float32)
     _march_kernel(np.ascontiguousarray(tsdf_obs, np.float32), np.ascontiguousarray(obs, np.float32),
                   np.asarray(dims, np.int64), np.ascontiguousarray(cell_kind, np.int8),
                   np.ascontiguousarray(block_kind, np.int8), int(cell), int(res), np.asarray(origin, np.float64),
                   float(voxel), float(trunc), np.asarray(o, np.float64), np.ascontiguousarray(d, np.float64),
                   np.ascontiguousarray(L, np.float64), float(depth_min), float(depth_max), int(max_steps),
-                  int(refine_steps), float(max_residual), float(max_shift), float(min_coverage), out)
-    return out
+                  int(refine_steps), float(max_residual), float(max_shift), float(min_coverage), col, out,
+                  out_color)
+    return out, (out_color if color is not None else None)
 
 
 @numba.njit(cache=True, nogil=True)

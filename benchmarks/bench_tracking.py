@@ -106,6 +106,17 @@ def frame_to_frame(frames: list[Frame]) -> float:
     return round(100 * e.ate_rmse_m, 2)
 
 
+def warm_up(frame: Frame) -> None:
+    """One model view on a one-frame TSDF: numba compiles (or loads from its cache) the ray-march kernels on the
+    first call in a process, a one-off cost that is not part of any frame's tracking time."""
+    from opengs_fusion.map.raycast import raycast_tsdf
+    from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
+
+    tsdf = TSDFVolume(TSDFConfig())
+    tsdf.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
+    raycast_tsdf(tsdf, frame.K, frame.T_wc, frame.width // 2, frame.height // 2)
+
+
 def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline: bool = True) -> dict:
     config = MapperConfig.for_format(fmt)
     if photometric is not None:
@@ -113,6 +124,7 @@ def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline:
             config.tracker.photometric, iterations=photometric))
         config = dataclasses.replace(config, tracker=tracker)
     out = {"tracker": dataclasses.asdict(config.tracker)}
+    warm_up(frames[0])
     out.update(map_tracked(frames, config))
     out["frames"] = len(frames)
     if not baseline:

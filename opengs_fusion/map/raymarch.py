@@ -231,6 +231,18 @@ def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kin
     return out, (out_color if color is not None else None)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mark(vx: int, vy: int, vz: int, n: int, X: int, Y: int, Z: int, band: bool, seen: np.ndarray,
+          banded: np.ndarray) -> None:
+    """Flag the cells of ``n`` voxels a side that hold voxel (vx, vy, vz) or one of its neighbours."""
+    for ax in range(max(vx - 1, 0) // n, min(vx + 1, X - 1) // n + 1):
+        for ay in range(max(vy - 1, 0) // n, min(vy + 1, Y - 1) // n + 1):
+            for az in range(max(vz - 1, 0) // n, min(vz + 1, Z - 1) // n + 1):
+                seen[ax, ay, az] = True
+                if band:
+                    banded[ax, ay, az] = True
+
+
 @numba.njit(cache=True, nogil=True)
 def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray,
                     c_all: np.ndarray, res: int, min_weight: float, cell: int, tsdf_obs: np.ndarray,
@@ -256,18 +268,8 @@ def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_a
                             color[ch, idx] = c_all[blk, i, ch]
                     band = tv < 0.999
                     # a trilinear read reaches one voxel out: mark the cells and blocks of the neighbours
-                    for ax in range(max(vx - 1, 0) // cell, min(vx + 1, X - 1) // cell + 1):
-                        for ay in range(max(vy - 1, 0) // cell, min(vy + 1, Y - 1) // cell + 1):
-                            for az in range(max(vz - 1, 0) // cell, min(vz + 1, Z - 1) // cell + 1):
-                                cell_obs[ax, ay, az] = True
-                                if band:
-                                    cell_band[ax, ay, az] = True
-                    for ax in range(max(vx - 1, 0) // res, min(vx + 1, X - 1) // res + 1):
-                        for ay in range(max(vy - 1, 0) // res, min(vy + 1, Y - 1) // res + 1):
-                            for az in range(max(vz - 1, 0) // res, min(vz + 1, Z - 1) // res + 1):
-                                block_obs[ax, ay, az] = True
-                                if band:
-                                    block_band[ax, ay, az] = True
+                    _mark(vx, vy, vz, cell, X, Y, Z, band, cell_obs, cell_band)
+                    _mark(vx, vy, vz, res, X, Y, Z, band, block_obs, block_band)
 
 
 def scatter_blocks(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray,

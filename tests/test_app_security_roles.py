@@ -11,7 +11,9 @@ server, and the object stays in the map, while the same messages from an editor'
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 
 import msgspec
 import numpy as np
@@ -20,7 +22,7 @@ import viser
 from browser_utils import chromium_available, fast_mapper_config, node_names, wait_until
 from websockets.datastructures import Headers
 from websockets.http11 import Request
-from websockets.sync.client import connect
+from websockets.sync.client import ClientConnection, connect
 
 from app.auth import EDITOR_TOKEN_ENV, TOKEN_ENV, AccessConfig, AccessGate, resolve_tokens
 from app.mapping_thread import MappingController
@@ -171,17 +173,30 @@ def _button_uuid(client: viser.ClientHandle, label: str) -> str:
     return next(uuid for uuid, h in handles.items() if getattr(h, "label", None) == label)
 
 
-def _send_gui_click(port: int, token: str, uuid: str) -> None:
-    """A non-browser client with ``token`` that says where its camera is (viser then counts it as connected) and
-    sends a button click for ``uuid``, as a modified page could."""
-    cam = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, -3.0, 2.0), "fov": 1.0,
-           "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": (0.0, 0.0, 0.0),
-           "up_direction": (0.0, 0.0, 1.0)}
+CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, -3.0, 2.0), "fov": 1.0,
+          "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": (0.0, 0.0, 0.0),
+          "up_direction": (0.0, 0.0, 1.0)}
+
+
+@contextlib.contextmanager
+def _ws_client(port: int, token: str) -> Iterator[ClientConnection]:
+    """A non-browser client with ``token`` that says where its camera is (viser then counts it as connected)."""
     with connect(f"ws://127.0.0.1:{port}/?token={token}", subprotocols=["viser-v" + viser.__version__],
                  max_size=None, open_timeout=10) as ws:  # type: ignore[list-item]
-        ws.send(msgspec.msgpack.encode(cam))
+        ws.send(msgspec.msgpack.encode(CAMERA))
+        yield ws
+
+
+def _click(ws: ClientConnection, uuid: str) -> None:
+    """The GUI message of a button click for ``uuid``, as a modified page could send it."""
+    ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}}))
+
+
+def _send_gui_click(port: int, token: str, uuid: str) -> None:
+    """Connect with ``token`` and send a button click for ``uuid``."""
+    with _ws_client(port, token) as ws:
         time.sleep(1.0)
-        ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}}))
+        _click(ws, uuid)
         time.sleep(2.0)
 
 
@@ -223,22 +238,14 @@ def test_a_read_only_client_sees_no_edit_controls_and_cannot_delete(viewer: View
 
 
 def _send_gui_click_as_editor(app: ViewerApp, known: set[int]) -> bool:
-    """Connect with the editor token, find this connection's own Delete button and click it by message."""
-    import threading
-
-    port, done = app.port, threading.Event()
-    cam = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, -3.0, 2.0), "fov": 1.0,
-           "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": (0.0, 0.0, 0.0),
-           "up_direction": (0.0, 0.0, 1.0)}
-    with connect(f"ws://127.0.0.1:{port}/?token={EDITOR}", subprotocols=["viser-v" + viser.__version__],
-                 max_size=None, open_timeout=10) as ws:  # type: ignore[list-item]
-        ws.send(msgspec.msgpack.encode(cam))
+    """Connect with the editor token, find this connection's own Delete button and click it by message; True once
+    the delete was committed."""
+    with _ws_client(app.port, EDITOR) as ws:
         client = _client_by_role(app, "editor", known)
         uuid = wait_until(lambda: _maybe_uuid(client, "Delete object"), 30, "the new editor's Delete button")
-        ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}}))
+        _click(ws, uuid)
         wait_until(lambda: app.objects.commits >= 1, 30, "the editor's delete")
-        done.set()
-    return done.is_set()
+    return True
 
 
 def _maybe_uuid(client: viser.ClientHandle, label: str) -> str | None:

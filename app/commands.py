@@ -85,10 +85,10 @@ def _add_security(p: argparse.ArgumentParser) -> None:
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     from app.live import add_ingest_arguments
-
-    p.add_argument("--data", type=Path, default=None, help="dataset folder (or --ingest)")
+    from opengs_fusion.commands.map import add_format_arguments, add_poses_argument
     from opengs_fusion.datasets.registry import FORMATS
 
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (or --ingest)")
     p.add_argument("--format", dest="fmt", default=None, help=f"dataset format of --data ({', '.join(FORMATS)})")
     p.add_argument("--resume", default=None, metavar="MAP", help="continue mapping into a saved map (a map --out "
                    "folder or checkpoint); with --data the frames it has seen are skipped")
@@ -100,8 +100,6 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
     p.add_argument("--resize", default=None, help="resize frames to WxH (as map --resize; e.g. 320x240 for "
                    "640x480 data at a usable rate in the viewer)")
-    from opengs_fusion.commands.map import add_format_arguments, add_poses_argument
-
     add_poses_argument(p)
     add_format_arguments(p)
     add_ingest_arguments(p)

@@ -242,6 +242,69 @@ def test_oracle_server_refuses_frames_without_labels(frames: list[Frame]) -> Non
         server.stop()
 
 
+def _welcomed(url: str):  # type: ignore[no-untyped-def]
+    conn = connect(url, max_size=2**20, compression=None)
+    conn.send(P.pack(P.hello(TOKEN)))
+    assert P.unpack(conn.recv(timeout=10))["type"] == "welcome"
+    return conn
+
+
+@pytest.mark.parametrize("threads", [0, 3])
+def test_pipelined_frames_are_answered_and_queued_in_arrival_order(frames: list[Frame], threads: int) -> None:
+    """16 messages in flight at once (more than the server's window), a corrupt one and a text one among them:
+    one reply per message, in the order sent; the queue holds the good frames in that order with rising indices,
+    decoded on the pool (3 threads) or in the connection's thread (0)."""
+    queue = FrameQueue(QueueConfig(capacity=64))
+    server = IngestServer(queue, IngestConfig(port=0, token=TOKEN, decode_threads=threads)).start()
+    assert server.config.window == (2 if threads == 0 else 6)
+    try:
+        conn = _welcomed(server.url)
+        bad = {5, 11}
+        for k, f in enumerate(frames):
+            msg = P.encode_frame(f, depth_scale=5000.0, seq=k)
+            if k == 5:
+                msg["color"] = b"\x89PNG\r\n\x1a\n" + b"garbage" * 10
+            conn.send("not msgpack" if k == 11 else P.pack(msg))
+        replies = [P.unpack(conn.recv(timeout=30)) for _ in frames]
+        conn.close()
+        assert [r["type"] for r in replies] == ["error" if k in bad else "ack" for k in range(len(frames))]
+        assert [r["seq"] for r in replies if r["type"] == "ack"] == [k for k in range(len(frames)) if k not in bad]
+        assert replies[5]["seq"] == 5 and replies[5]["code"] == "decode" and replies[11]["code"] == "bad_message"
+        indices = [r["frame"] for r in replies if r["type"] == "ack"]
+        assert indices == sorted(indices) and len(set(indices)) == len(indices)
+        got = []
+        while (f := queue.get(0.01)) is not None:
+            got.append((f.index, f.timestamp))
+            queue.mapped(f)
+        assert got == [(i, frames[k].timestamp) for i, k in zip(indices, (k for k in range(16) if k not in bad))]
+        c = queue.counters()
+        assert c.received == 14 and c.rejected == 2 and c.balanced
+    finally:
+        server.stop()
+
+
+def test_pipelining_client_that_leaves_keeps_its_frames(frames: list[Frame]) -> None:
+    """A client that sends 16 frames and closes without reading a reply: every frame it sent is queued."""
+    queue = FrameQueue(QueueConfig(capacity=64))
+    server = IngestServer(queue, IngestConfig(port=0, token=TOKEN, decode_threads=2)).start()
+    try:
+        conn = _welcomed(server.url)
+        for k, f in enumerate(frames):
+            conn.send(P.pack(P.encode_frame(f, depth_scale=5000.0, seq=k)))
+        conn.close()
+        end = time.monotonic() + 30
+        while (queue.counters().received < len(frames) or queue.counters().clients) and time.monotonic() < end:
+            time.sleep(0.02)
+        c = queue.counters()
+        assert c.received == len(frames) and c.clients == 0 and c.rejected == 0
+        with IngestClient(server.url, TOKEN, depth_scale=5000.0) as client:  # the server goes on
+            assert client.send(frames[0]).frame == len(frames)
+    finally:
+        server.stop()
+    with pytest.raises(ValueError, match="decode_threads"):
+        IngestConfig(token=TOKEN, decode_threads=-1)
+
+
 def test_oversized_text_and_version_messages(frames: list[Frame]) -> None:
     queue = FrameQueue()
     server = IngestServer(queue, IngestConfig(port=0, token=TOKEN,

@@ -1,11 +1,14 @@
 """The ingest endpoint: a WebSocket server (the ``websockets`` library's threaded server) that decodes frames
 from other processes into a :class:`~opengs_fusion.ingest.queue.FrameQueue`.
 
-One thread per connection: the client's ``hello`` (with the token, compared with ``hmac.compare_digest``) comes
-first, then ``frame`` messages, each answered with an ``ack`` or an ``error`` (the frame is dropped, the connection
-stays open). Nothing a client sends stops the server: a wrong token, a corrupt image, a message over the size limit
-(closed by websockets with code 1009) or a client that vanishes mid-message is logged (never with the token) and
-the mapper goes on with what it had. The wire protocol: :mod:`opengs_fusion.ingest.protocol`,
+One thread per connection receives: the client's ``hello`` (with the token, compared with ``hmac.compare_digest``)
+comes first, then ``frame`` messages, each answered with an ``ack`` or an ``error`` (the frame is dropped, the
+connection stays open). Frames are decoded on a small server-wide thread pool (Pillow and zlib release the GIL), so
+the frames a pipelining client has in flight are decoded at once on several cores; a per-connection reply thread
+queues them and sends the replies in arrival order, so the queue sees the camera's order and a client that waits
+for each ack (window 1) works as before. Nothing a client sends stops the server: a wrong token, a corrupt image,
+a message over the size limit (closed by websockets with code 1009) or a client that vanishes mid-message is logged
+(never with the token) and the mapper goes on with what it had. The wire protocol: :mod:`opengs_fusion.ingest.protocol`,
 docs/ingest_protocol.md.
 """
 
@@ -18,10 +21,13 @@ import os
 import secrets
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from queue import SimpleQueue
 
 from websockets.exceptions import ConnectionClosed, ConnectionClosedOK
 from websockets.sync.server import Server, ServerConnection, serve
 
+from opengs_fusion.datasets.base import Frame
 from opengs_fusion.ingest import protocol as P
 from opengs_fusion.ingest.queue import FrameQueue
 
@@ -47,6 +53,11 @@ class IngestConfig:
         token: the secret every client's hello must carry (see :func:`resolve_ingest_token`).
         limits: message size and pixel limits (``protocol.Limits``).
         hello_timeout_s: a connection that sends no hello within this is closed (assumption: 10 s).
+        decode_threads: threads decoding frames, shared by all connections (assumption: the CPU count, at most 4:
+            decoding is the endpoint's cost; 0 = decode in each connection's own thread, one frame at a time).
+        decode_window: frames of one connection received and not yet answered, at most (assumption: twice the
+            decode threads, at least 2; beyond it the server stops reading that connection, so its memory is
+            bounded and TCP slows the client down).
     """
 
     host: str = "127.0.0.1"
@@ -54,6 +65,21 @@ class IngestConfig:
     token: str = ""
     limits: P.Limits = dataclasses.field(default_factory=P.Limits)
     hello_timeout_s: float = 10.0
+    decode_threads: int = dataclasses.field(default_factory=lambda: min(4, os.cpu_count() or 1))
+    decode_window: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.decode_threads < 0:
+            raise ValueError(f"decode_threads must be >= 0, got {self.decode_threads}")
+        if self.decode_window is not None and self.decode_window < 1:
+            raise ValueError(f"decode_window must be >= 1 or None, got {self.decode_window}")
+
+    @property
+    def window(self) -> int:
+        """Frames of one connection in flight on the server (see ``decode_window``)."""
+        if self.decode_window is not None:
+            return self.decode_window
+        return max(2, 2 * self.decode_threads)
 
 
 def resolve_ingest_token(explicit: str | None = None) -> tuple[str, bool]:
@@ -81,6 +107,7 @@ class IngestServer:
         self._server: Server | None = None
         self._thread: threading.Thread | None = None
         self._port: int | None = None
+        self._pool: ThreadPoolExecutor | None = None
 
     @property
     def port(self) -> int:
@@ -96,6 +123,8 @@ class IngestServer:
         return f"ws://{host}:{self.port}{PATH}"
 
     def start(self) -> IngestServer:
+        if self.config.decode_threads > 0:
+            self._pool = ThreadPoolExecutor(self.config.decode_threads, thread_name_prefix="ingest-decode")
         self._server = serve(self._handle, self.config.host, self.config.port,
                              max_size=self.config.limits.max_message_bytes, compression=None,
                              logger=_WS_LOG)
@@ -105,11 +134,14 @@ class IngestServer:
         return self
 
     def stop(self) -> None:
-        """Stop accepting, close every connection, then close the queue (the mapper maps what is queued)."""
+        """Stop accepting, finish the frames being decoded, then close the queue (the mapper maps what is queued;
+        a frame that comes later is answered with a ``closed`` error)."""
         if self._server is not None:
             self._server.shutdown()
         if self._thread is not None:
             self._thread.join(10.0)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         self.queue.close()
 
     # ------------------------------------------------------------------------------------------------------------
@@ -156,45 +188,136 @@ class IngestServer:
         return str(msg.get("client", "client"))[:80]
 
     def _serve_frames(self, conn: ServerConnection, peer: str) -> None:
-        while True:
-            try:
-                data = conn.recv()
-            except ConnectionClosedOK:
-                log.info("ingest: client %s closed the connection", peer)
-                return
-            except ConnectionClosed as e:
-                log.warning("ingest: client %s disconnected (%s); what it sent before is kept", peer,
-                            _close_reason(e))
-                return
-            arrival = time.monotonic()
-            reply = self._frame_reply(data, arrival, peer)
-            if not _send(conn, reply):
-                return
+        """Receive frames until the client leaves. With a decode pool, the frames received go to the pool in
+        arrival order and a reply thread queues and answers them in that order; at most ``config.window`` are
+        unanswered (the next message is not read before a slot frees)."""
+        if self._pool is None:
+            while True:
+                data = self._recv(conn, peer)
+                if data is None:
+                    return
+                arrival = time.monotonic()
+                if not _send(conn, self._finish(self._start(data), arrival, peer)):
+                    return
+        pending: SimpleQueue[tuple[Future[_Decoded], float] | None] = SimpleQueue()
+        slots = threading.Semaphore(self.config.window)
+        replier = threading.Thread(target=self._reply_loop, args=(conn, peer, pending, slots),
+                                   name=f"ingest-reply {peer}", daemon=True)
+        replier.start()
+        try:
+            while True:
+                slots.acquire()
+                data = self._recv(conn, peer)
+                if data is None:
+                    slots.release()
+                    return
+                pending.put((self._submit(data, peer), time.monotonic()))
+        finally:
+            pending.put(None)  # the reply thread answers (queues) what was received, then ends
+            replier.join()
 
-    def _frame_reply(self, data: bytes | str, arrival: float, peer: str) -> dict:
-        """Decode, queue and acknowledge one message; an error reply (and a log line) for anything wrong."""
-        seq = None
+    def _recv(self, conn: ServerConnection, peer: str) -> bytes | str | None:
+        """The next message, or None when the client left (logged)."""
+        try:
+            return conn.recv()
+        except ConnectionClosedOK:
+            log.info("ingest: client %s closed the connection", peer)
+        except ConnectionClosed as e:
+            log.warning("ingest: client %s disconnected (%s); what it sent before is kept", peer, _close_reason(e))
+        return None
+
+    def _submit(self, data: bytes | str, peer: str) -> Future[_Decoded]:
+        """Parse the message and reserve its frame index here (arrival order); decode it on the pool."""
+        started = self._start(data)
+        if started.reply is not None or self._pool is None:
+            return _done(started)
+        try:
+            return self._pool.submit(self._decode, started, peer)
+        except RuntimeError:  # the pool is shut down: the server is stopping
+            return _done(_Decoded(started.seq, reply=P.error("closed", "the server is stopping", started.seq)))
+
+    def _reply_loop(self, conn: ServerConnection, peer: str,
+                    pending: SimpleQueue[tuple[Future[_Decoded], float] | None],
+                    slots: threading.Semaphore) -> None:
+        """Queue and answer the received frames in arrival order until the end marker; after a failed send the
+        rest is still queued (the client left; what it sent is kept), not answered."""
+        alive = True
+        while True:
+            item = pending.get()
+            if item is None:
+                return
+            future, arrival = item
+            try:
+                reply = self._finish(future.result(), arrival, peer)
+                alive = alive and _send(conn, reply)
+            finally:
+                slots.release()
+
+    def _start(self, data: bytes | str) -> _Decoded:
+        """Unpack one message and reserve its frame index (in the receiving thread: the index follows arrival
+        order); an error reply for a message that is not a msgpack map."""
         try:
             msg = P.unpack(data, self.config.limits)
-            seq = msg.get("seq") if isinstance(msg.get("seq"), (int, str)) else None
-            index = self.queue.next_index()
-            frame = P.decode_frame(msg, index, self.config.limits)
+        except P.ProtocolError as e:
+            return _Decoded(None, reply=self._refused(None, e))
+        seq = msg.get("seq") if isinstance(msg.get("seq"), (int, str)) else None
+        return _Decoded(seq, msg=msg, index=self.queue.next_index())
+
+    def _decode(self, started: _Decoded, peer: str) -> _Decoded:
+        """Decode and validate one unpacked message (any thread); the frame, or the error reply."""
+        seq = started.seq
+        try:
+            assert started.msg is not None
+            frame = P.decode_frame(started.msg, started.index, self.config.limits)
             if self.queue.class_names and (frame.instance_mask is None or frame.class_mask is None):
                 raise P.ProtocolError("bad_message", "this server maps with label-oracle semantics: every frame "
                                                      "needs its 'instance' and 'class' planes")
-            seqname = msg.get("sequence") if isinstance(msg.get("sequence"), str) else None
-            queued, dropped = self.queue.put(frame, arrival, seqname)
-            return P.ack(seq, index, queued, dropped)
+            seqname = started.msg.get("sequence") if isinstance(started.msg.get("sequence"), str) else None
+            return _Decoded(seq, frame=frame, sequence=seqname)
         except P.ProtocolError as e:
-            self.queue.reject()
-            log.warning("ingest: frame %s from %s refused (%s): %s", seq, peer, e.code, e.message)
-            return P.error(e.code, e.message, seq)
-        except RuntimeError as e:  # the queue closed: the server is stopping
-            return P.error("closed", str(e), seq)
-        except Exception as e:  # a bug must not end the connection thread silently: reply and log the traceback
+            return _Decoded(seq, reply=self._refused(seq, e, peer))
+        except Exception as e:  # a bug must not end the connection silently: reply and log the traceback
             self.queue.reject()
             log.exception("ingest: frame %s from %s failed", seq, peer)
-            return P.error("internal", f"the server could not process the frame ({type(e).__name__})", seq)
+            return _Decoded(seq, reply=P.error("internal", f"the server could not process the frame "
+                                                           f"({type(e).__name__})", seq))
+
+    def _refused(self, seq: object, e: P.ProtocolError, peer: str = "") -> dict:
+        self.queue.reject()
+        log.warning("ingest: frame %s from %s refused (%s): %s", seq, peer or "client", e.code, e.message)
+        return P.error(e.code, e.message, seq)
+
+    def _finish(self, d: _Decoded, arrival: float, peer: str) -> dict:
+        """Queue a decoded frame (decoding it first when it was not: the inline path); its ack, or the error."""
+        if d.reply is None and d.frame is None:
+            d = self._decode(d, peer)
+        if d.reply is not None:
+            return d.reply
+        assert d.frame is not None
+        try:
+            queued, dropped = self.queue.put(d.frame, arrival, d.sequence)
+        except RuntimeError as e:  # the queue closed: the server is stopping
+            return P.error("closed", str(e), d.seq)
+        return P.ack(d.seq, d.frame.index, queued, dropped)
+
+
+@dataclasses.dataclass
+class _Decoded:
+    """One frame message on its way: unpacked (``msg``, ``index``), then decoded (``frame``, ``sequence``) or
+    refused (``reply``: the error to send)."""
+
+    seq: object
+    msg: dict | None = None
+    index: int = -1
+    frame: Frame | None = None
+    sequence: str | None = None
+    reply: dict | None = None
+
+
+def _done(d: _Decoded) -> Future[_Decoded]:
+    f: Future[_Decoded] = Future()
+    f.set_result(d)
+    return f
 
 
 def _send(conn: ServerConnection, msg: dict) -> bool:

@@ -30,7 +30,7 @@ class BatchResult:
 
 def run_batch(spec: BatchSpec, out: Path | str, engine: str = "local", jobs: int | None = None,
               threads: int | None = None, address: str | None = None, max_retries: int = 2,
-              checkpoint_every: int = JobConfig.checkpoint_every, gpus_per_job: float = 0.0,
+              checkpoint_every: int | None = None, gpus_per_job: float = 0.0,
               progress: bool = True) -> BatchResult:
     """Run every scene of ``spec`` into ``out/scenes/<name>`` and write the report into ``out``.
 
@@ -38,7 +38,8 @@ def run_batch(spec: BatchSpec, out: Path | str, engine: str = "local", jobs: int
         spec: the parsed SPEC. out: the batch folder (shared storage on a Ray cluster).
         engine: "local" or "ray". jobs, threads: see :func:`plan_jobs`. address: Ray cluster ("auto", "ray://...";
             None starts a local instance). max_retries: re-runs of a scene whose worker died. checkpoint_every:
-            frames between checkpoints. gpus_per_job: Ray ``num_gpus`` of a task. progress: draw the bars.
+            frames between checkpoints (None: :class:`JobConfig`'s frames and seconds). gpus_per_job: Ray
+            ``num_gpus`` of an actor. progress: draw the bars.
     Raises:
         ValueError: an unknown engine, bad jobs / threads, ray missing or unreachable.
     """
@@ -47,14 +48,17 @@ def run_batch(spec: BatchSpec, out: Path | str, engine: str = "local", jobs: int
     out = Path(out)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     plan = plan_jobs(len(spec.scenes), jobs, threads)
-    config = JobConfig(threads=plan.threads, checkpoint_every=checkpoint_every)
+    if checkpoint_every is None:
+        config = JobConfig(threads=plan.threads)
+    else:
+        config = JobConfig(threads=plan.threads, checkpoint_every=checkpoint_every, checkpoint_seconds=0.0)
     board = ProgressBoard(out, spec.scenes, enabled=progress)
     t0 = time.perf_counter()
     try:
         if engine == "local":
             rows = run_local(spec.scenes, out, plan, config, board, max_retries)
         else:
-            rows = run_ray(spec.scenes, out, plan, config, board, max_retries, address, gpus_per_job)
+            rows = run_ray(spec.scenes, out, plan, config, board, max_retries, address, gpus_per_job, jobs)
     finally:
         board.close()
     seconds = time.perf_counter() - t0

@@ -1,30 +1,40 @@
-"""Where batch jobs run: ``local`` (a spawn process pool on this machine) or ``ray`` (Ray tasks on a local instance
+"""Where batch jobs run: ``local`` (a spawn process pool on this machine) or ``ray`` (Ray actors on a local instance
 or an existing cluster). Both call :func:`opengs_fusion.batch.job.run_scene` once per scene and return its result
-rows in spec order; neither schedules beyond what its executor does.
+rows in spec order; neither schedules beyond handing the next scene to a free worker.
+
+Both keep their worker processes for the whole batch: a worker sets its thread limits before it imports torch,
+open3d or numba, imports them and loads the scenes' text model once (:func:`~opengs_fusion.batch.job.warm_up`),
+then runs one scene after another.
 
 * ``local``: ``ProcessPoolExecutor`` with the ``spawn`` start method (no forked torch state), ``jobs`` workers, each
-  limited to ``threads`` torch / OpenMP threads so that ``jobs x threads <= cores``. A worker that dies (killed, out
-  of memory) breaks the pool; the scenes it was running are resubmitted to a new pool, up to ``max_retries`` times
-  each, and resume from their checkpoints.
-* ``ray``: each scene a ``ray.remote`` task declaring ``num_cpus=threads`` (and ``num_gpus``), with Ray's own
-  ``max_retries`` for a worker that dies (the retry resumes from the checkpoint). ``address="auto"`` (or
-  ``ray://...``) joins a running cluster; no address starts a local instance with a small object store (the jobs
-  pass only file names and small dicts). On a cluster, ``--out`` must be a folder every node sees (shared storage).
+  limited to ``threads`` torch / OpenMP / numba threads so that ``jobs x threads <= cores``. A worker that dies
+  (killed, out of memory) breaks the pool; the scenes it was running are resubmitted to a new pool, up to
+  ``max_retries`` times each, and resume from their checkpoints.
+* ``ray``: ``jobs`` long-lived actors (default: the cluster's CPUs / ``threads``, at most one per scene), each
+  declaring ``num_cpus=threads`` (and ``num_gpus``), with Ray's own ``max_restarts`` / ``max_task_retries`` for a
+  worker that dies (the restarted actor runs the scene again, which resumes from the checkpoint). ``address="auto"``
+  (or ``ray://...``) joins a running cluster; no address starts a local instance without dashboard and with a small
+  object store (the jobs pass only file names and small dicts). On a cluster, ``--out`` must be a folder every node
+  sees (shared storage).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from opengs_fusion.batch.job import PROGRESS_NAME, THREAD_ENV, JobConfig, partial_dir, run_scene, set_threads
+from opengs_fusion.batch.job import PROGRESS_NAME, JobConfig, partial_dir, run_scene, set_threads, warm_up
 from opengs_fusion.batch.spec import SceneSpec
+
+log = logging.getLogger(__name__)
 
 ENGINES: tuple[str, ...] = ("local", "ray")
 RAY_OBJECT_STORE_BYTES = 100 * 1024**2  # local Ray's object store (its minimum is 75 MiB): jobs pass small dicts
@@ -73,9 +83,19 @@ def _failed(scene: SceneSpec, reason: str) -> dict[str, Any]:
     return {"name": scene.name, "status": "failed", "reason": reason}
 
 
-def _init_worker(threads: int) -> None:
-    """Process-pool initializer: the thread limits before the job imports torch."""
+def _semantics_of(scenes: Sequence[SceneSpec]) -> tuple[str, ...]:
+    """The semantics kinds the scenes use (what a worker's warm-up loads)."""
+    return tuple(sorted({s.semantics for s in scenes}))
+
+
+def _init_worker(threads: int, semantics: tuple[str, ...]) -> None:
+    """Process-pool initializer: the thread limits before anything imports torch, then the imports and the text
+    model (once per worker; a warm-up error is left for the scene's job to report)."""
     set_threads(threads)
+    try:
+        log.info("worker %d warmed up in %.1f s", os.getpid(), warm_up(semantics))
+    except Exception:  # noqa: BLE001 - an initializer that raises would break the whole pool
+        log.exception("worker warm-up failed")
 
 
 def _started_since(out: Path, scene: SceneSpec, t0: float) -> bool:
@@ -98,7 +118,7 @@ def _local_round(scenes: Sequence[SceneSpec], out: Path, plan: Plan, config: Job
     t0 = time.time()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(plan.jobs, len(scenes)), mp_context=ctx, initializer=_init_worker,
-                             initargs=(config.threads,)) as pool:
+                             initargs=(config.threads, _semantics_of(scenes))) as pool:
         futures: dict[Future, SceneSpec] = {pool.submit(run_scene, s, out, config): s for s in scenes}
         pending = set(futures)
         while pending:
@@ -141,8 +161,14 @@ def run_local(scenes: Sequence[SceneSpec], out: Path, plan: Plan, config: JobCon
     return [results[s.name] for s in scenes]
 
 
-def _ray_task(scene: SceneSpec, out: str, config: JobConfig) -> dict[str, Any]:
-    return run_scene(scene, out, config)
+class _SceneWorker:
+    """A Ray actor that runs scenes one after another in one worker process (imports and models loaded once)."""
+
+    def __init__(self, threads: int, semantics: tuple[str, ...]) -> None:
+        _init_worker(threads, semantics)
+
+    def run(self, scene: SceneSpec, out: str, config: JobConfig) -> dict[str, Any]:
+        return run_scene(scene, out, config)
 
 
 def start_ray(address: str | None, cores: int) -> bool:
@@ -168,29 +194,54 @@ def start_ray(address: str | None, cores: int) -> bool:
     return True
 
 
+def ray_workers(scenes: int, threads: int, jobs: int | None) -> int:
+    """Actors to start: ``jobs`` when given, else as many as the Ray instance's CPUs hold at ``threads`` each; at
+    least 1, at most one per scene."""
+    import ray
+
+    if jobs is None:
+        jobs = int(ray.cluster_resources().get("CPU", 1) // max(1, threads))
+    return max(1, min(scenes, jobs))
+
+
 def run_ray(scenes: Sequence[SceneSpec], out: Path, plan: Plan, config: JobConfig, listener: Listener,
-            max_retries: int = 2, address: str | None = None, gpus: float = 0.0) -> list[dict[str, Any]]:
-    """Run the scenes as Ray tasks (see the module docstring); result rows in spec order."""
+            max_retries: int = 2, address: str | None = None, gpus: float = 0.0,
+            jobs: int | None = None) -> list[dict[str, Any]]:
+    """Run the scenes on Ray actors (see the module docstring); result rows in spec order.
+
+    ``jobs``: the actors (None: :func:`ray_workers` from the instance's CPUs; ``plan.jobs`` is the local plan).
+    """
     import ray
 
     started = start_ray(address, plan.cores)
     try:
-        env = {"env_vars": {k: str(config.threads) for k in THREAD_ENV}}
-        task = ray.remote(_ray_task).options(num_cpus=config.threads, num_gpus=gpus, max_retries=max_retries,
-                                             runtime_env=env)
-        refs = {task.remote(s, str(out), config): s for s in scenes}
+        worker = ray.remote(_SceneWorker).options(num_cpus=config.threads, num_gpus=gpus, max_restarts=max_retries,
+                                                  max_task_retries=max_retries)
+        kinds = _semantics_of(scenes)
+        todo = deque(scenes)
+        running: dict[Any, tuple[SceneSpec, Any]] = {}
+
+        def hand_out(actor: Any) -> None:
+            if todo:
+                scene = todo.popleft()
+                running[actor.run.remote(scene, str(out), config)] = (scene, actor)
+
+        for _ in range(ray_workers(len(scenes), config.threads, jobs if address else plan.jobs)):
+            hand_out(worker.remote(config.threads, kinds))
         results: dict[str, dict[str, Any]] = {}
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1, timeout=POLL_SECONDS)
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=POLL_SECONDS)
             listener(None)
             for ref in ready:
-                scene = refs[ref]
+                scene, actor = running.pop(ref)
                 try:
                     results[scene.name] = ray.get(ref)
-                except ray.exceptions.RayError as e:  # the worker died more than max_retries times, ...
+                except ray.exceptions.RayError as e:  # the actor died more than max_retries times, ...
                     results[scene.name] = _failed(scene, f"{type(e).__name__}: {str(e).splitlines()[0][:300]}")
+                    if isinstance(e, ray.exceptions.RayActorError):  # gone for good: a new one for the rest
+                        actor = worker.remote(config.threads, kinds)
                 listener(results[scene.name])
+                hand_out(actor)
         return [results[s.name] for s in scenes]
     finally:
         if started:
@@ -198,4 +249,4 @@ def run_ray(scenes: Sequence[SceneSpec], out: Path, plan: Plan, config: JobConfi
 
 
 __all__ = ["ENGINES", "RAY_OBJECT_STORE_BYTES", "Listener", "Plan", "cpu_cores", "plan_jobs", "run_local",
-           "start_ray", "run_ray"]
+           "start_ray", "ray_workers", "run_ray"]

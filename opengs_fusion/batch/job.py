@@ -23,7 +23,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,12 +48,15 @@ class JobConfig:
 
     Attributes:
         threads: torch / OpenMP / BLAS threads of the job (the engine sets jobs x threads <= cores).
-        checkpoint_every: frames between checkpoints while mapping (assumption: 20, about one save per 5 keyframes
-            at the default interval of 4; a save costs well under a second on the small rooms).
+        checkpoint_every: at least this many frames between two checkpoints while mapping.
+        checkpoint_seconds: and at least this many seconds (assumption: 15 s; a save costs about 0.25 s on the
+            small rooms and grows with the map, so this bounds its share of the job to a few percent while a killed
+            job loses at most about 15 s of mapping). 0: every ``checkpoint_every`` frames exactly.
     """
 
     threads: int = 1
     checkpoint_every: int = 20
+    checkpoint_seconds: float = 15.0
 
 
 def scene_dir(out: Path, name: str) -> Path:
@@ -67,14 +70,53 @@ def partial_dir(out: Path, name: str) -> Path:
 
 
 def set_threads(threads: int) -> None:
-    """Limit this process to ``threads`` compute threads: the OpenMP / MKL / BLAS environment (read by libraries
-    loaded after this) and torch's intra-op pool (effective now)."""
+    """Limit this process to ``threads`` compute threads: the OpenMP / MKL / BLAS / numba environment (read by the
+    libraries when they load, so a worker calls this before its first torch / open3d / numba import), torch's
+    intra-op pool and numba's thread count (effective now, also when they were loaded before)."""
+    import sys
+
+    n = max(1, threads)
     for key in THREAD_ENV:
-        os.environ[key] = str(threads)
+        os.environ[key] = str(n)
+    os.environ["NUMBA_NUM_THREADS"] = str(min(n, os.cpu_count() or n))  # numba refuses more than the CPUs
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
-    torch.set_num_threads(max(1, threads))
+    torch.set_num_threads(n)
+    if "numba" in sys.modules:  # loaded earlier in this process: its pool may be larger, use n of its threads
+        import numba
+
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
+
+def warm_up(semantics: Collection[str] = ()) -> float:
+    """Import what a job uses (open3d, the map command, the mapper, the evaluation, the thumbnail) and load the text
+    model of the ``oracle`` semantics when a scene uses it, so that a worker process that runs several scenes pays
+    this once, before its first scene; returns the seconds it took. Call :func:`set_threads` first."""
+    t0 = time.perf_counter()
+    import open3d  # noqa: F401
+
+    import opengs_fusion.batch.thumbnail  # noqa: F401
+    import opengs_fusion.commands.map  # noqa: F401
+    import opengs_fusion.eval.metrics  # noqa: F401
+    import opengs_fusion.mapping.mapper  # noqa: F401
+
+    if "oracle" in semantics:
+        from opengs_fusion.semantics.minilm import load_minilm
+
+        load_minilm()  # cached per process: the oracle extractor and the query encoder reuse it
+    return time.perf_counter() - t0
+
+
+def write_progress(folder: Path, frames: int, total: int, stage: str) -> None:
+    """``progress.json`` of a running job (pid, frames, total, stage, time): written to a temporary file and
+    renamed, without fsync: it is rewritten after every frame and only feeds the progress bars and tests, so a
+    power cut may lose it but a reader never sees half a file."""
+    path = folder / PROGRESS_NAME
+    tmp = folder / f".{PROGRESS_NAME}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps({"pid": os.getpid(), "frames": frames, "total": total, "stage": stage,
+                               "time": time.time()}))
+    os.replace(tmp, path)
 
 
 def read_result(folder: Path) -> dict[str, Any] | None:
@@ -149,21 +191,20 @@ class ObservedSource:
 class _Progress:
     """Writes ``progress.json`` and saves the periodic checkpoint (``after`` of :class:`ObservedSource`)."""
 
-    def __init__(self, folder: Path, total: int, save: Callable[[], None], every: int, start: int) -> None:
-        self.folder, self.total, self.save, self.every = folder, total, save, max(1, every)
-        self.last_saved = start
+    def __init__(self, folder: Path, total: int, save: Callable[[], None], every: int, start: int,
+                 seconds: float = 0.0) -> None:
+        self.folder, self.total, self.save, self.every, self.seconds = folder, total, save, max(1, every), seconds
+        self.last_saved, self.saved_at = start, time.monotonic()
         self.write(start, "mapping")
 
     def write(self, frames: int, stage: str) -> None:
-        from opengs_fusion.io.atomic import atomic_write_json
-
-        atomic_write_json(self.folder / PROGRESS_NAME, {"pid": os.getpid(), "frames": frames, "total": self.total,
-                                                        "stage": stage, "time": time.time()}, indent=None)
+        write_progress(self.folder, frames, self.total, stage)
 
     def __call__(self, frames: int) -> None:
-        if frames - self.last_saved >= self.every and frames < self.total:
+        if (frames - self.last_saved >= self.every and frames < self.total
+                and time.monotonic() - self.saved_at >= self.seconds):
             self.save()
-            self.last_saved = frames
+            self.last_saved, self.saved_at = frames, time.monotonic()
         self.write(frames, "mapping")
 
 
@@ -195,7 +236,7 @@ def map_scene(scene: SceneSpec, folder: Path, config: JobConfig) -> tuple[Mapper
                                 sam_dir=args.sam_dir)
     mapper = build_mapper(args, semantics)
     progress = _Progress(folder, len(source), lambda: _save_checkpoint(args, mapper, ckpt), config.checkpoint_every,
-                         mapper.frames_seen)
+                         mapper.frames_seen, config.checkpoint_seconds)
     mapped = map_frames(mapper, ObservedSource(source, progress), progress=False)
     progress.write(mapped.skipped + mapped.frames, "refining" if scene.refine else "saving")
     refine_loss = mapper.refine() if scene.refine and mapped.stopped is None else None
@@ -373,10 +414,7 @@ def _timed(seconds: dict[str, float], step: str, name: str) -> Iterator[None]:
 
 def _stage(folder: Path, n: int, stage: str) -> None:
     """progress.json after mapping: all ``n`` frames seen, now at ``stage``."""
-    from opengs_fusion.io.atomic import atomic_write_json
-
-    atomic_write_json(folder / PROGRESS_NAME, {"pid": os.getpid(), "frames": n, "total": n, "stage": stage,
-                                               "time": time.time()}, indent=None)
+    write_progress(folder, n, n, stage)
 
 
 def run_scene(scene: SceneSpec, out: Path | str, config: JobConfig | None = None) -> dict[str, Any]:
@@ -420,6 +458,6 @@ def run_scene(scene: SceneSpec, out: Path | str, config: JobConfig | None = None
 
 
 __all__ = ["RESULT_NAME", "PROGRESS_NAME", "ERROR_NAME", "THREAD_ENV", "JobConfig", "scene_dir", "partial_dir",
-           "set_threads", "read_result", "complete_result", "resolve_steps", "has_ground_truth", "map_args",
-           "ObservedSource", "map_scene", "view_figures", "ate_figures", "ground_truth", "segmentation_figures",
-           "run_steps", "run_scene"]
+           "set_threads", "warm_up", "write_progress", "read_result", "complete_result", "resolve_steps",
+           "has_ground_truth", "map_args", "ObservedSource", "map_scene", "view_figures", "ate_figures",
+           "ground_truth", "segmentation_figures", "run_steps", "run_scene"]

@@ -24,13 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Ray cluster to join: 'auto' (the running cluster) or ray://HOST:PORT; none starts a local "
                         "Ray instance (--engine ray)")
     p.add_argument("--jobs", type=int, default=None,
-                   help="scenes at once (default: one per core, at most the scenes); with --engine ray it sizes the "
-                        "threads per task, and Ray runs as many tasks as the declared CPUs allow")
+                   help="scenes at once (default: one per core, at most the scenes); with --engine ray the actors "
+                        "(default: a local instance's cores, a cluster's CPUs / --threads)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch / OpenMP threads per job (default: cores / jobs, so jobs do not oversubscribe)")
     p.add_argument("--retries", type=int, default=2, help="re-runs of a scene whose worker process dies (default 2)")
-    p.add_argument("--checkpoint-every", type=int, default=JobConfig.checkpoint_every,
-                   help=f"frames between a job's checkpoints (default {JobConfig.checkpoint_every})")
+    p.add_argument("--checkpoint-every", type=int, default=None,
+                   help=f"frames between a job's checkpoints (default: at least {JobConfig.checkpoint_every} "
+                        f"frames and {JobConfig.checkpoint_seconds:g} s)")
     p.add_argument("--gpus-per-job", type=float, default=0.0, help="GPUs a Ray task declares (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from opengs_fusion.batch import load_spec, run_batch
 
     spec = load_spec(args.spec)
-    if args.retries < 0 or args.checkpoint_every < 1:
+    if args.retries < 0 or (args.checkpoint_every is not None and args.checkpoint_every < 1):
         raise ValueError("--retries must be >= 0 and --checkpoint-every >= 1")
     if args.address and args.engine != "ray":
         raise ValueError(f"--address {args.address} names a Ray cluster: use it with --engine ray")

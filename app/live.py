@@ -32,6 +32,9 @@ def add_ingest_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ingest-port", type=int, default=IngestConfig.port,
                    help=f"ingest WebSocket port (default {IngestConfig.port}; 0 = any free port)")
     g.add_argument("--ingest-host", default="127.0.0.1", help="ingest bind address (default 127.0.0.1)")
+    g.add_argument("--ingest-decode-threads", type=int, default=IngestConfig.decode_threads,
+                   help="threads decoding the frames of pipelining clients in parallel (default "
+                        f"{IngestConfig.decode_threads}: each connection decodes its own frames, one at a time)")
     g.add_argument("--ingest-token", default=None, help="ingest token (default: env OPENGS_INGEST_TOKEN, else one "
                    "generated and printed)")
     g.add_argument("--queue-frames", type=int, default=QueueConfig.capacity,
@@ -72,6 +75,9 @@ def make_ingest(args: argparse.Namespace) -> tuple[FrameQueue, IngestServer, boo
 
     if not 0 <= args.ingest_port <= 65535:
         raise ValueError("--ingest-port must be 0..65535")
+    threads = getattr(args, "ingest_decode_threads", IngestConfig.decode_threads)
+    if not 0 <= threads <= 64:
+        raise ValueError("--ingest-decode-threads must be 0..64")
     qcfg = QueueConfig(capacity=args.queue_frames, hurry_backlog=None if args.no_hurry else QueueConfig.hurry_backlog,
                        interleave=not args.no_hurry, keyframe_every=args.keyframe_every or QueueConfig.keyframe_every)
     queue = FrameQueue(qcfg, class_names=parse_class_names(args.class_names))
@@ -80,8 +86,8 @@ def make_ingest(args: argparse.Namespace) -> tuple[FrameQueue, IngestServer, boo
               "and frames travel unencrypted (put a TLS proxy in front for anything but a trusted LAN)",
               file=sys.stderr, flush=True)
     token, generated = resolve_ingest_token(args.ingest_token)
-    return queue, IngestServer(queue, IngestConfig(host=args.ingest_host, port=args.ingest_port, token=token)), \
-        generated
+    cfg = IngestConfig(host=args.ingest_host, port=args.ingest_port, token=token, decode_threads=threads)
+    return queue, IngestServer(queue, cfg), generated
 
 
 def announce(server: IngestServer, generated: bool) -> None:

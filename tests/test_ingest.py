@@ -427,3 +427,19 @@ def test_serve_flag_rules(tmp_path, capsys) -> None:
     assert "needs --class-names" in capsys.readouterr().err
     assert main(["view", str(tmp_path)]) == 2
     assert "has no map.ckpt" in capsys.readouterr().err
+
+
+def test_ingest_decode_threads_flag() -> None:
+    import argparse
+
+    from app.live import add_ingest_arguments, make_ingest
+
+    p = argparse.ArgumentParser()
+    add_ingest_arguments(p)
+    p.add_argument("--keyframe-every", type=int, default=None)
+    _, server, _ = make_ingest(p.parse_args(["--ingest", "--ingest-token", TOKEN]))
+    assert server.config.decode_threads == 0
+    _, server, _ = make_ingest(p.parse_args(["--ingest", "--ingest-token", TOKEN, "--ingest-decode-threads", "3"]))
+    assert server.config.decode_threads == 3 and server.config.window == 6
+    with pytest.raises(ValueError, match="--ingest-decode-threads"):
+        make_ingest(p.parse_args(["--ingest", "--ingest-token", TOKEN, "--ingest-decode-threads", "-1"]))

@@ -3,10 +3,11 @@ from other processes into a :class:`~opengs_fusion.ingest.queue.FrameQueue`.
 
 One thread per connection receives: the client's ``hello`` (with the token, compared with ``hmac.compare_digest``)
 comes first, then ``frame`` messages, each answered with an ``ack`` or an ``error`` (the frame is dropped, the
-connection stays open). Frames are decoded on a small server-wide thread pool (Pillow and zlib release the GIL), so
-the frames a pipelining client has in flight are decoded at once on several cores; a per-connection reply thread
-queues them and sends the replies in arrival order, so the queue sees the camera's order and a client that waits
-for each ack (window 1) works as before. Nothing a client sends stops the server: a wrong token, a corrupt image,
+connection stays open). With ``IngestConfig.decode_threads`` > 0, frames are decoded on a small server-wide thread
+pool (Pillow and zlib release the GIL), so the frames a pipelining client has in flight are decoded at once on
+several cores; a per-connection reply thread queues them and sends the replies in arrival order, so the queue sees
+the camera's order, a client that waits for each ack (window 1) works as before, and a client that does not read
+its replies blocks only its own reply thread. Nothing a client sends stops the server: a wrong token, a corrupt image,
 a message over the size limit (closed by websockets with code 1009) or a client that vanishes mid-message is logged
 (never with the token) and the mapper goes on with what it had. The wire protocol: :mod:`opengs_fusion.ingest.protocol`,
 docs/ingest_protocol.md.
@@ -53,11 +54,12 @@ class IngestConfig:
         token: the secret every client's hello must carry (see :func:`resolve_ingest_token`).
         limits: message size and pixel limits (``protocol.Limits``).
         hello_timeout_s: a connection that sends no hello within this is closed (assumption: 10 s).
-        decode_threads: threads decoding frames, shared by all connections (assumption: the CPU count, at most 4:
-            decoding is the endpoint's cost; 0 = decode in each connection's own thread, one frame at a time).
-        decode_window: frames of one connection received and not yet answered, at most (assumption: twice the
-            decode threads, at least 2; beyond it the server stops reading that connection, so its memory is
-            bounded and TCP slows the client down).
+        decode_threads: threads decoding frames, shared by all connections, so a pipelining client's frames are
+            decoded at once (``serve --ingest-decode-threads``). Default 0: each connection decodes its frames in
+            its own thread, one at a time (on the 2 shared cores the pool measured no faster: docs/decisions.md).
+        decode_window: with a pool, frames of one connection received and not yet answered, at most (assumption:
+            twice the decode threads, at least 2; beyond it the server stops reading that connection, so its memory
+            is bounded and TCP slows the client down).
     """
 
     host: str = "127.0.0.1"
@@ -65,7 +67,7 @@ class IngestConfig:
     token: str = ""
     limits: P.Limits = dataclasses.field(default_factory=P.Limits)
     hello_timeout_s: float = 10.0
-    decode_threads: int = dataclasses.field(default_factory=lambda: min(4, os.cpu_count() or 1))
+    decode_threads: int = 0
     decode_window: int | None = None
 
     def __post_init__(self) -> None:

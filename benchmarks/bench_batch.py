@@ -5,13 +5,16 @@ oracle semantics, 4 iterations per keyframe: reduced for time) into a fresh fold
 
 * ``sequential``: ``--jobs 1`` with all cores' threads (one job at a time, torch using every core);
 * ``jobs2``: ``--engine local --jobs 2`` (two worker processes, cores / 2 threads each);
-* ``ray``: ``--engine ray --jobs 2`` on a local Ray instance started by the run (its start-up included).
+* ``ray``: ``--engine ray --jobs 2`` on a local Ray instance started by the run (its start-up included);
+* ``ray_running``: the same on a local instance started before the timing (as when joining a running cluster with
+  ``--address auto``): Ray's start-up and shutdown left out, its actors' start-up kept.
 
 Prints the per-run lines on stderr and ONE JSON line last: wall seconds of each run, ``speedup_jobs2`` (sequential
-/ jobs2; target >= 1.6 on 2 cores), ``ray_overhead_pct`` ((ray - jobs2) / jobs2; target <= 10) and
-``ray_overhead_per_scene_s``, the largest PSNR difference between the runs (the same figures), the CPU seconds of
-the local runs' workers and the load average around each run (on a shared machine the wall times follow the
-load). ``--quick``: 4 rooms of 30 frames at 96x72 (a before/after check).
+/ jobs2; target >= 1.6 on 2 cores), ``ray_overhead_pct`` ((ray - jobs2) / jobs2; target <= 10),
+``ray_overhead_per_scene_s`` and ``ray_running_overhead_pct`` (the same for ``ray_running``), the largest PSNR
+difference between the runs (the same figures), the CPU seconds of the local runs' workers and the load average
+around each run (on a shared machine the wall times follow the load). ``--quick``: 4 rooms of 30 frames at 96x72
+(a before/after check).
 """
 
 from __future__ import annotations
@@ -90,15 +93,22 @@ def main() -> None:
     spec = write_rooms(work, list(range(args.rooms)), frames, size, args.iters)
     seq = timed_run(spec, work / "out_seq", "local", 1, cores)
     par = timed_run(spec, work / "out_jobs2", "local", 2, None)
-    ray = None
+    ray = ray_running = None
     if not args.no_ray:
         try:
             import ray as _ray  # noqa: F401
 
             ray = timed_run(spec, work / "out_ray", "ray", 2, None)
+            from opengs_fusion.batch.engines import start_ray
+
+            start_ray(None, cores)  # run_batch finds it running: it neither starts nor stops it
+            try:
+                ray_running = timed_run(spec, work / "out_ray_running", "ray", 2, None)
+            finally:
+                _ray.shutdown()
         except ImportError:
             print("ray not installed: no Ray run", file=sys.stderr)
-    runs = [r for r in (seq, par, ray) if r]
+    runs = [r for r in (seq, par, ray, ray_running) if r]
     psnr_diff = max(abs(a - b) for r in runs for a, b in zip(r["psnr"], seq["psnr"]))
     out: dict[str, object] = {
         "rooms": args.rooms, "frames": frames, "size": f"{size[0]}x{size[1]}", "iters": args.iters, "cores": cores,
@@ -106,6 +116,9 @@ def main() -> None:
         "speedup_jobs2": round(seq["wall_s"] / par["wall_s"], 3),
         "ray_overhead_pct": round(100 * (ray["wall_s"] - par["wall_s"]) / par["wall_s"], 2) if ray else None,
         "ray_overhead_per_scene_s": round((ray["wall_s"] - par["wall_s"]) / args.rooms, 2) if ray else None,
+        "ray_running_s": ray_running["wall_s"] if ray_running else None,
+        "ray_running_overhead_pct": (round(100 * (ray_running["wall_s"] - par["wall_s"]) / par["wall_s"], 2)
+                                     if ray_running else None),
         "max_psnr_diff_db": round(psnr_diff, 4),
         "threads": {"sequential": seq["threads"], "jobs2": par["threads"]},
         "cpu_s": {"sequential": seq["cpu_s"], "jobs2": par["cpu_s"]},

@@ -199,7 +199,7 @@ class IngestServer:
                 if data is None:
                     return
                 arrival = time.monotonic()
-                if not _send(conn, self._finish(self._start(data), arrival, peer)):
+                if not _send(conn, self._finish(self._start(data, peer), arrival, peer)):
                     return
         pending: SimpleQueue[tuple[Future[_Decoded], float] | None] = SimpleQueue()
         slots = threading.Semaphore(self.config.window)
@@ -213,7 +213,8 @@ class IngestServer:
                 if data is None:
                     slots.release()
                     return
-                pending.put((self._submit(data, peer), time.monotonic()))
+                arrival = time.monotonic()
+                pending.put((self._submit(data, peer), arrival))
         finally:
             pending.put(None)  # the reply thread answers (queues) what was received, then ends
             replier.join()
@@ -230,7 +231,7 @@ class IngestServer:
 
     def _submit(self, data: bytes | str, peer: str) -> Future[_Decoded]:
         """Parse the message and reserve its frame index here (arrival order); decode it on the pool."""
-        started = self._start(data)
+        started = self._start(data, peer)
         if started.reply is not None or self._pool is None:
             return _done(started)
         try:
@@ -255,13 +256,13 @@ class IngestServer:
             finally:
                 slots.release()
 
-    def _start(self, data: bytes | str) -> _Decoded:
+    def _start(self, data: bytes | str, peer: str) -> _Decoded:
         """Unpack one message and reserve its frame index (in the receiving thread: the index follows arrival
         order); an error reply for a message that is not a msgpack map."""
         try:
             msg = P.unpack(data, self.config.limits)
         except P.ProtocolError as e:
-            return _Decoded(None, reply=self._refused(None, e))
+            return _Decoded(None, reply=self._refused(None, e, peer))
         seq = msg.get("seq") if isinstance(msg.get("seq"), (int, str)) else None
         return _Decoded(seq, msg=msg, index=self.queue.next_index())
 
@@ -284,9 +285,9 @@ class IngestServer:
             return _Decoded(seq, reply=P.error("internal", f"the server could not process the frame "
                                                            f"({type(e).__name__})", seq))
 
-    def _refused(self, seq: object, e: P.ProtocolError, peer: str = "") -> dict:
+    def _refused(self, seq: object, e: P.ProtocolError, peer: str) -> dict:
         self.queue.reject()
-        log.warning("ingest: frame %s from %s refused (%s): %s", seq, peer or "client", e.code, e.message)
+        log.warning("ingest: frame %s from %s refused (%s): %s", seq, peer, e.code, e.message)
         return P.error(e.code, e.message, seq)
 
     def _finish(self, d: _Decoded, arrival: float, peer: str) -> dict:
@@ -300,6 +301,10 @@ class IngestServer:
             queued, dropped = self.queue.put(d.frame, arrival, d.sequence)
         except RuntimeError as e:  # the queue closed: the server is stopping
             return P.error("closed", str(e), d.seq)
+        except Exception as e:  # a bug must not end the connection (or its reply thread) silently
+            self.queue.reject()
+            log.exception("ingest: frame %s from %s could not be queued", d.seq, peer)
+            return P.error("internal", f"the server could not process the frame ({type(e).__name__})", d.seq)
         return P.ack(d.seq, d.frame.index, queued, dropped)
 
 

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 def add_ingest_arguments(p: argparse.ArgumentParser) -> None:
     from opengs_fusion.ingest.queue import QueueConfig
-    from opengs_fusion.ingest.server import IngestConfig
+    from opengs_fusion.ingest.server import DEFAULT_DECODE_THREADS, IngestConfig
 
     g = p.add_argument_group("live input (--ingest)")
     g.add_argument("--ingest", action="store_true", help="accept frames from other processes (opengs-fusion stream, "
@@ -32,9 +32,10 @@ def add_ingest_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ingest-port", type=int, default=IngestConfig.port,
                    help=f"ingest WebSocket port (default {IngestConfig.port}; 0 = any free port)")
     g.add_argument("--ingest-host", default="127.0.0.1", help="ingest bind address (default 127.0.0.1)")
-    g.add_argument("--ingest-decode-threads", type=int, default=IngestConfig.decode_threads,
+    g.add_argument("--ingest-decode-threads", type=int, default=DEFAULT_DECODE_THREADS,
                    help="threads decoding the frames of pipelining clients in parallel (default "
-                        f"{IngestConfig.decode_threads}: each connection decodes its own frames, one at a time)")
+                        f"{DEFAULT_DECODE_THREADS}, the CPU count up to 4; 0: each connection decodes its own frames, "
+                        "one at a time)")
     g.add_argument("--ingest-token", default=None, help="ingest token (default: env OPENGS_INGEST_TOKEN, else one "
                    "generated and printed)")
     g.add_argument("--queue-frames", type=int, default=QueueConfig.capacity,
@@ -71,11 +72,11 @@ def parse_class_names(text: str | None) -> list[str] | None:
 def make_ingest(args: argparse.Namespace) -> tuple[FrameQueue, IngestServer, bool]:
     """The queue and the (not yet started) endpoint of the flags: (queue, server, token generated)."""
     from opengs_fusion.ingest.queue import FrameQueue, QueueConfig
-    from opengs_fusion.ingest.server import IngestConfig, IngestServer, resolve_ingest_token
+    from opengs_fusion.ingest.server import DEFAULT_DECODE_THREADS, IngestConfig, IngestServer, resolve_ingest_token
 
     if not 0 <= args.ingest_port <= 65535:
         raise ValueError("--ingest-port must be 0..65535")
-    threads = getattr(args, "ingest_decode_threads", IngestConfig.decode_threads)
+    threads = getattr(args, "ingest_decode_threads", DEFAULT_DECODE_THREADS)
     if not 0 <= threads <= 64:
         raise ValueError("--ingest-decode-threads must be 0..64")
     qcfg = QueueConfig(capacity=args.queue_frames, hurry_backlog=None if args.no_hurry else QueueConfig.hurry_backlog,

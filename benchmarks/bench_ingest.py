@@ -3,8 +3,9 @@
 1. Endpoint only: a client process sends synthetic-room frames (PNG colour, 16-bit PNG depth, label planes) as
    fast as the endpoint accepts them, 8 messages in flight; a consumer thread empties the queue. Frames per second
    accepted at 320x240 and 640x480 (and 640x480 with JPEG colour, no labels: a camera's usual stream) with the
-   endpoint's default (each connection decodes its own frames, one at a time) and, in the same run, with a decode
-   pool (``IngestConfig.decode_threads``, the CPU count up to 4 unless ``--decode-threads``: the ``_pool`` keys).
+   endpoint's decode pool (``IngestConfig.decode_threads``: the CPU count up to 4, or ``--decode-threads``) and,
+   as the baseline in the same run, with ``decode_threads=0`` (each connection decodes its own frames, one at a
+   time: the ``_serial`` keys).
 2. Live: ``serve --ingest``'s pieces in this process (its allocator settings, endpoint, bounded queue with its
    defaults, the mapper thread with the default MapperConfig and the label-oracle extractor -- the offline one --
    and a headless viewer at its default 1 Hz); a client process sends 320x240 frames at 30 Hz for 60 s
@@ -316,8 +317,8 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=None, help="live run length (default 60; --quick 15)")
     p.add_argument("--rate", type=float, default=30.0, help="live camera rate, Hz (default 30)")
     p.add_argument("--decode-threads", type=int, default=None,
-                   help="decode threads of the pool compared with the default endpoint (default: the CPU count, "
-                        "at most 4)")
+                   help="the endpoint's decode threads (default: IngestConfig's, the CPU count up to 4); the "
+                        "baseline runs with 0")
     p.add_argument("--repeats", type=int, default=1, help="endpoint runs per case and decode setting (median)")
     p.add_argument("--part", choices=("all", "endpoint", "live"), default="all",
                    help="only the endpoint figures, or only the live run (default: both)")
@@ -325,8 +326,7 @@ def main() -> None:
     from opengs_fusion.ingest.server import IngestConfig
 
     load_start = os.getloadavg()[0]
-    default = IngestConfig(token=TOKEN).decode_threads
-    threads = min(4, os.cpu_count() or 1) if a.decode_threads is None else a.decode_threads
+    threads = IngestConfig(token=TOKEN).decode_threads if a.decode_threads is None else a.decode_threads
 
     n = 60 if a.quick else 300
     seconds = a.seconds if a.seconds is not None else (15.0 if a.quick else 60.0)
@@ -335,21 +335,19 @@ def main() -> None:
     runs: dict[str, list[float]] = {}
     for key, (size, color, labels) in cases.items() if a.part != "live" else ():
         for _ in range(a.repeats):  # baseline and pool alternate, so a change of machine load hits both alike
-            for k, suffix in ((default, ""), (threads, "_pool")):
+            for k, suffix in ((0, "_serial"), (threads, "")):
                 runs.setdefault(key + suffix, []).append(endpoint_fps(size, n, color, labels, k)["fps"])
     fps = {k: float(statistics.median(v)) for k, v in runs.items()}
     if a.part == "endpoint":
         print(json.dumps({"bench": "ingest", "cpus": os.cpu_count(), "loadavg_1m_start": round(load_start, 1),
-                          "loadavg_1m": round(os.getloadavg()[0], 1), "decode_threads": default,
-                          "pool_threads": threads,
+                          "loadavg_1m": round(os.getloadavg()[0], 1), "decode_threads": threads,
                           **{k: round(v, 1) for k, v in fps.items()}}), flush=True)
         return
     live = live_run(seconds, a.rate)
     r = lambda v, d=1: None if v is None else round(float(v), d)  # noqa: E731
     print(json.dumps({
         "bench": "ingest", "quick": a.quick, "cpus": os.cpu_count(), "loadavg_1m_start": round(load_start, 1),
-        "loadavg_1m": round(os.getloadavg()[0], 1), **{k: r(v) for k, v in fps.items()}, "decode_threads": default,
-        "pool_threads": threads,
+        "loadavg_1m": round(os.getloadavg()[0], 1), **{k: r(v) for k, v in fps.items()}, "decode_threads": threads,
         "latency_p50_ms": r(live["latency_p50_ms"], 0), "latency_p95_ms": r(live["latency_p95_ms"], 0),
         "mapped_p50_ms": r(live["mapped_p50_ms"], 0), "mapped_p95_ms": r(live["mapped_p95_ms"], 0),
         "tick_p95_ms": r(live["tick_p95_ms"], 0),

@@ -438,7 +438,7 @@ def test_ingest_decode_threads_flag() -> None:
     add_ingest_arguments(p)
     p.add_argument("--keyframe-every", type=int, default=None)
     _, server, _ = make_ingest(p.parse_args(["--ingest", "--ingest-token", TOKEN]))
-    assert server.config.decode_threads == 0
+    assert server.config.decode_threads == min(4, os.cpu_count() or 1)
     _, server, _ = make_ingest(p.parse_args(["--ingest", "--ingest-token", TOKEN, "--ingest-decode-threads", "3"]))
     assert server.config.decode_threads == 3 and server.config.window == 6
     with pytest.raises(ValueError, match="--ingest-decode-threads"):

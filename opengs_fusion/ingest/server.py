@@ -3,14 +3,14 @@ from other processes into a :class:`~opengs_fusion.ingest.queue.FrameQueue`.
 
 One thread per connection receives: the client's ``hello`` (with the token, compared with ``hmac.compare_digest``)
 comes first, then ``frame`` messages, each answered with an ``ack`` or an ``error`` (the frame is dropped, the
-connection stays open). With ``IngestConfig.decode_threads`` > 0, frames are decoded on a small server-wide thread
-pool (Pillow and zlib release the GIL), so the frames a pipelining client has in flight are decoded at once on
-several cores; a per-connection reply thread queues them and sends the replies in arrival order, so the queue sees
-the camera's order, a client that waits for each ack (window 1) works as before, and a client that does not read
-its replies blocks only its own reply thread. Nothing a client sends stops the server: a wrong token, a corrupt image,
-a message over the size limit (closed by websockets with code 1009) or a client that vanishes mid-message is logged
-(never with the token) and the mapper goes on with what it had. The wire protocol: :mod:`opengs_fusion.ingest.protocol`,
-docs/ingest_protocol.md.
+connection stays open). Unless ``IngestConfig.decode_threads`` is 0, frames are decoded on a small server-wide
+thread pool (Pillow and zlib release the GIL), so the frames a pipelining client has in flight are decoded at once
+on several cores; a per-connection reply thread queues them and sends the replies in arrival order, so the queue
+sees the camera's order, a client that waits for each ack (window 1) works as before, and a client that does not
+read its replies blocks only its own reply thread. Nothing a client sends stops the server: a wrong token, a
+corrupt image, a message over the size limit (closed by websockets with code 1009) or a client that vanishes
+mid-message is logged (never with the token) and the mapper goes on with what it had. The wire protocol:
+:mod:`opengs_fusion.ingest.protocol`, docs/ingest_protocol.md.
 """
 
 from __future__ import annotations
@@ -43,6 +43,9 @@ _WS_LOG.setLevel(logging.WARNING)  # the library logs every connection at INFO; 
 PATH = "/ingest"
 """The endpoint's WebSocket path (``ws://HOST:PORT/ingest``)."""
 
+DEFAULT_DECODE_THREADS: int = min(4, os.cpu_count() or 1)
+"""Decode threads of an endpoint by default (:attr:`IngestConfig.decode_threads`)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class IngestConfig:
@@ -55,8 +58,9 @@ class IngestConfig:
         limits: message size and pixel limits (``protocol.Limits``).
         hello_timeout_s: a connection that sends no hello within this is closed (assumption: 10 s).
         decode_threads: threads decoding frames, shared by all connections, so a pipelining client's frames are
-            decoded at once (``serve --ingest-decode-threads``). Default 0: each connection decodes its frames in
-            its own thread, one at a time (on the 2 shared cores the pool measured no faster: docs/decisions.md).
+            decoded at once (``serve --ingest-decode-threads``; assumption: the CPU count, at most 4: decoding is
+            the endpoint's cost, and on 2 free cores two threads accept 1.6-1.7 times the frames of one, see
+            docs/decisions.md). 0: each connection decodes its frames in its own thread, one at a time.
         decode_window: with a pool, frames of one connection received and not yet answered, at most (assumption:
             twice the decode threads, at least 2; beyond it the server stops reading that connection, so its memory
             is bounded and TCP slows the client down).
@@ -67,7 +71,7 @@ class IngestConfig:
     token: str = ""
     limits: P.Limits = dataclasses.field(default_factory=P.Limits)
     hello_timeout_s: float = 10.0
-    decode_threads: int = 0
+    decode_threads: int = DEFAULT_DECODE_THREADS
     decode_window: int | None = None
 
     def __post_init__(self) -> None:
@@ -351,4 +355,4 @@ def _close_reason(e: ConnectionClosed) -> str:
     return f"code {e.rcvd.code}{' ' + e.rcvd.reason if e.rcvd.reason else ''}"
 
 
-__all__ = ["TOKEN_ENV", "PATH", "IngestConfig", "IngestServer", "resolve_ingest_token"]
+__all__ = ["TOKEN_ENV", "PATH", "DEFAULT_DECODE_THREADS", "IngestConfig", "IngestServer", "resolve_ingest_token"]

@@ -59,7 +59,7 @@ class IngestConfig:
         hello_timeout_s: a connection that sends no hello within this is closed (assumption: 10 s).
         decode_threads: threads decoding frames, shared by all connections, so a pipelining client's frames are
             decoded at once (``serve --ingest-decode-threads``; assumption: the CPU count, at most 4: decoding is
-            the endpoint's cost, and on 2 free cores two threads accept 1.6-1.7 times the frames of one, see
+            the endpoint's cost, and on 2 free cores two threads accept 1.6-1.9 times the frames of one, see
             docs/decisions.md). 0: each connection decodes its frames in its own thread, one at a time.
         decode_window: with a pool, frames of one connection received and not yet answered, at most (assumption:
             twice the decode threads, at least 2; beyond it the server stops reading that connection, so its memory

@@ -10,7 +10,7 @@ from hand_room import grid_box, intrinsics, look_at, zbuffer
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.voxels import voxel_ids
 from opengs_fusion.query import QueryConfig, QueryEngine
-from opengs_fusion.query.instances import Candidate, InstanceConfig, instances
+from opengs_fusion.query.instances import Candidate, InstanceConfig, instances, structure_split
 from opengs_fusion.query.judges import OfflineJudge
 from opengs_fusion.query.relevance import RelevanceConfig
 from opengs_fusion.query.similarity import normalized_embeddings, voxel_lookup
@@ -154,3 +154,43 @@ def test_two_touching_instances_of_one_class_stay_two_in_the_instance_stage() ->
     assert len(out) == 2
     sets = sorted(set(np.unique(inst[c.indices]).tolist()) for c in out)
     assert sets == [{1, 3}, {2}]
+
+
+def _wall_with_pictures() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A 4 m wall with two pictures on it: (means float [N, 3], instance int64 [N]: 0 wall, 1-2 pictures,
+    normalised similarity float32 [N]: pictures 0.95, the wall 0.72, claimed bool [N]: the wall)."""
+    wall = grid_box(np.array([0.0, 0.0, 1.2]), (0.02, 4.0, 2.4), 0.04)
+    pics = [grid_box(np.array([0.03, y, 1.5]), (0.02, 0.6, 0.5), 0.04) for y in (-1.0, 1.0)]
+    means = np.concatenate([wall, *pics]).astype(np.float64)
+    inst = np.concatenate([np.zeros(len(wall)), np.full(len(pics[0]), 1), np.full(len(pics[1]), 2)]).astype(np.int64)
+    gsim = np.where(inst > 0, 0.95, 0.72).astype(np.float32)
+    return means, inst, gsim, inst == 0
+
+
+def test_a_wall_blob_with_two_pictures_splits_into_the_two_pictures() -> None:
+    means, inst, gsim, claimed = _wall_with_pictures()
+    blob = Candidate(np.arange(len(means)), 0.7, "adaptive", 1.0, float(gsim.mean()))
+    out = structure_split(blob, gsim, claimed, means, InstanceConfig(), eps=0.1, min_samples=10)
+    assert len(out) == 2
+    assert sorted(set(inst[c.indices].tolist()) for c in out) == [{1}, {2}]
+    assert all(c.threshold > blob.threshold and c.score == pytest.approx(0.95) for c in out)
+    # the whole instance stage does the same, and a queried surface (no claims) stays one wall
+    rows = np.full(len(means), -1, np.int64)
+    unit = normalized_embeddings(np.ones((1, D), np.float32))
+    q = class_vec("chair")
+    split = instances([blob], means, gsim, rows, unit, q, InstanceConfig(), VOXEL, claimed, (2.0, 10))
+    assert sorted(set(inst[c.indices].tolist()) for c in split) == [{1}, {2}]
+    whole = instances([blob], means, gsim, rows, unit, q, InstanceConfig(), VOXEL, np.zeros(len(means), bool))
+    assert len(whole) == 1 and whole[0].indices.size == len(means)
+
+
+def test_a_long_object_that_is_not_structure_is_never_cut() -> None:
+    sofa = grid_box(np.array([0.0, 0.0, 0.45]), (3.2, 0.9, 0.9), 0.05).astype(np.float64)
+    gsim = np.linspace(0.7, 1.0, len(sofa)).astype(np.float32)  # a gradient that rising thresholds would cut
+    claimed = np.zeros(len(sofa), bool)
+    claimed[: len(sofa) // 10] = True  # context mixing with the floor under it: 10 % claimed
+    cand = Candidate(np.arange(len(sofa)), 0.7, "adaptive", 1.0, float(gsim.mean()))
+    assert structure_split(cand, gsim, claimed, sofa, InstanceConfig(), eps=0.1, min_samples=10) == [cand]
+    off = InstanceConfig(structure_extent=None)
+    claimed[:] = True
+    assert structure_split(cand, gsim, claimed, sofa, off, eps=0.1, min_samples=10) == [cand]

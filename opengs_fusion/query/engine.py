@@ -28,7 +28,7 @@ from opengs_fusion.query.contrast import (
     head_noun,
     surface_split,
 )
-from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances
+from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances, wide_candidates
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.relevance import REASON_JUDGE, REASON_NONE, RelevanceConfig, floor_for, relevance_reason
@@ -179,12 +179,13 @@ class QueryEngine:
         vsim = minmax(raw)
         return vsim, gaussian_similarity(vsim, rows), raw
 
-    def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray) -> np.ndarray:
+    def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray, always: bool = False) -> np.ndarray:
         """bool [N]: Gaussians whose voxel an active surface negative explains better than the query
-        (``query.contrast``; all False when the step is off or every negative is what the query is about)."""
+        (``query.contrast``; all False when the step is off, unless ``always`` (the instance stage's structure
+        split uses the claims with the step off), or when every negative is what the query is about)."""
         cfg = self.config.contrast
         unit, rows = self._prepared(snapshot)
-        if not cfg.enabled or not cfg.negatives:
+        if not (cfg.enabled or always) or not cfg.negatives:
             return np.zeros(rows.shape[0], dtype=bool)
         if self._surfaces is None:
             self._surfaces = np.stack([self._encode(t) for t in cfg.negatives])
@@ -294,7 +295,7 @@ class QueryEngine:
             timings.update(out.timings)
             calls, fallbacks = out.judge_calls, out.judge_fallbacks
             with _stopwatch(timings, "instances_ms"):
-                objects = self._adaptive_objects(snapshot, text, gsim, out, q, self._claimed(snapshot, text, raw))
+                objects = self._adaptive_objects(snapshot, text, gsim, out, q, raw)
             if not objects and any(r.rejected for r in out.clusters):
                 reason = REASON_JUDGE
         else:
@@ -334,18 +335,26 @@ class QueryEngine:
 
     def _adaptive_objects(
         self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome, q: np.ndarray,
-        claimed: np.ndarray,
+        raw: np.ndarray,
     ) -> list[QueryObject]:
         """The adaptive clusters that were kept and have at least ``min_object_gaussians`` Gaussians, through the
-        structure contrast (``query.contrast``; ``claimed``: bool [N] per Gaussian) and the instance stage
-        (``query.instances``: weak ones dropped, stacked parts of one instance merged), highest confidence first."""
+        structure contrast (``query.contrast``, when on) and the instance stage (``query.instances``: structure
+        blobs split, weak ones dropped, stacked parts of one instance merged), highest confidence first.
+
+        Args:
+            raw: float32 [V] raw cosine of the query per voxel (for the surface claims).
+        """
         n_min = self.config.min_object_gaussians
         cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()), r.extra)
                  for r in outcome.clusters if not r.skipped and r.indices.size >= n_min]
-        cands = self._surface_split(snapshot, cands, claimed, gsim)
+        if self.config.contrast.enabled:
+            cands = self._surface_split(snapshot, cands, self._claimed(snapshot, text, raw), gsim)
         unit, rows = self._prepared(snapshot)
         means = np.asarray(snapshot.gaussians.means, np.float64)
-        cands = instances(cands, means, gsim, rows, unit, q, self.config.instances, snapshot.voxel_size)
+        icfg, a = self.config.instances, self.config.adaptive
+        claims = self._claimed(snapshot, text, raw, always=True) if wide_candidates(cands, means, icfg) else None
+        cands = instances(cands, means, gsim, rows, unit, q, icfg, snapshot.voxel_size, claims,
+                          (a.dbscan_eps_voxels, a.dbscan_min_samples))
         objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)
                 for c in cands]
         objs.sort(key=lambda o: -o.confidence)

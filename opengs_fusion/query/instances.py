@@ -2,10 +2,17 @@
 
 The adaptive loop returns one candidate per Stage-1 cluster. Two failures remain (measured in
 docs/objects.md): an instance whose thin parts the map does not resolve (a plant's stem, a lamp's pole)
-comes back as several stacked pieces, each with its own cluster and threshold; and clusters seeded on surfaces that
+comes back as several stacked pieces, each with its own cluster and threshold; clusters seeded on surfaces that
 context made similar to the query (the floor around chairs, the wall behind a plant) come back as weak objects
-whose threshold drifted down. This stage, in order:
+whose threshold drifted down; and a seed on a picture or a rug whose threshold the wall or floor around it also
+passes grows into a room-sized blob of structure with the objects on it. This stage, in order:
 
+0. splits structure blobs (:func:`structure_split`): a candidate wider than ``structure_extent`` whose Gaussians
+   are at least ``structure_claimed`` claimed by a wall / floor / ceiling negative (``query.contrast``; none is
+   active when the query is about a surface, so "wall" answers stay whole) is re-thresholded in steps of
+   ``structure_step`` until no DBSCAN component of it is that wide; the components are the new candidates, less
+   those a surface claims mostly (``structure_part_claimed``). A long object that is not structure (a 3 m sofa,
+   little of it claimed) is never cut;
 1. drops candidates with fewer than ``min_gaussians`` Gaussians or whose normalised score (mean similarity of their
    Gaussians) is more than ``score_margin`` below the query's best candidate (:func:`weak_candidates`);
 2. merges the survivors that are parts of one instance (:func:`stacked_groups`): their core embeddings agree
@@ -21,6 +28,7 @@ import dataclasses
 
 import numpy as np
 
+from opengs_fusion.query.clustering import dbscan_clusters
 from opengs_fusion.query.objects import OrientedBox, fit_oriented_box
 from opengs_fusion.query.similarity import UnitEmbeddings
 
@@ -31,6 +39,15 @@ class InstanceConfig:
 
     Attributes:
         enabled: run the stage (assumption: True; False returns the adaptive clusters as they are).
+        structure_extent: metres; a candidate whose gravity box is wider than this in x or y may be a structure blob
+            (assumption: 2.5; the largest object instances of the synthetic rooms, beds and sofas, span 2.0-2.3 m,
+            and the blobs 3-7 m). None disables step 0.
+        structure_claimed: minimum fraction of a wide candidate's Gaussians claimed by a surface for it to be
+            structure (assumption: 0.3; measured: beds, sofas and sofa+chair merges 0.0-0.26, wall or floor blobs
+            0.6-0.96).
+        structure_step: threshold step of the re-split, normalised similarity (assumption: 0.05).
+        structure_part_claimed: a part of a split blob this much claimed is the surface itself and is dropped
+            (assumption: 0.8 = ``ContrastConfig.surface_fraction``).
         min_gaussians: assumption: 30. Smaller candidates are dropped (the wall patches behind a plant had 33-43
             Gaussians, a chair-leg cluster 18; the smallest whole object in the synthetic rooms, a vase, has 150+).
         score_margin: assumption: 0.15. Candidates whose normalised score is more than this below the best
@@ -44,6 +61,10 @@ class InstanceConfig:
     """
 
     enabled: bool = True
+    structure_extent: float | None = 2.5
+    structure_claimed: float = 0.3
+    structure_step: float = 0.05
+    structure_part_claimed: float = 0.8
     min_gaussians: int = 30
     score_margin: float = 0.15
     merge_cosine: float = 0.85
@@ -72,6 +93,41 @@ class Candidate:
     agreement: float | None
     score: float
     extra: bool = False
+
+
+def horizontal_extent(points: np.ndarray) -> float:
+    """Metres: the larger horizontal side of the gravity box of ``points`` (float [P, 3], world, z up)."""
+    size = fit_oriented_box(points).size
+    return float(max(size[0], size[1]))
+
+
+def structure_split(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarray, means: np.ndarray,
+                    config: InstanceConfig, eps: float, min_samples: int) -> list[Candidate]:
+    """Step 0 for one candidate (module docstring): ``[cand]`` when it is not a structure blob, else its parts.
+
+    Args:
+        cand: the candidate. gaussian_sim: float32 [N] normalised similarity per Gaussian.
+        claimed: bool [N], Gaussians a surface negative explains better (``contrast.claimed_gaussians``).
+        means: float [N, 3] Gaussian centres, world metres. config: thresholds.
+        eps: DBSCAN radius, metres. min_samples: DBSCAN core size (also the smallest part kept).
+    Returns:
+        the candidates replacing it (possibly none: a blob that thins out to nothing wide-free was structure only).
+    """
+    idx = cand.indices
+    if (config.structure_extent is None or idx.size == 0 or claimed[idx].mean() < config.structure_claimed
+            or horizontal_extent(means[idx]) <= config.structure_extent):
+        return [cand]
+    t = float(cand.threshold)
+    while t + config.structure_step < 1.0:
+        t += config.structure_step
+        sel = idx[gaussian_sim[idx] >= t]
+        if sel.size < min_samples:
+            break
+        parts = [sel[p] for p in dbscan_clusters(means[sel], eps, min_samples) if p.size >= min_samples]
+        if parts and all(horizontal_extent(means[p]) <= config.structure_extent for p in parts):
+            return [dataclasses.replace(cand, indices=p, threshold=t, score=float(gaussian_sim[p].mean()))
+                    for p in parts if claimed[p].mean() < config.structure_part_claimed]
+    return []
 
 
 def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool]:
@@ -162,18 +218,32 @@ def merged(cands: list[Candidate], group: list[int], gaussian_sim: np.ndarray) -
                      max(agr) if agr else None, float(gaussian_sim[idx].mean()))
 
 
+def wide_candidates(cands: list[Candidate], means: np.ndarray, config: InstanceConfig) -> bool:
+    """Whether any candidate is wider than ``structure_extent`` (then step 0 needs the surface claims)."""
+    ext = config.structure_extent
+    return config.enabled and ext is not None and any(
+        c.indices.size and horizontal_extent(means[c.indices]) > ext for c in cands)
+
+
 def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarray, rows: np.ndarray,
-              unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float) -> list[Candidate]:
-    """The instance stage (module docstring): drop weak candidates, merge stacked parts.
+              unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float,
+              claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10)) -> list[Candidate]:
+    """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts.
 
     Args:
         cands: adaptive candidates. means: float [N, 3] Gaussian centres (world metres).
         gaussian_sim: float32 [N] normalised similarity. rows: int64 [N] Gaussian -> voxel row (-1 = none).
         unit: unit voxel embeddings. query: float32 [D] unit query embedding. config: settings.
         voxel_size: metres.
+        claimed: bool [N] Gaussians a surface negative claims (``contrast.claimed_gaussians``), or None to skip
+            step 0.
+        dbscan: (radius in voxel edges, core size) of the re-split's DBSCAN (``AdaptiveConfig``'s).
     """
     if not config.enabled or not cands:
         return list(cands)
+    if claimed is not None:
+        eps, min_samples = dbscan[0] * voxel_size, int(dbscan[1])
+        cands = [p for c in cands for p in structure_split(c, gaussian_sim, claimed, means, config, eps, min_samples)]
     kept = [c for c, weak in zip(cands, weak_candidates(cands, config)) if not weak]
     emb = [core_embedding(c.indices, rows, unit, query) for c in kept]
     return [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
@@ -192,9 +262,12 @@ __all__ = [
     "confidence",
     "core_embedding",
     "footprint_fraction",
+    "horizontal_extent",
     "instances",
     "merged",
     "stacked_groups",
+    "structure_split",
     "vertical_gap",
     "weak_candidates",
+    "wide_candidates",
 ]

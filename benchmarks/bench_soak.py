@@ -8,6 +8,9 @@ Prints one JSON line last:
 
 - ``rss_start_mb`` / ``rss_end_mb``: resident memory after the first frame and a warm-up query, and after the last
   frame, MiB.
+- ``rss_end_trimmed_mb``: the end figure after ``malloc_trim`` (the server trims after keyframes, queries and
+  checkpoints; what a trim gives back is freed memory the allocator still held, not growth), and
+  ``growth_beyond_map_trimmed_per_100_frames_mb`` computed from it (the start figure is trimmed too).
 - ``map_start_mb`` / ``map_end_mb``: the map's own arrays (Gaussians with Adam moments, TSDF blocks, semantic
   voxels, keyframe images), MiB.
 - ``growth_per_100_frames_mb``: RSS growth per 100 frames; ``growth_beyond_map_per_100_frames_mb``: the same minus
@@ -17,6 +20,8 @@ Prints one JSON line last:
 - ``query_p95_s`` / ``query_max_s``: wall time of the queries, submit to result.
 - ``frames``, ``queries``, ``edits``, ``seconds``.
 
+``--trace``: also trace Python allocations (tracemalloc, numpy arrays included) from the start figure on and print
+the 15 source lines whose live allocations grew most (stderr), to say where growth beyond the map lives.
 ``--quick``: 60 frames, 5 queries, 5 edits (a check that it runs); default 1000 frames, 50 queries, 50 edits.
 Every wait has a timeout, so a stuck run ends with an error count instead of hanging. Timings come from a shared
 2-core machine: rough.
@@ -34,6 +39,7 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
+import tracemalloc  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -42,7 +48,7 @@ from viewer_clients import hold_client  # noqa: E402
 
 from app.autosave import AutosaveConfig, Autosaver  # noqa: E402
 from app.mapping_thread import MappingController  # noqa: E402
-from app.memory import configure_allocator  # noqa: E402
+from app.memory import configure_allocator, release_free_memory  # noqa: E402
 from app.query_panel import QueryRequest  # noqa: E402
 from app.sources import SourceSpec, open_frames, source_factory  # noqa: E402
 from app.viewer import ViewerApp, ViewerConfig  # noqa: E402
@@ -150,6 +156,7 @@ def wait_done(ctl: MappingController, driver: Driver, timeout: float):  # type: 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    trace = "--trace" in sys.argv
     configure_allocator()  # as serve does (app/commands.py)
     n_frames, n_q, n_e = (60, 5, 5) if quick else (1000, 50, 50)
     spec = SourceSpec(synthetic=dict(width=96, height=72, num_frames=n_frames))
@@ -176,7 +183,11 @@ def main() -> None:
         ctl.wait_for(lambda s: s.frames_done >= 1 or s.state == "error", 600)
         driver._query()  # warm-up (render buffers, encoder caches) on the paused map: before the start figures
         driver.query_s.clear()
+        release_free_memory()
         rss0, map0, f0 = proc.memory_info().rss, map_bytes(ctl.hybrid_map), ctl.status().frames_done
+        if trace:
+            tracemalloc.start(1)
+            snap0 = tracemalloc.take_snapshot()
         ctl.resume()
         dthread = threading.Thread(target=driver.run, daemon=True)
         dthread.start()
@@ -184,6 +195,16 @@ def main() -> None:
         dthread.join(900)
         saver.tick()
         rss1, map1 = proc.memory_info().rss, map_bytes(ctl.hybrid_map)
+        release_free_memory()
+        rss1t = proc.memory_info().rss
+        if trace:
+            top = tracemalloc.take_snapshot().compare_to(snap0, "lineno")[:15]
+            print(f"tracemalloc: its own bookkeeping {tracemalloc.get_tracemalloc_memory() / 2**20:.1f} MiB (in the RSS)",
+                  file=sys.stderr)
+            tracemalloc.stop()
+            for d in top:
+                print(f"tracemalloc: {d.size_diff / 2**20:+8.2f} MiB {d.count_diff:+7d} blocks  {d.traceback}",
+                      file=sys.stderr)
     finally:
         driver.stop.set()
         stop.set()
@@ -199,9 +220,12 @@ def main() -> None:
         "edit_slots_without_objects": driver.skipped_edits,
         "seconds": round(time.perf_counter() - t0, 1),
         "rss_start_mb": round(rss0 / mb, 1), "rss_end_mb": round(rss1 / mb, 1),
+        "rss_end_trimmed_mb": round(rss1t / mb, 1),
         "map_start_mb": round(map0 / mb, 1), "map_end_mb": round(map1 / mb, 1),
         "growth_per_100_frames_mb": round((rss1 - rss0) / mb / frames * 100, 2),
         "growth_beyond_map_per_100_frames_mb": round(((rss1 - rss0) - (map1 - map0)) / mb / frames * 100, 2),
+        "growth_beyond_map_trimmed_per_100_frames_mb": round(((rss1t - rss0) - (map1 - map0)) / mb / frames * 100,
+                                                             2),
         "errors": len(errors), "error_samples": errors[:5],
         "query_p95_s": round(float(np.percentile(qs, 95)), 3), "query_max_s": round(float(qs.max()), 3),
         "gaussians": st.gaussians, "autosaves": saver.saves,

@@ -199,8 +199,8 @@ def main() -> None:
         rss1t = proc.memory_info().rss
         if trace:
             top = tracemalloc.take_snapshot().compare_to(snap0, "lineno")[:15]
-            print(f"tracemalloc: its own bookkeeping {tracemalloc.get_tracemalloc_memory() / 2**20:.1f} MiB (in the RSS)",
-                  file=sys.stderr)
+            own = tracemalloc.get_tracemalloc_memory() / 2**20
+            print(f"tracemalloc: its own bookkeeping {own:.1f} MiB (in the RSS)", file=sys.stderr)
             tracemalloc.stop()
             for d in top:
                 print(f"tracemalloc: {d.size_diff / 2**20:+8.2f} MiB {d.count_diff:+7d} blocks  {d.traceback}",

@@ -12,9 +12,14 @@ object confidences (objects of all phrasings of a class pooled, per room), and f
 of returned objects (false positives per query; ``absent_fp_rate`` = mean count per absent query, and
 ``absent_any_rate`` = fraction of absent queries returning anything).
 
+A held-out check follows (``--heldout-seeds``, default rooms 11 and 12, and
+benchmarks/object_queries_heldout.json: other everyday words for the same classes and other absent classes; no
+setting of the query was chosen on them), scored the same way for the fixed and the offline adaptive method: how
+far the figures of the tuned query set carry to words and rooms nobody looked at.
+
 Prints per-query rows (stderr), then one JSON line (the last line of stdout) with ``fixed``, ``adaptive_offline``,
-``adaptive_oracle`` (each ``object_f1``, ``ap25``, ``absent_fp_rate`` and more), ``adaptive_query_s`` and the
-settings.
+``adaptive_oracle`` (each ``object_f1``, ``ap25``, ``absent_fp_rate`` and more), ``heldout`` (the same figures per
+method on the held-out rooms and words), ``adaptive_query_s`` and the settings.
 """
 
 from __future__ import annotations
@@ -51,6 +56,8 @@ from opengs_fusion.semantics.oracle import OracleConfig, OracleExtractor  # noqa
 
 METHODS = ("fixed", "adaptive_offline", "adaptive_oracle")
 QUERY_SET = Path(__file__).with_name("object_queries.json")
+HELDOUT_SET = Path(__file__).with_name("object_queries_heldout.json")
+HELDOUT_METHODS = ("fixed", "adaptive_offline")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,6 +262,9 @@ def main() -> None:
     ap.add_argument("--map-only", action="store_true", help="only build / cache the maps")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--queries", type=Path, default=QUERY_SET)
+    ap.add_argument("--heldout-seeds", default="11,12",
+                    help="rooms for the held-out check ('' skips it): words and rooms no setting was tuned on")
+    ap.add_argument("--heldout-queries", type=Path, default=HELDOUT_SET)
     ap.add_argument("--dump", type=Path, default=None, help="write every per-query row to this JSON file")
     args = ap.parse_args()
     methods = tuple(m for m in args.methods.split(",") if m)
@@ -269,21 +279,36 @@ def main() -> None:
               file=sys.stderr, flush=True)
         if not args.map_only:
             rows += evaluate_room(seed, snap, qset, methods)
+    held_methods = tuple(m for m in methods if m in HELDOUT_METHODS)
+    held_seeds = [int(s) for s in args.heldout_seeds.split(",") if s.strip()]
+    held_qset = load_query_set(args.heldout_queries) if held_seeds and held_methods else None
+    held_rows: list[dict] = []
+    for seed in held_seeds if held_qset is not None else []:
+        snap, secs = cached_map(MapSettings(seed, args.frames, args.iters_new, args.iters_window), args.cache)
+        map_s[seed] = round(secs, 1)
+        if not args.map_only:
+            held_rows += [{**r, "heldout": True} for r in evaluate_room(seed, snap, held_qset, held_methods)]
     if args.map_only:
         return
     if args.dump is not None:
-        args.dump.write_text(json.dumps(rows, indent=1))
+        args.dump.write_text(json.dumps(rows + held_rows, indent=1))
     out: dict[str, object] = {m: summarize(rows, m) for m in methods}
+    if held_rows:
+        out["heldout"] = {m: summarize(held_rows, m) for m in held_methods}
     if "adaptive_offline" in methods:
         out["adaptive_query_s"] = out["adaptive_offline"]["query_s"]  # type: ignore[index]
     out["settings"] = {"seeds": args.seeds, "frames": args.frames, "size": "320x240", "iters_new": args.iters_new,
                        "iters_window": args.iters_window, "queries": len(qset["queries"]),
-                       "absent_queries": len(qset["absent"]), "map_s": map_s}
+                       "absent_queries": len(qset["absent"]), "heldout_seeds": args.heldout_seeds,
+                       "heldout_queries": len(held_qset["queries"]) if held_qset else 0, "map_s": map_s}
     print("| method | object F1 | AP@0.25 | absent FP/query | objects/instance |\n|---|---|---|---|---|")
     for m in methods:
         s = out[m]
         print(f"| {m} | {s['object_f1']:.3f} | {s['ap25']:.3f} | {s['absent_fp_rate']:.2f} | "  # type: ignore[index]
               f"{s['objects_per_instance']:.2f} |")  # type: ignore[index]
+    for m, s in (out.get("heldout") or {}).items():  # type: ignore[union-attr]
+        print(f"| {m}, held-out | {s['object_f1']:.3f} | {s['ap25']:.3f} | {s['absent_fp_rate']:.2f} | "
+              f"{s['objects_per_instance']:.2f} |")
     print(json.dumps(out))
 
 

@@ -100,6 +100,64 @@ def test_chunk_tracker_resends_only_changed_chunks() -> None:
     assert hidden.removed == [chunk_name(key)] and hidden.changed == {}
 
 
+def test_chunk_tracker_skips_drift_below_the_tolerance_until_it_adds_up() -> None:
+    rng = np.random.default_rng(3)
+    g = random_gaussians(300, rng)
+    tr = ChunkTracker(2.0)
+    n_chunks = len(tr.update(g).changed)
+    # optimisation nudges every Gaussian by 2 mm and a colour step: invisible, nothing is resent
+    step = np.array([0.002, 0.0, 0.0], np.float32)
+    nudged = replace(g, means=g.means + step, colors=np.clip(g.colors + 1.0 / 255.0, 0.0, 1.0))
+    assert tr.update(nudged).changed == {}
+    # the same drift again and again: compared with what was sent, it passes 5 mm on the third step
+    assert tr.update(replace(g, means=g.means + 2 * step)).changed == {}
+    moved = tr.update(replace(g, means=g.means + 3 * step))
+    assert len(moved.changed) >= n_chunks - 2  # (a Gaussian that crossed a cell border moves chunks)
+    sent = moved.changed[next(iter(moved.changed))]
+    np.testing.assert_allclose(sent.centers - 3 * step, g.means[np.isin(g.ids, sent.ids)], atol=1e-6)
+    # a Gaussian's shape changing by a third is visible
+    scales = g.scales.copy()
+    tr2 = ChunkTracker(2.0)
+    tr2.update(g)
+    scales[5] *= 1.35
+    assert len(tr2.update(replace(g, scales=scales)).changed) == 1
+
+
+def test_chunk_tracker_sends_growth_at_once_and_small_changes_within_the_staleness_bound() -> None:
+    rng = np.random.default_rng(4)
+    g = random_gaussians(1000, rng, lo=0.1, hi=1.9)  # one chunk
+    g.opacities[:5] = 0.08  # faded: pruning will take them
+    now = [0.0]
+    tr = ChunkTracker(2.0, clock=lambda: now[0])
+    assert len(tr.update(g).changed) == 1
+    # pruning removes the 5 faded Gaussians (0.5 %) and 5 others change colour: not resent yet ...
+    keep = np.ones(len(g), bool)
+    keep[:5] = False
+    colors = g.colors.copy()
+    colors[10:15] = 1.0 - colors[10:15]
+    small = replace(g, colors=colors).select(keep)
+    now[0] = 1.0
+    assert tr.update(small).changed == {}
+    # ... but within max_stale_s of the last send
+    now[0] = 5.5
+    assert list(tr.update(small).changed) == ["/map/chunk_0_0_0"]
+    # one new Gaussian in the chunk is sent at once
+    one = random_gaussians(1, np.random.default_rng(5), lo=0.1, hi=1.9)
+    more = GaussianArrays(**{f: np.concatenate([getattr(small, f), getattr(one, f) + (5000 if f == "ids" else 0)])
+                             for f in ("ids", "means", "quats", "scales", "opacities", "colors", "voxel_ids",
+                                       "keyframes")})
+    now[0] = 5.6
+    assert len(tr.update(small).changed) == 0
+    assert len(tr.update(more).changed) == 1
+    # many changes at once (an edit recolouring 5 % of the chunk) are sent at once
+    colors = more.colors.copy()
+    colors[:50] = 1.0 - colors[:50]
+    assert len(tr.update(replace(more, colors=colors)).changed) == 1
+    # one opaque Gaussian deleted (an edit) or hidden (shown with its object) is sent at once
+    opaque = int(np.flatnonzero(more.opacities >= 0.5)[0])
+    assert len(tr.update(replace(more, colors=colors), hidden_ids=more.ids[[opaque]]).changed) == 1
+
+
 def test_turbo_and_histogram() -> None:
     lut = turbo_table()
     assert lut.shape == (256, 3)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
-import warnings
 from typing import Any
 
 import msgpack
@@ -205,21 +204,22 @@ def _image(data: object, name: str, limits: Limits, mode: str | None = None) -> 
     if not isinstance(data, (bytes, bytearray)) or not data:
         raise ProtocolError("bad_message", f"'{name}' must be non-empty binary image bytes")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(io.BytesIO(data)) as im:
-                w, h = im.size
-                if w * h > limits.max_pixels:
-                    raise ProtocolError("pixels", f"'{name}' is {w}x{h} = {w * h} pixels, over the limit of "
-                                                  f"{limits.max_pixels}")
-                if im.format not in ("PNG", "JPEG"):
-                    raise ProtocolError("decode", f"'{name}' must be PNG or JPEG, got {im.format}")
-                if mode is not None and im.mode != mode:
-                    im = im.convert(mode)
-                arr = np.array(im)
+        # No warnings filter here: it is process-wide state and the decode pool runs this on several threads. The
+        # size check below reads the header only, before any pixel is decoded; Pillow's own bomb error (twice its
+        # MAX_IMAGE_PIXELS) is caught below.
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+            if w * h > limits.max_pixels:
+                raise ProtocolError("pixels", f"'{name}' is {w}x{h} = {w * h} pixels, over the limit of "
+                                              f"{limits.max_pixels}")
+            if im.format not in ("PNG", "JPEG"):
+                raise ProtocolError("decode", f"'{name}' must be PNG or JPEG, got {im.format}")
+            if mode is not None and im.mode != mode:
+                im = im.convert(mode)
+            arr = np.array(im)
     except ProtocolError:
         raise
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+    except Image.DecompressionBombError:
         raise ProtocolError("pixels", f"'{name}' is over the pixel limit of {limits.max_pixels}") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise ProtocolError("decode", f"'{name}' is not a readable image ({str(e)[:120]})") from None

@@ -41,6 +41,31 @@ def _spec_text(names: list[str], broken: bool = False) -> str:
     return SPEC.format(scenes=scenes)
 
 
+@pytest.fixture(autouse=True)
+def keep_thread_settings(monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    """A job run in this process (run_scene, the local engine's in-process path) sets the thread limits of the
+    process; put them back so that the rest of the suite runs as it would alone. (NUMBA_NUM_THREADS is left alone:
+    numba refuses a value other than its launched pool's, and set_threads does not change it once numba is
+    loaded.)"""
+    import torch
+
+    from opengs_fusion.batch.job import THREAD_ENV
+
+    for key in (*THREAD_ENV, "OMP_WAIT_POLICY"):
+        if key in os.environ:
+            monkeypatch.setenv(key, os.environ[key])
+        else:
+            monkeypatch.delenv(key, raising=False)
+    torch_threads = torch.get_num_threads()
+    numba = sys.modules.get("numba")
+    numba_threads = numba.get_num_threads() if numba is not None else None
+    yield
+    torch.set_num_threads(torch_threads)
+    numba = sys.modules.get("numba")
+    if numba is not None:
+        numba.set_num_threads(numba_threads if numba_threads is not None else numba.config.NUMBA_NUM_THREADS)
+
+
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three tiny synthetic rooms (16 frames, 96x72), a broken room folder (no meta.json) and spec.toml."""

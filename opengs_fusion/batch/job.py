@@ -78,12 +78,15 @@ def set_threads(threads: int) -> None:
     n = max(1, threads)
     for key in THREAD_ENV:
         os.environ[key] = str(n)
-    os.environ["NUMBA_NUM_THREADS"] = str(min(n, os.cpu_count() or n))  # numba refuses more than the CPUs
+    if "numba" not in sys.modules:
+        os.environ["NUMBA_NUM_THREADS"] = str(min(n, os.cpu_count() or n))  # numba refuses more than the CPUs
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     torch.set_num_threads(n)
-    if "numba" in sys.modules:  # loaded earlier in this process: its pool may be larger, use n of its threads
+    if "numba" in sys.modules:
+        # loaded earlier in this process: numba re-reads NUMBA_NUM_THREADS at each compilation and refuses a value
+        # other than its launched pool's, so the variable is left alone; use n of the pool's threads
         import numba
 
         numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))

@@ -64,6 +64,11 @@ class Autosaver:
         self.last_error = ""
         self._md: viser.GuiMarkdownHandle | None = None
 
+    def mark_saved(self, hmap: object) -> None:
+        """Count ``hmap`` as it is now as saved (a map loaded from a checkpoint): an exit without edits writes
+        nothing."""
+        self._saved_key = (id(hmap), hmap.stats()["version"])  # type: ignore[attr-defined]
+
     def save(self, reason: str = "manual", force: bool = False) -> Path | None:
         """Write the checkpoint now (unless the map is unchanged since the last save and not ``force``); returns
         the path, or None when there was nothing (new) to save. Raises what the writer raises."""

@@ -222,8 +222,12 @@ def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtract
 
 
 def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessConfig, MLLMSettings | None], *,
-           mapping: bool = True) -> int:
-    """Start controller, viewer, autosave (and the ingest endpoint), print the URLs, run until stopped."""
+           mapping: bool = True, loaded: object | None = None) -> int:
+    """Start controller, viewer, autosave (and the ingest endpoint), print the URLs, run until stopped.
+
+    ``loaded``: the HybridMap read from a checkpoint (``view``): it counts as saved, so that an exit without edits
+    writes no checkpoint, and the summary of the session that mapped it is kept (see ``write_session_summary``).
+    """
     from app.live import announce, write_session_summary
     from app.mapping_thread import MappingController
     from app.viewer import ViewerApp, ViewerConfig
@@ -239,7 +243,9 @@ def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessCo
     app = ViewerApp(controller, session.text_encoder, vcfg)
     saver = make_autosaver(args, controller, session.extra)
     summary_path = saver.config.path.parent / "summary.json"
-    saver.config.after_save = lambda _p: write_session_summary(app, summary_path)
+    saver.config.after_save = lambda _p: write_session_summary(app, summary_path, keep_existing=not mapping)
+    if loaded is not None:
+        saver.mark_saved(loaded)
     saver.add_gui(app.server, app.roles)
     app.start()
     if session.ingest is not None:
@@ -259,7 +265,8 @@ def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessCo
     try:
         return serve_until_stopped(app, saver, getattr(args, "exit_after_mapping", False), session.ingest)
     finally:
-        write_session_summary(app, summary_path)
+        if mapping or saver.saves:  # a view session without edits leaves the folder as it was
+            write_session_summary(app, summary_path, keep_existing=not mapping)
 
 
 def make_autosaver(args: argparse.Namespace, controller, extra: dict):  # type: ignore[no-untyped-def]
@@ -303,6 +310,9 @@ def serve_until_stopped(app, saver, exit_after_mapping: bool = False,  # type: i
             path = saver.save_logged("exit")
             if path is not None:
                 print(f"map saved to {path}", file=sys.stderr, flush=True)
+            elif not saver.last_error:
+                print(f"map unchanged since it was last saved or loaded; {saver.config.path} not rewritten",
+                      file=sys.stderr, flush=True)
     except KeyboardInterrupt:  # a second Ctrl-C during the save: stop at once (the last checkpoint is intact)
         print("stopping", file=sys.stderr)
         code = 130
@@ -361,7 +371,7 @@ def run_view(args: argparse.Namespace) -> int:
     print(f"{path}: {stats['gaussians']:,} Gaussians, {stats['semantic_voxels']:,} semantic voxels, "
           f"{stats['keyframes']} keyframes{'' if encoder else ' (no semantics: queries disabled)'}", flush=True)
     session = _Session(_NoFrames(), _NoFrames, lambda: mapper, None, extra, text_encoder=encoder)
-    return _serve(args, session, security, mapping=False)
+    return _serve(args, session, security, mapping=False, loaded=ck.hmap)
 
 
 class _NoFrames:

@@ -121,12 +121,26 @@ def session_summary(app: ViewerApp) -> dict:
     return out
 
 
-def write_session_summary(app: ViewerApp, path: Path) -> Path:
-    """Write :func:`session_summary` to ``path`` atomically (errors logged to stderr, not raised)."""
+VIEW_SUMMARY_KEYS = ("keyframes", "gaussians", "semantic_voxels", "written_at")
+
+
+def write_session_summary(app: ViewerApp, path: Path, keep_existing: bool = False) -> Path:
+    """Write :func:`session_summary` to ``path`` atomically (errors logged to stderr, not raised).
+
+    ``keep_existing`` (``view``: no mapping in this session): the summary already there, of the session that mapped
+    the map, is kept, with only the map's counts (``VIEW_SUMMARY_KEYS``) updated after edits.
+    """
     from opengs_fusion.io.atomic import atomic_write_json
 
     try:
         data = session_summary(app)
+        if keep_existing and path.is_file():
+            try:
+                old = json.loads(path.read_text())
+            except (OSError, ValueError):
+                old = None
+            if isinstance(old, dict):
+                data = {**old, **{k: data[k] for k in VIEW_SUMMARY_KEYS}}
         atomic_write_json(path, {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                  for k, v in data.items()}, indent=2, default=str)
     except Exception as e:  # a summary must never stop the server

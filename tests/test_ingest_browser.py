@@ -167,7 +167,11 @@ def test_live_map_equals_the_map_read_from_disk(live_run: dict, room: Path) -> N
 
 
 def test_view_shows_the_saved_map_without_mapping(live_run: dict, browser) -> None:  # type: ignore[no-untyped-def]
-    proc = Proc("view", str(live_run["out"]), "--port", "0", "--export-dir", str(live_run["out"].parent / "view"))
+    # exported into the live run's own folder: viewing without edits must leave its checkpoint and summary as they are
+    out = live_run["out"]
+    summary, ckpt = (out / "summary.json").read_bytes(), (out / "map.ckpt").stat().st_mtime_ns
+    assert json.loads(summary)["ingest"]["integrated"] > 0
+    proc = Proc("view", str(out), "--port", "0", "--export-dir", str(out))
     try:
         url = proc.find(r"OpenGS-Fusion viewer: (http://\S+)")
         assert any("saved map, no mapping" in x for x in proc.lines)
@@ -183,6 +187,9 @@ def test_view_shows_the_saved_map_without_mapping(live_run: dict, browser) -> No
         page.close()
     finally:
         assert proc.stop() == 130
+    assert (out / "summary.json").read_bytes() == summary and (out / "map.ckpt").stat().st_mtime_ns == ckpt
+    wait_until(lambda: any("map unchanged" in x for x in proc.lines), 10, "the 'map unchanged' line")
+    assert not any("map saved to" in x for x in proc.lines)
 
 
 def test_serve_resume_continues_into_the_saved_map(live_run: dict, room: Path) -> None:

@@ -2,8 +2,10 @@
 
 Each extension is compiled at first use with ``torch.utils.cpp_extension.load`` into
 ``$XDG_CACHE_HOME/opengs_fusion/torch_extensions/<prefix><key>`` (default ``~/.cache/...``); the key hashes the
-sources, the compiler flags, the CPU flags of ``/proc/cpuinfo`` and the torch/Python versions, so a cached binary
-is never loaded on a CPU or a torch it was not built for. A failed build is remembered for the process.
+sources, the compiler flags, the CPU flags of ``/proc/cpuinfo``, the torch/Python versions and torch's install folder,
+so a cached binary is never loaded on a CPU or a torch it was not built for, and two virtual environments do not
+rebuild over each other's build files (the generated build file names each torch's include folders). A first build
+(about a minute on 2 cores) is announced on stderr. A failed build is remembered for the process.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ def cpu_flags() -> str:
 
 
 def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
-    """Hash of the sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
+    """Hash of the sources + compiler flags + CPU flags + torch/Python versions + torch's folder (16 hex digits)."""
     import torch
 
     h = hashlib.sha256()
@@ -41,6 +43,7 @@ def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
     h.update(" ".join(flags).encode())
     h.update(cpu_flags().encode())
     h.update(torch.__version__.encode())
+    h.update(str(Path(torch.__file__).resolve().parent).encode())
     h.update(sys.version.encode())
     return h.hexdigest()[:16]
 
@@ -84,7 +87,7 @@ class JitExtension:
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)
 
     def key(self) -> str:
-        """Hash of sources + compiler flags + CPU flags + torch/Python versions (16 hex digits)."""
+        """:func:`build_key` of this extension's sources and flags (16 hex digits)."""
         return build_key(self.csrc, self.sources, [*self.cflags, *self.ldflags])
 
     def build_dir(self) -> Path:
@@ -123,6 +126,9 @@ class JitExtension:
 
         key = self.key()
         out = self.build_dir()
+        if not any(out.glob("*.so")):
+            print(f"building the {self.label} (first use with this torch on this machine, about a minute) in {out}",
+                  file=sys.stderr, flush=True)
         out.mkdir(parents=True, exist_ok=True)
         src = self._stage_sources(out / "src")
         return cpp_extension.load(

@@ -102,10 +102,12 @@ def test_map_track_on_7scenes_without_pose_files(tmp_path: Path, capsys) -> None
     assert main(["eval-traj", str(out / "trajectory.txt"), str(tmp_path / "gt.txt"), "--json"]) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert figures["matched"] == 20 and figures["ate_rmse_cm"] < 3.0
-    # the default pose mode of a folder without pose files is "track"
+    # the default pose mode of a folder without pose files is "track", and the run says so
+    capsys.readouterr()
     code = main(["map", "--data", str(data), "--format", "7scenes", "--out", str(tmp_path / "o2"), "--max-frames",
                  "3", "--resize", "160x120", "--iters", "1", "--no-progress"])
     assert code == 0 and json.loads((tmp_path / "o2" / "summary.json").read_text())["poses"] == "track"
+    assert f"{data}: the source has no camera poses: estimating them online" in capsys.readouterr().err
 
 
 def _write_folder(root: Path, n: int) -> SyntheticSource:

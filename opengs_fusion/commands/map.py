@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -336,6 +337,9 @@ def run(args: argparse.Namespace) -> int:
     from opengs_fusion.semantics.factory import build_semantics, class_names_of
 
     source = open_frames(args)
+    if not getattr(args, "poses", None) and resolve_poses(args) == "track":
+        print(f"{args.data}: the source has no camera poses: estimating them online (--poses track; lost frames "
+              "are counted in summary.json)", file=sys.stderr, flush=True)
     semantics = build_semantics(args.semantics, class_names_of(source), clip_dir=args.clip_dir,
                                 sam_dir=args.sam_dir)
     mapper = build_mapper(args, semantics)

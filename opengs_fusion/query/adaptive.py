@@ -713,5 +713,5 @@ def run_adaptive(
             run.emit(2, f"cluster {l}: merged into an earlier object, skipped", l)
             continue
         results.append(_adapt_cluster(run, cluster, claimed))
-    run.emit(DONE, f"done: {sum(not r.skipped for r in results)} objects")
+    run.emit(DONE, f"adaptive stages done: {sum(not r.skipped for r in results)} clusters kept")
     return AdaptiveOutcome(results, run.judge_calls, run.judge_fallbacks, run.timings)

@@ -409,9 +409,16 @@ def test_stream_command_pushes_a_dataset_folder(tmp_path, monkeypatch, capsys) -
         assert c.received == 6 and c.sequences == ("room",)
         f = queue.get(0.1)
         assert f is not None and f.instance_mask is not None and f.T_wc is not None
+        # a rate the 6 frames cannot keep (each waits for its reply): the run says it fell short
+        assert main(["stream", str(room), "--to", server.url, "--rate", "100000"]) == 0
+        assert "short of --rate 100000" in capsys.readouterr().err
         monkeypatch.setenv("OPENGS_INGEST_TOKEN", "wrong")
         assert main(["stream", str(room), "--to", server.url]) == 2
         assert "wrong token" in capsys.readouterr().err
+        monkeypatch.delenv("OPENGS_INGEST_TOKEN")
+        assert main(["stream", str(room), "--to", server.url]) == 2
+        err = capsys.readouterr().err
+        assert "pass --token or set OPENGS_INGEST_TOKEN" in err and "(no frame sent)" in err
     finally:
         server.stop()
     assert main(["stream", str(room), "--to", server.url, "--token", TOKEN]) == 2

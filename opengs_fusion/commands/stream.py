@@ -97,11 +97,17 @@ def run(args: argparse.Namespace) -> int:
                     refused += 1
                     print(f"warning: {e}", file=sys.stderr, flush=True)
     except IngestError as e:
-        print(f"error: {e} (after {sent} frames)", file=sys.stderr, flush=True)
+        hint = " (pass --token or set OPENGS_INGEST_TOKEN)" if "no ingest token" in str(e) else ""
+        after = f"after {sent} frames" if sent or refused else "no frame sent"
+        print(f"error: {e}{hint} ({after})", file=sys.stderr, flush=True)
         return 2
     dt = time.monotonic() - t0
-    print(f"streamed {sent} frames ({refused} refused) in {dt:.1f} s ({sent / dt if dt > 0 else 0:.1f} frames/s) "
-          f"to {args.to}", flush=True)
+    fps = sent / dt if dt > 0 else 0.0
+    print(f"streamed {sent} frames ({refused} refused) in {dt:.1f} s ({fps:.1f} frames/s) to {args.to}", flush=True)
+    if args.rate > 0 and sent > 1 and fps < 0.9 * args.rate:
+        print(f"warning: {fps:.1f} frames/s, short of --rate {args.rate:g}: reading and encoding the frames or the "
+              "server's replies are slower (--color-format jpeg, --resize or --no-labels send less)",
+              file=sys.stderr, flush=True)
     return 0 if refused == 0 else 1
 
 

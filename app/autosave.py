@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import viser
 
@@ -23,6 +24,9 @@ from app.mapping_thread import MappingController
 from app.memory import release_free_memory
 from app.roles import Roles
 from opengs_fusion.commands.common import error_line
+
+if TYPE_CHECKING:
+    from opengs_fusion.map.hybrid import HybridMap
 
 log = logging.getLogger(__name__)
 
@@ -64,10 +68,15 @@ class Autosaver:
         self.last_error = ""
         self._md: viser.GuiMarkdownHandle | None = None
 
-    def mark_saved(self, hmap: object) -> None:
+    @staticmethod
+    def _key(hmap: HybridMap) -> tuple[int, int]:
+        """What identifies a map's content between saves: (id of the map, its version)."""
+        return id(hmap), hmap.stats()["version"]
+
+    def mark_saved(self, hmap: HybridMap) -> None:
         """Count ``hmap`` as it is now as saved (a map loaded from a checkpoint): an exit without edits writes
         nothing."""
-        self._saved_key = (id(hmap), hmap.stats()["version"])  # type: ignore[attr-defined]
+        self._saved_key = self._key(hmap)
 
     def save(self, reason: str = "manual", force: bool = False) -> Path | None:
         """Write the checkpoint now (unless the map is unchanged since the last save and not ``force``); returns
@@ -79,7 +88,7 @@ class Autosaver:
             with self.controller.between_frames() as mapper:
                 if mapper is None:
                     return None
-                key = (id(mapper.map), mapper.map.stats()["version"])
+                key = self._key(mapper.map)
                 if key == self._saved_key and not force:
                     return None
                 t0 = time.perf_counter()

@@ -32,6 +32,7 @@ from opengs_fusion.semantics.factory import SEMANTICS
 if TYPE_CHECKING:
     from app.auth import AccessConfig
     from opengs_fusion.ingest.server import IngestServer
+    from opengs_fusion.map.hybrid import HybridMap
     from opengs_fusion.mapping.mapper import Mapper
     from opengs_fusion.query.judges.factory import MLLMSettings
     from opengs_fusion.semantics.base import RegionExtractor, TextEncoder
@@ -222,7 +223,7 @@ def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtract
 
 
 def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessConfig, MLLMSettings | None], *,
-           mapping: bool = True, loaded: object | None = None) -> int:
+           mapping: bool = True, loaded: HybridMap | None = None) -> int:
     """Start controller, viewer, autosave (and the ingest endpoint), print the URLs, run until stopped.
 
     ``loaded``: the HybridMap read from a checkpoint (``view``): it counts as saved, so that an exit without edits

@@ -236,8 +236,9 @@ class IngestServer:
     def _submit(self, data: bytes | str, peer: str) -> Future[_Decoded]:
         """Parse the message and reserve its frame index here (arrival order); decode it on the pool."""
         started = self._start(data, peer)
-        if started.reply is not None or self._pool is None:
+        if started.reply is not None:
             return _done(started)
+        assert self._pool is not None  # only the pool path submits
         try:
             return self._pool.submit(self._decode, started, peer)
         except RuntimeError:  # the pool is shut down: the server is stopping
@@ -284,10 +285,13 @@ class IngestServer:
         except P.ProtocolError as e:
             return _Decoded(seq, reply=self._refused(seq, e, peer))
         except Exception as e:  # a bug must not end the connection silently: reply and log the traceback
-            self.queue.reject()
-            log.exception("ingest: frame %s from %s failed", seq, peer)
-            return _Decoded(seq, reply=P.error("internal", f"the server could not process the frame "
-                                                           f"({type(e).__name__})", seq))
+            return _Decoded(seq, reply=self._internal(seq, e, peer, "failed"))
+
+    def _internal(self, seq: object, e: Exception, peer: str, what: str) -> dict:
+        """The reply to a frame a bug stopped (counted as rejected; the traceback logged)."""
+        self.queue.reject()
+        log.exception("ingest: frame %s from %s %s", seq, peer, what)
+        return P.error("internal", f"the server could not process the frame ({type(e).__name__})", seq)
 
     def _refused(self, seq: object, e: P.ProtocolError, peer: str) -> dict:
         self.queue.reject()
@@ -306,9 +310,7 @@ class IngestServer:
         except RuntimeError as e:  # the queue closed: the server is stopping
             return P.error("closed", str(e), d.seq)
         except Exception as e:  # a bug must not end the connection (or its reply thread) silently
-            self.queue.reject()
-            log.exception("ingest: frame %s from %s could not be queued", d.seq, peer)
-            return P.error("internal", f"the server could not process the frame ({type(e).__name__})", d.seq)
+            return self._internal(d.seq, e, peer, "could not be queued")
         return P.ack(d.seq, d.frame.index, queued, dropped)
 
 

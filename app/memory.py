@@ -9,13 +9,14 @@ run). Two glibc behaviours cause it:
   freed, blocks up to that size (at most 32 MiB) are carved from the arenas instead of being mapped, and after the
   next free they stay there, fragmented among small live allocations;
 - every thread (mapper, viewer, query worker, websocket loop, callbacks) allocates from its own arena, and free
-  pages inside an arena are given back only by ``malloc_trim``.
+  pages inside an arena are given back only by ``malloc_trim``; pages that a few live blocks keep half-used stay
+  resident in every arena.
 
-:func:`configure_allocator` fixes the mmap threshold (big blocks are always mapped, and unmapped when freed) and
+:func:`configure_allocator` fixes the mmap threshold (big blocks are always mapped, and unmapped when freed),
 raises the trim threshold (a fixed mmap threshold also pins it at 128 KiB: the main heap then shrinks and regrows
-around every big free, +12 % mapper CPU in page faults), and :class:`MemoryReleaser` calls ``malloc_trim(0)``
-after keyframes (rate-limited), which returns the free pages of every arena. Measured figures: docs/decisions.md
-(Viewer and commands).
+around every big free, +12 % mapper CPU in page faults) and limits the arenas to two; :class:`MemoryReleaser`
+calls ``malloc_trim(0)`` after keyframes (rate-limited), which returns the free pages of every arena. Measured
+figures: docs/decisions.md (Viewer and commands).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
 M_MMAP_THRESHOLD = -3
+M_ARENA_MAX = -8
 _LIBC: ctypes.CDLL | None | bool = False  # False: not looked up yet; None: not glibc
 
 
@@ -47,11 +49,15 @@ class AllocatorConfig:
             default 128 KiB costs page faults (see the module docstring). None keeps glibc's value.
         trim_interval_s: at most one ``malloc_trim`` per this many seconds (assumption: 2 s; a trim takes a few
             milliseconds, a keyframe every 10 frames of a fast synthetic run could come every 0.1 s).
+        arena_max: at most this many malloc arenas (glibc ``M_ARENA_MAX``; its default is 8 per core). Assumption:
+            2, what the soak measured: with one arena per thread the pages a query or a websocket send leaves
+            half-used in its own arena stay resident; the mapper's speed did not change. None keeps glibc's value.
     """
 
     mmap_threshold_mb: float | None = 1.0
     trim_threshold_mb: float | None = 64.0
     trim_interval_s: float = 2.0
+    arena_max: int | None = 2
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -66,8 +72,9 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def configure_allocator(config: AllocatorConfig | None = None) -> bool:
-    """Set glibc's mmap and trim thresholds for this process (call once, before mapping starts); False off glibc
-    or when ``mmap_threshold_mb`` is None."""
+    """Set glibc's mmap and trim thresholds and the arena limit for this process (call once, before the mapping,
+    viewer and query threads start: an arena limit does not merge the arenas that exist); False off glibc or when
+    ``mmap_threshold_mb`` is None."""
     config = config or AllocatorConfig()
     lib = _libc()
     if lib is None or config.mmap_threshold_mb is None:
@@ -75,6 +82,8 @@ def configure_allocator(config: AllocatorConfig | None = None) -> bool:
     ok = bool(lib.mallopt(M_MMAP_THRESHOLD, int(config.mmap_threshold_mb * 2**20)))
     if config.trim_threshold_mb is not None:
         ok = bool(lib.mallopt(M_TRIM_THRESHOLD, int(config.trim_threshold_mb * 2**20))) and ok
+    if config.arena_max is not None:
+        ok = bool(lib.mallopt(M_ARENA_MAX, int(config.arena_max))) and ok
     log.debug("mallopt: mmap threshold %.1f MiB, trim threshold %s MiB: %s", config.mmap_threshold_mb,
               config.trim_threshold_mb, ok)
     return ok

@@ -152,6 +152,15 @@ class SceneStreamer:
             self._object_handles.pop(f"{name}/splats", None)
             self._object_digests.pop(f"{name}/splats", None)
 
+    def held_bytes(self) -> int:
+        """Bytes of the splat arrays the viewer keeps for what it shows: the tracker's copy of every sent chunk and
+        the arrays of each splat node's props in viser (one copy per node). Grows with the map it displays."""
+        with self._lock:
+            sent = sum(_array_bytes(vars(d)) for d in self.tracker.sent.values())
+            props = sum(_array_bytes(vars(h._impl.props))
+                        for h in (*self._chunk_handles.values(), *self._object_handles.values()))
+        return int(sent + props)
+
     def chunk_names(self) -> list[str]:
         with self._lock:
             return sorted(self._chunk_handles)
@@ -228,3 +237,7 @@ class SceneStreamer:
             self._frustum = None
             self._traj_len = -1
             self._lost_shown = 0
+
+
+def _array_bytes(fields: dict[str, object]) -> int:
+    return sum(int(v.nbytes) for v in fields.values() if isinstance(v, np.ndarray))

@@ -280,6 +280,11 @@ def test_app_streams_chunks_and_skips_unchanged(mapped_app: ViewerApp) -> None:
     # what the chunks hold is the whole map
     assert sum(len(p) for p in split_chunks(snap.gaussians, app.config.chunk_size).values()) == len(snap.gaussians)
     assert len(split_chunks(snap.gaussians, app.config.chunk_size)) == len(names)
+    # the viewer's copy of what it shows (the soak benchmark counts it next to the map): viser's 32-byte record
+    # per splat, and the tracker's centres, covariances, colours, opacities and ids
+    tracker = sum(d.centers.nbytes + d.covariances.nbytes + d.rgbs.nbytes + d.opacities.nbytes + d.ids.nbytes
+                  for d in app.streamer.tracker.sent.values())
+    assert app.streamer.held_bytes() >= tracker + 32 * len(snap.gaussians) > 0
     sent = app.streamer.stats.chunks_sent
     for _ in range(3):
         app.request_update()

@@ -8,6 +8,9 @@ frees, and :func:`release_free_memory` gives it back. The mapper thread trims af
 from __future__ import annotations
 
 import platform
+import subprocess
+import sys
+from pathlib import Path
 
 import psutil
 import pytest
@@ -57,3 +60,32 @@ def test_the_mapper_thread_trims_after_keyframes() -> None:
         ctl.stop()  # a controller left running keeps its map alive at exit (Open3D then reports leaks, exit 1)
     assert st.state == "done" and st.keyframes >= 3
     assert ctl.memory.trims == st.keyframes
+
+
+_ARENAS = """
+import ctypes, sys, threading
+from app.memory import AllocatorConfig, configure_allocator
+if sys.argv[1] != "default":
+    configure_allocator(AllocatorConfig(arena_max=int(sys.argv[1])))
+keep, barrier = [], threading.Barrier(8)
+def work():
+    barrier.wait()  # eight threads alive at once: glibc gives each a new arena, up to the limit
+    keep.append([bytearray(100_000) for _ in range(4)])
+    barrier.wait()
+threads = [threading.Thread(target=work) for _ in range(8)]
+for t in threads: t.start()
+for t in threads: t.join()
+ctypes.CDLL("libc.so.6").malloc_stats()
+"""
+
+
+@glibc
+@pytest.mark.parametrize(("arena_max", "most"), [("default", None), ("2", 2), ("1", 1)])
+def test_the_arena_limit_bounds_the_arenas_of_concurrent_threads(arena_max: str, most: int | None) -> None:
+    out = subprocess.run([sys.executable, "-c", _ARENAS, arena_max], capture_output=True, text=True, timeout=60,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    arenas = sum(line.startswith("Arena ") for line in out.stderr.splitlines())  # malloc_stats writes to stderr
+    if most is None:
+        assert arenas > 2  # glibc's own limit is 8 per core
+    else:
+        assert 1 <= arenas <= most

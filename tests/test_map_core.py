@@ -9,6 +9,7 @@ import torch
 from opengs_fusion.map.gaussians import GaussianMap, quat_to_rotmat
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.map.semantic_store import SemanticVoxelStore
+from opengs_fusion.map.snapshot import KeyframeInfo
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
 from opengs_fusion.map.voxels import pack_coords, unpack_ids, voxel_centers, voxel_coords, voxel_ids
 
@@ -157,6 +158,27 @@ def test_hybrid_map_edit_keeps_semantics_consistent():
     assert len(removed) == 10 and len(m.gaussians) == 10
     assert moved_vox not in m.snapshot().semantics.voxel_ids  # exclusive voxel dropped with the object
     assert len(m.snapshot().semantics) == 1
+
+
+def test_resident_bytes_count_what_the_map_holds_part_by_part():
+    m = HybridMap()
+    empty = m.resident_bytes()
+    assert empty["tsdf"] == 0 and empty["keyframes"] == 0
+    m.integrate(plane_depth(2.0), K, np.eye(4), np.zeros((48, 64, 3), np.uint8))
+    blocks = m.tsdf.num_blocks()
+    res = m.tsdf_config.block_resolution
+    per_block = 12 + res**3 * (4 + 4 + (12 if m.tsdf_config.integrate_color else 0))  # key, tsdf, weight, colour
+    with m.mutate():
+        _add_blob(m.gaussians, [1.0, 0, 0], 100, m.voxel_ids(np.array([[1.0, 0, 0]] * 100)))
+    m.fuse_semantics(m.voxel_ids(np.array([[1.0, 0, 0]])), np.ones((1, 8), np.float32), np.ones(1))
+    m.add_keyframe(KeyframeInfo(0, np.eye(4), K, 64, 48, depth=plane_depth(2.0), rgb=np.zeros((48, 64, 3), np.uint8)))
+    parts = m.resident_bytes()
+    assert blocks > 0 and parts["tsdf"] == blocks * per_block
+    p = {k: int(np.prod(v.shape)) * 4 for k, v in m.gaussians.params.items()}
+    assert parts["gaussians"] >= 3 * sum(p.values()) + 100 * (8 + 8 + 4)  # params, 2 Adam moments, id links
+    assert parts["semantics"] == m.semantics.nbytes >= m.semantics.min_growth * 8 * 2  # spare capacity counted
+    assert parts["keyframes"] == 48 * 64 * (4 + 3) + 16 * 8 + 9 * 8
+    assert parts["total"] == sum(v for k, v in parts.items() if k != "total")
 
 
 def test_region_fusion_equals_per_point_fusion():

@@ -106,6 +106,15 @@ class GaussianMap:
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the tensors held: parameters with their gradients, both Adam moments, ids, voxel and keyframe
+        links (storage sizes, so a view counts its whole storage once per tensor)."""
+        ts = [*self.params.values(), *self.exp_avg.values(), *self.exp_avg_sq.values(), self.ids, self.voxel_ids,
+              self.keyframes]
+        ts += [t.grad for t in self.params.values() if t.grad is not None]
+        return int(sum(t.untyped_storage().nbytes() for t in ts))
+
     # ------------------------------------------------------------------------------------------------------------
     # Activated views
     @property

@@ -330,7 +330,27 @@ class HybridMap:
                 "version": self.version,
             }
 
+    def resident_bytes(self) -> dict[str, int]:
+        """Bytes the map's state holds in memory, by part: ``tsdf`` (active blocks), ``semantics`` (the store's
+        arrays, unused capacity included), ``gaussians`` (parameters, gradients, Adam moments, links),
+        ``keyframes`` (images, depth, 2D regions) and ``total``. Unlike the arrays of :meth:`export_state`
+        (compact copies), this is what the map costs a running process."""
+        with self._lock:
+            out = {
+                "tsdf": self.tsdf.active_nbytes(),
+                "semantics": self.semantics.nbytes,
+                "gaussians": self.gaussians.nbytes,
+                "keyframes": sum(_keyframe_nbytes(k) for k in self.keyframes),
+            }
+        out["total"] = sum(out.values())
+        return out
+
     def extract_mesh(self, weight_threshold: float = 1.0):  # -> open3d.geometry.TriangleMesh
         """Marching-cubes mesh of the TSDF (voxels with weight >= ``weight_threshold``)."""
         with self._lock:
             return self.tsdf.extract_mesh(weight_threshold)
+
+
+def _keyframe_nbytes(k: KeyframeInfo) -> int:
+    arrays = (k.T_wc, k.K, k.depth, k.rgb, k.region_labels, k.region_embeddings, k.region_confidences)
+    return int(sum(a.nbytes for a in arrays if a is not None))

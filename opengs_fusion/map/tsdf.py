@@ -261,6 +261,20 @@ class TSDFVolume:
         """Number of allocated voxel blocks."""
         return int(self.grid.hashmap().size())
 
+    def active_nbytes(self) -> int:
+        """Bytes of the active blocks: key (int32 [3]) and voxel attributes per block, times the block count.
+
+        The hash map's preallocated capacity (``initial_blocks``) is not counted: a block's pages are first written
+        when Open3D activates it, so it is the active blocks that grow resident memory."""
+        per_block = 3 * 4
+        for name in ("tsdf", "weight", "color"):
+            try:
+                a = self.grid.attribute(name)
+            except RuntimeError:
+                continue
+            per_block += int(np.prod(a.shape[1:])) * a.dtype.byte_size()
+        return per_block * self.num_blocks()
+
     def extract_mesh(self, weight_threshold: float = 1.0) -> o3d.geometry.TriangleMesh:
         """Marching-cubes mesh (legacy Open3D TriangleMesh, world frame, metres; vertex colours when fused)."""
         if self.num_blocks() == 0:

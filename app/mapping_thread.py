@@ -30,6 +30,7 @@ from opengs_fusion.commands.common import error_line
 from opengs_fusion.datasets.base import Frame, FrameSource
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.mapping.mapper import Mapper, StepInfo
+from opengs_fusion.mapping.pose_log import RowLog
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +139,8 @@ class MappingController:
         self._busy_s = 0.0
         self._times: deque[float] = deque(maxlen=max(1, fps_window))
         self._last_info: StepInfo | None = None
-        self._trajectory: list[np.ndarray] = []
-        self._lost: list[bool] = []  # per trajectory entry: the tracker lost that frame
+        self._trajectory = RowLog(3)  # camera centres (world, m) of the frames processed
+        self._lost = RowLog(0, bool)  # per trajectory entry: the tracker lost that frame
         self._camera: CameraPose | None = None
         self._mapper: Mapper | None = None
         self._iter: Iterator[Frame] | None = None
@@ -228,14 +229,12 @@ class MappingController:
         """float64 [T, 3] camera centres (world) of the frames processed in this generation (a lost frame: the last
         good pose, see :meth:`lost_mask`)."""
         with self._cond:
-            if not self._trajectory:
-                return np.zeros((0, 3))
-            return np.stack(self._trajectory)
+            return self._trajectory.array()
 
     def lost_mask(self) -> np.ndarray:
         """bool [T]: which entries of :meth:`trajectory` are frames the tracker lost."""
         with self._cond:
-            return np.asarray(self._lost, bool)
+            return self._lost.array()
 
     @property
     def live_source(self) -> FrameSource | None:
@@ -314,8 +313,8 @@ class MappingController:
             self._frames_done = 0
             self._busy_s = 0.0
             self._times.clear()
-            self._trajectory = []
-            self._lost = []
+            self._trajectory.clear()
+            self._lost.clear()
             self._camera = None
             self._last_info = None
             self._error = ""
@@ -454,7 +453,7 @@ class MappingController:
             T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
             if T_wc is None:  # lost before any pose was known
                 return True
-            self._trajectory.append(np.asarray(T_wc[:3, 3], np.float64).copy())
+            self._trajectory.append(np.asarray(T_wc, np.float64)[:3, 3])
             self._lost.append(bool(info.lost))
             self._camera = CameraPose(np.asarray(T_wc).copy(), frame.K.copy(), frame.width, frame.height)
             return True

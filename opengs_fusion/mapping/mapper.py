@@ -35,6 +35,7 @@ from opengs_fusion.mapping.densify import (
     snap_to_surface,
 )
 from opengs_fusion.mapping.losses import mapping_loss
+from opengs_fusion.mapping.pose_log import PoseLog
 from opengs_fusion.render.api import Camera, RasterSettings
 from opengs_fusion.semantics.base import RegionExtractor, RegionSet
 from opengs_fusion.tracking.tracker import Tracker, TrackerConfig, TrackResult
@@ -240,7 +241,7 @@ class Mapper:
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor | np.ndarray, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
         self.tracker: Tracker | None = None  # created on the first frame that is tracked
-        self.trajectory: list[tuple[float, np.ndarray]] = []  # (timestamp s, T_wc) of every mapped frame
+        self.trajectory = PoseLog()  # (timestamp s, T_wc) of every mapped frame
         self.lost_frames = 0
         self.lost_reasons: dict[str, int] = {}
         # called between two optimisation iterations (None = nothing): a live source integrates the frames that
@@ -571,7 +572,7 @@ class Mapper:
         lp = state.get("last_kf_pose")
         self._last_kf_pose = None if lp is None else np.asarray(lp, np.float64)
         traj = state.get("trajectory", [])
-        self.trajectory = [(float(t), np.asarray(T, np.float64)) for t, T in traj]  # type: ignore[union-attr]
+        self.trajectory = PoseLog((float(t), np.asarray(T, np.float64)) for t, T in traj)  # type: ignore[union-attr]
         self.lost_frames = int(state.get("lost_frames", 0))  # type: ignore[arg-type]
         self.lost_reasons = dict(state.get("lost_reasons", {}))  # type: ignore[arg-type]
 

@@ -184,6 +184,10 @@ def test_raycast_depth_matches_the_surface(room: SyntheticSource) -> None:
     err = np.abs(view.depth[ok] - f.depth[ok])
     assert np.median(err) < 0.01  # Open3D's own ray-cast is off by about a voxel (5 cm) here
     assert np.all(view.color[view.depth == 0] == 0) and view.color.max() <= 1.0
+    # the model's colour is the frames' colour (Open3D fuses it on a 0-255 scale; the view was all 1.0 once)
+    seen = f.rgb[ok].astype(np.float64) / 255.0
+    assert np.abs(view.color[ok] - seen).mean() < 0.06
+    assert np.corrcoef(view.color[ok].mean(1), seen.mean(1))[0, 1] > 0.8
     n = np.linalg.norm(view.normal[ok], axis=1)
     assert np.all(np.isfinite(n)) and (n > 0.5).mean() > 0.95 and np.allclose(n[n > 0.5], 1.0, atol=1e-3)
     empty = raycast_tsdf(TSDFVolume(TSDFConfig()), f.K, f.T_wc, f.width, f.height)

@@ -139,7 +139,9 @@ class _DenseTSDF:
         self.has_color = color and c.integrate_color
         t_all = tsdf.grid.attribute("tsdf").cpu().numpy().reshape(-1, res**3)
         w_all = tsdf.grid.attribute("weight").cpu().numpy().reshape(-1, res**3)
-        c_all = tsdf.grid.attribute("color").cpu().numpy().reshape(-1, res**3, 3) if self.has_color else None
+        c_all = None
+        if self.has_color:  # Open3D keeps fused colour on a 0-255 scale (it scales a float image in [0, 1] up)
+            c_all = tsdf.grid.attribute("color").cpu().numpy().reshape(-1, res**3, 3) * np.float32(1.0 / 255.0)
         self.tsdf_obs, self.obs, self.color_obs, self.cell_kind, self.block_kind = scatter_blocks(
             keys - lo, active, t_all, w_all, c_all, self.nb, res, min_weight, self.cell)
         self.origin = lo * res  # voxel index of dense [0, 0, 0]

@@ -14,11 +14,13 @@ from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
 from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
 from opengs_fusion.tracking.tracker import (
+    COLOUR_MISMATCH,
     LOST_REASONS,
     NO_DEPTH,
     Tracker,
     TrackerConfig,
     TrackResult,
+    colour_ncc,
     rotation_deg,
 )
 from opengs_fusion.tracking.trajectory import Trajectory, TrajectoryError, evaluate, read_tum, write_tum
@@ -153,6 +155,36 @@ def test_noise_zero_depth_and_jump_are_lost_and_tracking_resumes(room: Synthetic
             assert np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3]) < 0.02
     assert run.tracker.lost_frames == 3
     assert run.tracker.lost_reasons.get(NO_DEPTH) == 1
+
+
+@pytest.mark.slow
+def test_a_slide_along_a_wall_that_depth_accepts_is_lost_by_colour() -> None:
+    """A room seen mostly as a wall, moving 11 cm a frame: point-to-plane slides along the wall and the depth
+    checks pass (the pose 33 cm off, fitness 0.7, RMS 0.5 cm); the model's colour there disagrees with the frame,
+    so the frame is lost and the map is left as it was."""
+    fast = SyntheticSource(SyntheticConfig(seed=7, num_frames=150, width=320, height=240))
+    f0, f1 = fast.frame(0), fast.frame(1)
+    true_1 = _relative(f0.T_wc, f1.T_wc)
+    unchecked = _Run(TrackerConfig(min_colour_ncc=0.0))
+    unchecked.step(f0)
+    slid = unchecked.step(f1)
+    assert slid.ok and np.linalg.norm(slid.T_wc[:3, 3] - true_1[:3, 3]) > 0.15  # what the check is for
+    run = _Run()
+    run.step(f0)
+    blocks = run.tsdf.num_blocks()
+    r = run.step(f1)
+    assert not r.ok and r.reason == COLOUR_MISMATCH
+    assert run.tsdf.num_blocks() == blocks and run.tracker.lost_reasons == {COLOUR_MISMATCH: 1}
+
+
+def test_colour_ncc_says_nothing_without_evidence() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (500, 3))
+    assert colour_ncc(a, a) == pytest.approx(1.0)
+    assert colour_ncc(a, 1.0 - a) == pytest.approx(-1.0)
+    assert colour_ncc(a, 0.5 * a + 0.2) == pytest.approx(1.0)  # gain and offset (exposure) do not matter
+    assert colour_ncc(a, np.zeros_like(a)) == 1.0  # a model without colour: no evidence
+    assert colour_ncc(a[:50], 1.0 - a[:50]) == 1.0  # too few pixels: no evidence
 
 
 def test_first_frame_without_depth_does_not_initialise(room: SyntheticSource) -> None:

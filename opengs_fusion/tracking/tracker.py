@@ -64,7 +64,8 @@ EMPTY_MODEL = "empty model"
 LOW_FITNESS = "low fitness"
 LARGE_RESIDUAL = "large residual"
 MOTION_JUMP = "motion jump"
-LOST_REASONS: tuple[str, ...] = (NO_DEPTH, EMPTY_MODEL, LOW_FITNESS, LARGE_RESIDUAL, MOTION_JUMP)
+COLOUR_MISMATCH = "colour mismatch"
+LOST_REASONS: tuple[str, ...] = (NO_DEPTH, EMPTY_MODEL, LOW_FITNESS, LARGE_RESIDUAL, MOTION_JUMP, COLOUR_MISMATCH)
 """The reasons a frame is reported lost."""
 
 
@@ -124,6 +125,13 @@ class TrackerConfig:
             prediction, metres (assumption: 0.25; handheld motion at 30 Hz deviates from constant velocity by a
             few cm per frame, and odometry cannot converge from farther).
         max_correction_deg: ... or turned it more than this, degrees (assumption: 20).
+        min_colour_ncc: lost ("colour mismatch") when the normalised cross-correlation of the frame's intensity and
+            the model's fused colour, where the frame sees the model, is below this (0 = off). Depth alone cannot
+            see a pose that slid along a wall or the floor: there the frame still fits the model's planes.
+            Assumption: 0.8; tracked frames of both benchmark sequences have 0.87-0.99; a synthetic room moving
+            11 cm a frame, tracked 33-79 cm off after sliding along a wall, had 0.69-0.72 (fitness 0.66-0.70, RMS
+            0.5-0.9 cm: it passed the depth checks). Not checked (no evidence) where the model has no colour or
+            the view is uniform.
         model_warmup: for the first this many tracked frames the pose comes from the frame-to-frame registration
             alone; the model view only checks it (assumption: 5). A TSDF of one or two frames at 5 cm voxels pulls
             the pose: on the synthetic room (a known 1.5 cm / 0.6 degree step) the model stage added 0.3 cm of error
@@ -158,6 +166,7 @@ class TrackerConfig:
     max_rmse: float = 0.02
     max_correction_m: float = 0.25
     max_correction_deg: float = 20.0
+    min_colour_ncc: float = 0.8
     model_warmup: int = 5
     relocalise_after: int = 2
     relocalise_candidates: int = 5
@@ -311,20 +320,22 @@ def rgbd_odometry(source_depth: np.ndarray, source_color: np.ndarray, target_dep
 
 
 def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_distance: float,
-              depth_max: float) -> tuple[float, float]:
+              depth_max: float) -> tuple[float, float, float]:
     """How well the frame fits the model view after registration.
 
     Args:
         inp: the frame at tracking resolution. T_model_src: float64 [4, 4] frame-camera to model-camera.
         view: the model view (same K and size). inlier_distance, depth_max: metres.
     Returns:
-        (fitness, rmse): fraction of the frame's valid pixels that project into the model view within
-        ``inlier_distance`` of its depth, and the RMS depth difference of those (metres; 0 when none).
+        (fitness, rmse, ncc): fraction of the frame's valid pixels that project into the model view within
+        ``inlier_distance`` of its depth, the RMS depth difference of those (metres; 0 when none), and the
+        normalised cross-correlation of the frame's intensity and the model's colour at every pixel that sees the
+        model (1.0 when it cannot be told: fewer than 100 such pixels, no model colour, or a uniform view).
     """
     valid = (inp.depth > 0) & (inp.depth < depth_max)
     n = int(valid.sum())
     if n == 0:
-        return 0.0, 0.0
+        return 0.0, 0.0, 1.0
     v, u = np.nonzero(valid)
     z = inp.depth[v, u].astype(np.float64)
     K = inp.K
@@ -340,7 +351,25 @@ def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_dist
     diff = np.abs(zm - q[:, 2])
     inl = inside & (zm > 0) & (diff < inlier_distance)
     k = int(inl.sum())
-    return k / n, float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
+    rmse = float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
+    seen = inside & (zm > 0)  # every pixel that sees the model, not only the depth inliers: a slide keeps those
+    return k / n, rmse, colour_ncc(inp.color[v[seen], u[seen]], view.color[vq[seen], uq[seen]])
+
+
+def colour_ncc(frame_rgb: np.ndarray, model_rgb: np.ndarray, min_pixels: int = 100) -> float:
+    """Normalised cross-correlation of two float [N, 3] colour samples' intensities (mean of the channels), in
+    [-1, 1]; 1.0 when it says nothing: fewer than ``min_pixels``, or either side uniform (e.g. a model without
+    colour, all 0)."""
+    if len(frame_rgb) < min_pixels:
+        return 1.0
+    a = frame_rgb.mean(1, dtype=np.float64)
+    b = model_rgb.mean(1, dtype=np.float64)
+    a -= a.mean()
+    b -= b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    if den < 1e-6 * len(a):
+        return 1.0
+    return float((a * b).sum() / den)
 
 
 def point_to_plane_information(depth: np.ndarray, K: np.ndarray, scale_m: float,
@@ -535,7 +564,7 @@ class Tracker:
         if T is None:
             return fail, LOW_FITNESS
         T_wc = T_start @ T
-        fitness, rmse = model_fit(inp, T, view, c.inlier_distance, c.depth_max)
+        fitness, rmse, ncc = model_fit(inp, T, view, c.inlier_distance, c.depth_max)
         corr = invert_pose(T_pred) @ T_wc
         reg = _Registration(T_wc, fitness, rmse, float(np.linalg.norm(corr[:3, 3])), rotation_deg(corr[:3, :3]))
         if not np.all(np.isfinite(reg.T_wc)):
@@ -546,6 +575,8 @@ class Tracker:
             return reg, LOW_FITNESS
         if rmse > c.max_rmse:
             return reg, LARGE_RESIDUAL
+        if ncc < c.min_colour_ncc:
+            return reg, COLOUR_MISMATCH
         return reg, None
 
     def _frame_to_frame(self, inp: _Input, T_pred: np.ndarray) -> np.ndarray:

@@ -268,7 +268,7 @@ def write_trajectory(mapper: Mapper, path: Path) -> Path:
     from opengs_fusion.io.atomic import atomic_path
     from opengs_fusion.tracking.trajectory import Trajectory, write_tum
 
-    traj = Trajectory.from_lists([t for t, _ in mapper.trajectory], [T for _, T in mapper.trajectory])
+    traj = Trajectory.from_lists(mapper.trajectory.timestamps(), mapper.trajectory.poses())
     with atomic_path(path) as tmp:
         write_tum(tmp, traj)
     return path

@@ -94,7 +94,7 @@ class PoseLog:
 
     def timestamps(self) -> np.ndarray:
         """float64 [N] seconds."""
-        return self._log.array()[:, 0] if len(self) else np.zeros(0)
+        return self._log.array()[:, 0]
 
     def poses(self) -> np.ndarray:
         """float64 [N, 4, 4] camera-to-world."""

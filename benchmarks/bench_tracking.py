@@ -107,14 +107,18 @@ def frame_to_frame(frames: list[Frame]) -> float:
 
 
 def warm_up(frame: Frame) -> None:
-    """One model view on a one-frame TSDF: numba compiles (or loads from its cache) the ray-march kernels on the
-    first call in a process, a one-off cost that is not part of any frame's tracking time."""
+    """A tracker registering the first frame to itself on a one-frame TSDF: numba compiles (or loads from its
+    cache) the ray-march and tracker kernels on the first call in a process, a one-off cost that is not part of
+    any frame's tracking time."""
     from opengs_fusion.map.raycast import raycast_tsdf
     from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
+    from opengs_fusion.tracking.tracker import Tracker
 
     tsdf = TSDFVolume(TSDFConfig())
     tsdf.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
-    raycast_tsdf(tsdf, frame.K, frame.T_wc, frame.width // 2, frame.height // 2)
+    tracker = Tracker(TrackerConfig(model_warmup=0))
+    for _ in range(2):
+        tracker.track(frame, lambda K, T, w, h: raycast_tsdf(tsdf, K, T, w, h))
 
 
 def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline: bool = True) -> dict:

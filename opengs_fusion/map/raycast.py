@@ -24,6 +24,9 @@ import open3d.core as o3c
 from opengs_fusion.map.raymarch import march_rays, scatter_blocks
 from opengs_fusion.map.tsdf import TSDFVolume
 
+COLOR_SCALE = 1.0 / 255.0
+"""Open3D fuses colour on a 0-255 scale (it scales a float image in [0, 1] up); this brings it back to [0, 1]."""
+
 
 @dataclasses.dataclass
 class ModelView:
@@ -101,7 +104,8 @@ def _in_view(keys: np.ndarray, block_m: float, K: np.ndarray, T_wc: np.ndarray, 
 
 
 class _DenseTSDF:
-    """A dense copy of the blocks in view (TSDF, observed flags, colour) and trilinear TSDF reads from it.
+    """A dense copy of the blocks in view (TSDF, observed flags; colour stays in the map's buffer and is read at the
+    hits through ``block_row``) and trilinear TSDF reads from it.
 
     The active blocks within ``radius`` of the camera centre are scattered into a dense voxel array over their
     bounding box once per ray-cast; a read is then eight gathers with computed indices and no hashing (trilinear,
@@ -130,6 +134,7 @@ class _DenseTSDF:
         self.res = res
         self.empty = keys.shape[0] == 0
         self.has_color = False
+        self.color_all: np.ndarray | None = None
         if self.empty:
             return
         lo = keys.min(0)
@@ -139,11 +144,10 @@ class _DenseTSDF:
         self.has_color = color and c.integrate_color
         t_all = tsdf.grid.attribute("tsdf").cpu().numpy().reshape(-1, res**3)
         w_all = tsdf.grid.attribute("weight").cpu().numpy().reshape(-1, res**3)
-        c_all = None
-        if self.has_color:  # Open3D keeps fused colour on a 0-255 scale (it scales a float image in [0, 1] up)
-            c_all = tsdf.grid.attribute("color").cpu().numpy().reshape(-1, res**3, 3) * np.float32(1.0 / 255.0)
-        self.tsdf_obs, self.obs, self.color_obs, self.cell_kind, self.block_kind = scatter_blocks(
-            keys - lo, active, t_all, w_all, c_all, self.nb, res, min_weight, self.cell)
+        # the colour stays in the map's buffer (a view, read at the hits only)
+        self.color_all = tsdf.grid.attribute("color").cpu().numpy().reshape(-1, res**3, 3) if self.has_color else None
+        self.tsdf_obs, self.obs, self.block_row, self.cell_kind, self.block_kind = scatter_blocks(
+            keys - lo, active, t_all, w_all, self.nb, res, min_weight, self.cell)
         self.origin = lo * res  # voxel index of dense [0, 0, 0]
 
     def _corners(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -236,7 +240,8 @@ def raycast_tsdf(tsdf: TSDFVolume, K: np.ndarray, T_wc: np.ndarray, width: int, 
     L = np.linalg.norm(d, axis=1)
     t, rgb = march_rays(dense.tsdf_obs, dense.obs, dense.dims, dense.cell_kind, dense.block_kind, dense.cell,
                         dense.res, dense.origin, dense.voxel, dense.trunc, o, d, L, c.depth_min, c.depth_max,
-                        c.max_steps, c.refine_steps, c.max_residual, c.max_shift, c.min_coverage, dense.color_obs)
+                        c.max_steps, c.refine_steps, c.max_residual, c.max_shift, c.min_coverage, dense.color_all,
+                        dense.block_row, COLOR_SCALE)
     hit = np.flatnonzero(t > 0)
     depth = np.zeros(H * W, np.float32)
     depth[hit] = t[hit]

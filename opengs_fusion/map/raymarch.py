@@ -51,28 +51,37 @@ def _phi(tsdf_obs: np.ndarray, obs: np.ndarray, X: int, Y: int, Z: int, ux: floa
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", inline="always")
-def _color_at(color: np.ndarray, obs: np.ndarray, X: int, Y: int, Z: int, ux: float, uy: float, uz: float,
-              out: np.ndarray) -> None:
-    """Trilinear colour over the observed corners at voxel coordinates u into ``out`` [3] (0 if unobserved)."""
+def _color_at(c_all: np.ndarray, block_row: np.ndarray, res_shift: int, color_scale: float, obs: np.ndarray,
+              X: int, Y: int, Z: int, ux: float, uy: float, uz: float, out: np.ndarray) -> None:
+    """Trilinear colour over the observed corners at voxel coordinates u into ``out`` [3] (0 if unobserved), read
+    from the map's block buffer (``c_all`` [N, res^3, 3] times ``color_scale``; ``block_row`` [BX, BY, BZ] the
+    buffer row of each dense block): only the hits need colour, so none is copied into the dense grid."""
     x0, y0, z0 = int(math.floor(ux)), int(math.floor(uy)), int(math.floor(uz))
     out[0] = out[1] = out[2] = 0.0
     if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= X - 1 or y0 >= Y - 1 or z0 >= Z - 1:
         return
     fx, fy, fz = ux - x0, uy - y0, uz - z0
+    res = 1 << res_shift
+    m = res - 1
     den = 0.0
     for i in range(2):
         wx = fx if i else 1.0 - fx
         for j in range(2):
             wxy = wx * (fy if j else 1.0 - fy)
             for k in range(2):
-                idx = ((x0 + i) * Y + y0 + j) * Z + z0 + k
-                w = wxy * (fz if k else 1.0 - fz) * obs[idx]
+                vx, vy, vz = x0 + i, y0 + j, z0 + k
+                idx = (vx * Y + vy) * Z + vz
+                if obs[idx] <= 0.0:
+                    continue
+                w = wxy * (fz if k else 1.0 - fz)
+                row = block_row[vx >> res_shift, vy >> res_shift, vz >> res_shift]
+                off = (vx & m) + res * ((vy & m) + res * (vz & m))  # Open3D's voxel order inside a block
                 den += w
                 for ch in range(3):
-                    out[ch] += w * color[ch, idx]
+                    out[ch] += w * c_all[row, off, ch]
     if den > 1e-3:
         for ch in range(3):
-            out[ch] /= den
+            out[ch] *= color_scale / den
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy", inline="always")
@@ -107,7 +116,8 @@ def _march_kernel(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_
                   block_kind: np.ndarray, cell: int, res: int, origin: np.ndarray, voxel: float, trunc: float,
                   o: np.ndarray, d: np.ndarray, L: np.ndarray, t_start: float, t_stop: float, max_steps: int,
                   refine_steps: int, max_residual: float, max_shift: float, min_coverage: float,
-                  color: np.ndarray, out: np.ndarray, out_color: np.ndarray) -> None:
+                  c_all: np.ndarray, block_row: np.ndarray, color_scale: float, out: np.ndarray,
+                  out_color: np.ndarray) -> None:
     X, Y, Z = dims[0], dims[1], dims[2]
     res_shift, cell_shift = _log2(res), _log2(cell)
     CX, CY, CZ = cell_kind.shape
@@ -156,21 +166,21 @@ def _march_kernel(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_
                     cx, cy, cz = vx >> cell_shift, vy >> cell_shift, vz >> cell_shift
                     if cx < CX and cy < CY and cz < CZ:
                         kind = cell_kind[cx, cy, cz]
+            if kind > 0:  # no band within reach (no sign change here): jump to the exit of the cell (or block)
+                step = _exit_t(ux, uy, uz, dx, dy, dz, n) + 1e-6
+                prev_phi = trunc if kind == 1 else -1.0
+                prev_t = t + step
+                t += step
+                continue
             phi, cov = _phi(tsdf_obs, obs, X, Y, Z, ux, uy, uz, trunc)
             ob = cov > 0.0
             if ob and phi < 0.0 and prev_phi > 0.0:
                 hit = prev_t + prev_phi / (prev_phi - phi) * (t - prev_t)
                 break
-            if kind > 0:  # jump to the exit of the cell (or block)
-                step = _exit_t(ux, uy, uz, dx, dy, dz, n) + 1e-6
-                prev_phi = trunc if kind == 1 else -1.0
-                prev_t = t + step
-            else:
-                step_m = min(max(phi, half), trunc) if ob else trunc
-                step = step_m / L[r]
-                prev_phi = phi if ob else -1.0
-                prev_t = t
-            t += step
+            step_m = min(max(phi, half), trunc) if ob else trunc
+            prev_phi = phi if ob else -1.0
+            prev_t = t
+            t += step_m / L[r]
         if hit <= 0.0:
             continue
         # secant steps onto the zero crossing of the trilinear TSDF
@@ -190,15 +200,17 @@ def _march_kernel(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_
                 continue
             hit = tb
         out[r] = hit
-        if color.shape[1] > 0:
-            _color_at(color, obs, X, Y, Z, ox + hit * dx, oy + hit * dy, oz + hit * dz, out_color[r])
+        if c_all.shape[0] > 0:
+            _color_at(c_all, block_row, res_shift, color_scale, obs, X, Y, Z, ox + hit * dx, oy + hit * dy,
+                      oz + hit * dz, out_color[r])
 
 
 def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kind: np.ndarray,
                block_kind: np.ndarray, cell: int, res: int, origin: np.ndarray, voxel: float, trunc: float,
                o: np.ndarray, d: np.ndarray, L: np.ndarray, depth_min: float, depth_max: float, max_steps: int,
                refine_steps: int, max_residual: float, max_shift: float, min_coverage: float,
-               color: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+               color: np.ndarray | None = None, block_row: np.ndarray | None = None, color_scale: float = 1.0
+               ) -> tuple[np.ndarray, np.ndarray | None]:
     """z-depth (and fused colour) of the first surface along each ray ``o + t d``.
 
     Args:
@@ -210,7 +222,9 @@ def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kin
         voxel, trunc: metres. o: float64 [3] camera centre, world. d: float64 [P, 3] world direction per metre
             of z-depth. L: float64 [P] ``|d|``. depth_min, depth_max: search range, z-depth metres.
         max_steps, refine_steps, max_residual, max_shift, min_coverage: as ``RaycastConfig``.
-        color: float32 [3, X*Y*Z] fused colour times the observed flag, or None.
+        color: float32 [N, res^3, 3] the map's colour buffer (rows as ``scatter_blocks``' ``active``), or None;
+            ``color_scale`` times it is the colour in [0, 1] (Open3D fuses on a 0-255 scale: 1/255).
+        block_row: int64 [X/res, Y/res, Z/res] buffer row of each dense block (-1: none), from ``scatter_blocks``.
     Returns:
         (float64 [P] z-depth in metres, 0 where no surface was found; float32 [P, 3] trilinear colour at the hits,
         0 elsewhere, or None without ``color``).
@@ -219,39 +233,31 @@ def march_rays(tsdf_obs: np.ndarray, obs: np.ndarray, dims: np.ndarray, cell_kin
         if n < 1 or n & (n - 1):
             raise ValueError(f"march_rays: {name} must be a power of two, got {n}")
     out = np.zeros(d.shape[0], np.float64)
-    col = np.zeros((3, 0), np.float32) if color is None else np.ascontiguousarray(color, np.float32)
+    col = np.zeros((0, 1, 3), np.float32) if color is None else color
+    rows = np.zeros((1, 1, 1), np.int64) if block_row is None else np.ascontiguousarray(block_row, np.int64)
+    if color is not None and block_row is None:
+        raise ValueError("march_rays: colour needs the block rows")
     out_color = np.zeros((d.shape[0] if color is not None else 0, 3), np.float32)
     _march_kernel(np.ascontiguousarray(tsdf_obs, np.float32), np.ascontiguousarray(obs, np.float32),
                   np.asarray(dims, np.int64), np.ascontiguousarray(cell_kind, np.int8),
                   np.ascontiguousarray(block_kind, np.int8), int(cell), int(res), np.asarray(origin, np.float64),
                   float(voxel), float(trunc), np.asarray(o, np.float64), np.ascontiguousarray(d, np.float64),
                   np.ascontiguousarray(L, np.float64), float(depth_min), float(depth_max), int(max_steps),
-                  int(refine_steps), float(max_residual), float(max_shift), float(min_coverage), col, out,
-                  out_color)
+                  int(refine_steps), float(max_residual), float(max_shift), float(min_coverage), col, rows,
+                  float(color_scale), out, out_color)
     return out, (out_color if color is not None else None)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _mark(vx: int, vy: int, vz: int, n: int, X: int, Y: int, Z: int, band: bool, seen: np.ndarray,
-          banded: np.ndarray) -> None:
-    """Flag the cells of ``n`` voxels a side that hold voxel (vx, vy, vz) or one of its neighbours."""
-    for ax in range(max(vx - 1, 0) // n, min(vx + 1, X - 1) // n + 1):
-        for ay in range(max(vy - 1, 0) // n, min(vy + 1, Y - 1) // n + 1):
-            for az in range(max(vz - 1, 0) // n, min(vz + 1, Z - 1) // n + 1):
-                seen[ax, ay, az] = True
-                if band:
-                    banded[ax, ay, az] = True
-
-
-@numba.njit(cache=True, nogil=True)
-def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray,
-                    c_all: np.ndarray, res: int, min_weight: float, cell: int, tsdf_obs: np.ndarray,
-                    obs: np.ndarray, color: np.ndarray, cell_band: np.ndarray, cell_obs: np.ndarray,
-                    block_band: np.ndarray, block_obs: np.ndarray) -> None:
-    X, Y, Z = cell_band.shape[0] * cell, cell_band.shape[1] * cell, cell_band.shape[2] * cell
-    has_color = c_all.shape[0] > 0
-    for b in range(keys.shape[0]):
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray, res: int,
+                    min_weight: float, Y: int, Z: int, tsdf_obs: np.ndarray, obs: np.ndarray, flag: np.ndarray,
+                    block_row: np.ndarray) -> None:
+    """Copy the observed voxels of the blocks into the dense arrays; ``flag`` per voxel: 0 unobserved, 1
+    observed free space, 2 surface band (normalised TSDF below 0.999); ``block_row`` per dense block: its row in
+    the map's buffers."""
+    for b in numba.prange(keys.shape[0]):  # blocks cover disjoint voxels
         blk = active[b]
+        block_row[keys[b, 0], keys[b, 1], keys[b, 2]] = blk
         for z in range(res):
             for y in range(res):
                 for x in range(res):
@@ -263,43 +269,64 @@ def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_a
                     tv = t_all[blk, i]
                     tsdf_obs[idx] = tv
                     obs[idx] = 1.0
-                    if has_color:
-                        for ch in range(3):
-                            color[ch, idx] = c_all[blk, i, ch]
-                    band = tv < 0.999
-                    # a trilinear read reaches one voxel out: mark the cells and blocks of the neighbours
-                    _mark(vx, vy, vz, cell, X, Y, Z, band, cell_obs, cell_band)
-                    _mark(vx, vy, vz, res, X, Y, Z, band, block_obs, block_band)
+                    flag[idx] = 2 if tv < 0.999 else 1
 
 
-def scatter_blocks(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray,
-                   c_all: np.ndarray | None, nb: np.ndarray, res: int, min_weight: float, cell: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _reach_max(flag: np.ndarray, n: int) -> np.ndarray:
+    """uint8 [A, B, C // n]: per cell of ``n`` voxels along the last axis of ``flag`` (uint8 [A, B, C]), the
+    largest flag of its voxels and of the one voxel beyond each end (a trilinear read reaches one voxel out)."""
+    A, B, C = flag.shape
+    out = np.zeros((A, B, C // n), np.uint8)
+    for a in numba.prange(A):
+        for b in range(B):
+            for c in range(C // n):
+                m = 0
+                for v in range(max(c * n - 1, 0), min(c * n + n + 1, C)):
+                    if flag[a, b, v] > m:
+                        m = flag[a, b, v]
+                out[a, b, c] = m
+    return out
+
+
+def _kinds(flag: np.ndarray, cell: int, res: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cell and block kinds from voxel flags uint8 [X, Y, Z] (0 unobserved, 1 observed, 2 band): int8
+    [X/cell, Y/cell, Z/cell] and [X/res, Y/res, Z/res], 0 a surface band within reach of a trilinear read, 1
+    observed free space only, 2 nothing observed. The one-voxel reach is a separable dilation (one axis at a time);
+    a block's reach is the union of its cells' reaches, so its kind is the best of its cells'."""
+    m = _reach_max(np.ascontiguousarray(flag), cell)  # [X, Y, Z/cell]
+    m = _reach_max(np.ascontiguousarray(m.transpose(0, 2, 1)), cell)  # [X, Z/cell, Y/cell]
+    m = _reach_max(np.ascontiguousarray(m.transpose(2, 1, 0)), cell)  # [Y/cell, Z/cell, X/cell]
+    m = m.transpose(2, 0, 1)  # [X/cell, Y/cell, Z/cell]
+    k = res // cell
+    b = m.reshape(m.shape[0] // k, k, m.shape[1] // k, k, m.shape[2] // k, k).max(axis=(1, 3, 5))
+    return (2 - m).astype(np.int8), (2 - b).astype(np.int8)
+
+
+def scatter_blocks(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_all: np.ndarray, nb: np.ndarray,
+                   res: int, min_weight: float, cell: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Scatter voxel blocks into a dense grid and classify its cells for :func:`march_rays`.
 
     Args:
         keys: int64 [B, 3] block coordinates relative to the grid's first block (all within ``nb``).
-        active: int64 [B] the blocks' rows in ``t_all`` / ``w_all`` / ``c_all``.
+        active: int64 [B] the blocks' rows in ``t_all`` / ``w_all`` (and the colour buffer).
         t_all, w_all: float32 [N, res^3] normalised TSDF and weight per block (Open3D's voxel order x + res y +
-            res^2 z). c_all: float32 [N, res^3, 3] colour in [0, 1], or None.
+            res^2 z).
         nb: int64 [3] blocks per axis. min_weight: a voxel is observed with at least this weight.
         cell: cell edge in voxels (divides ``res``).
     Returns:
-        tsdf_obs, obs: float32 [X*Y*Z] (C order over x, y, z; 0 where unobserved); color: float32 [3, X*Y*Z] or
-        None; cell_kind int8 [X/cell, Y/cell, Z/cell] and block_kind int8 [X/res, Y/res, Z/res]: 0 a surface band
-        within reach of a trilinear read, 1 observed free space only, 2 nothing observed.
+        tsdf_obs, obs: float32 [X*Y*Z] (C order over x, y, z; 0 where unobserved); block_row int64 [X/res, Y/res,
+        Z/res] (the buffer row of each block, -1 where none); cell_kind int8 [X/cell, Y/cell, Z/cell] and
+        block_kind int8 [X/res, Y/res, Z/res]: 0 a surface band within reach of a trilinear read, 1 observed free
+        space only, 2 nothing observed.
     """
     X, Y, Z = (int(n) * res for n in nb)
     tsdf_obs = np.zeros(X * Y * Z, np.float32)
     obs = np.zeros(X * Y * Z, np.float32)
-    color = np.zeros((3, X * Y * Z) if c_all is not None else (3, 0), np.float32)
-    cell_band = np.zeros((X // cell, Y // cell, Z // cell), np.bool_)
-    cell_obs = np.zeros_like(cell_band)
-    block_obs = np.zeros((X // res, Y // res, Z // res), np.bool_)
-    block_band = np.zeros_like(block_obs)
-    _scatter_kernel(np.ascontiguousarray(keys, np.int64), np.ascontiguousarray(active, np.int64),
-                    t_all, w_all, c_all if c_all is not None else np.zeros((0, 1, 3), np.float32), int(res),
-                    float(min_weight), int(cell), tsdf_obs, obs, color, cell_band, cell_obs, block_band, block_obs)
-    cell_kind = np.where(cell_band, 0, np.where(cell_obs, 1, 2)).astype(np.int8)
-    block_kind = np.where(block_band, 0, np.where(block_obs, 1, 2)).astype(np.int8)
-    return tsdf_obs, obs, (color if c_all is not None else None), cell_kind, block_kind
+    flag = np.zeros(X * Y * Z, np.uint8)
+    block_row = np.full((X // res, Y // res, Z // res), -1, np.int64)
+    _scatter_kernel(np.ascontiguousarray(keys, np.int64), np.ascontiguousarray(active, np.int64), t_all, w_all,
+                    int(res), float(min_weight), Y, Z, tsdf_obs, obs, flag, block_row)
+    cell_kind, block_kind = _kinds(flag.reshape(X, Y, Z), cell, res)
+    return tsdf_obs, obs, block_row, cell_kind, block_kind

@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from opengs_fusion.datasets.base import Frame, invert_pose
 from opengs_fusion.map.raycast import ModelView
+from opengs_fusion.tracking.kernels import fit_kernel, information_kernel
 from opengs_fusion.tracking.photometric import PhotometricConfig
 
 _OD = o3d.t.pipelines.odometry
@@ -332,44 +333,36 @@ def model_fit(inp: _Input, T_model_src: np.ndarray, view: ModelView, inlier_dist
         normalised cross-correlation of the frame's intensity and the model's colour at every pixel that sees the
         model (1.0 when it cannot be told: fewer than 100 such pixels, no model colour, or a uniform view).
     """
-    valid = (inp.depth > 0) & (inp.depth < depth_max)
-    n = int(valid.sum())
+    s = fit_kernel(inp.depth, inp.color, view.depth, view.color, inp.K, np.asarray(T_model_src, np.float64),
+                   float(inlier_distance), float(depth_max))
+    n, k = s[0], s[1]
     if n == 0:
         return 0.0, 0.0, 1.0
-    v, u = np.nonzero(valid)
-    z = inp.depth[v, u].astype(np.float64)
-    K = inp.K
-    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    q = p @ T_model_src[:3, :3].T + T_model_src[:3, 3]
-    front = q[:, 2] > 1e-3
-    zq = np.where(front, q[:, 2], 1.0)
-    uq = np.rint(K[0, 0] * q[:, 0] / zq + K[0, 2]).astype(np.int64)
-    vq = np.rint(K[1, 1] * q[:, 1] / zq + K[1, 2]).astype(np.int64)
-    inside = front & (uq >= 0) & (uq < inp.width) & (vq >= 0) & (vq < inp.height)
-    zm = np.zeros(n)
-    zm[inside] = view.depth[vq[inside], uq[inside]]
-    diff = np.abs(zm - q[:, 2])
-    inl = inside & (zm > 0) & (diff < inlier_distance)
-    k = int(inl.sum())
-    rmse = float(np.sqrt(np.mean(diff[inl] ** 2))) if k else 0.0
-    seen = inside & (zm > 0)  # every pixel that sees the model, not only the depth inliers: a slide keeps those
-    return k / n, rmse, colour_ncc(inp.color[v[seen], u[seen]], view.color[vq[seen], uq[seen]])
+    rmse = float(np.sqrt(s[2] / k)) if k else 0.0
+    # every pixel that sees the model, not only the depth inliers: a slide keeps those
+    return float(k / n), rmse, _ncc_from_sums(*s[3:])
+
+
+def _ncc_from_sums(m: float, sa: float, sb: float, saa: float, sbb: float, sab: float,
+                   min_pixels: int = 100) -> float:
+    """NCC of two intensity samples from their count and sums (see :func:`colour_ncc`)."""
+    if m < min_pixels:
+        return 1.0
+    va = max(saa - sa * sa / m, 0.0)
+    vb = max(sbb - sb * sb / m, 0.0)
+    den = float(np.sqrt(va * vb))
+    if den < 1e-6 * m:
+        return 1.0
+    return float(np.clip((sab - sa * sb / m) / den, -1.0, 1.0))
 
 
 def colour_ncc(frame_rgb: np.ndarray, model_rgb: np.ndarray, min_pixels: int = 100) -> float:
     """Normalised cross-correlation of two float [N, 3] colour samples' intensities (mean of the channels), in
     [-1, 1]; 1.0 when it says nothing: fewer than ``min_pixels``, or either side uniform (e.g. a model without
     colour, all 0)."""
-    if len(frame_rgb) < min_pixels:
-        return 1.0
     a = frame_rgb.mean(1, dtype=np.float64)
     b = model_rgb.mean(1, dtype=np.float64)
-    a -= a.mean()
-    b -= b.mean()
-    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
-    if den < 1e-6 * len(a):
-        return 1.0
-    return float((a * b).sum() / den)
+    return _ncc_from_sums(len(a), a.sum(), b.sum(), (a * a).sum(), (b * b).sum(), (a * b).sum(), min_pixels)
 
 
 def point_to_plane_information(depth: np.ndarray, K: np.ndarray, scale_m: float,
@@ -387,22 +380,10 @@ def point_to_plane_information(depth: np.ndarray, K: np.ndarray, scale_m: float,
         (rotation in radians, translation in units of s), so both blocks measure motion at the surface and their
         eigenvalues compare. Zero when no pixel has a normal.
     """
-    h, w = depth.shape
-    z = depth.astype(np.float64)
-    v, u = np.mgrid[0:h, 0:w]
-    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
-    dx = P[1:-1, 2:] - P[1:-1, :-2]
-    dy = P[2:, 1:-1] - P[:-2, 1:-1]
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    ok = (z[1:-1, 1:-1] > 0) & (z[1:-1, 2:] > 0) & (z[1:-1, :-2] > 0) & (z[2:, 1:-1] > 0) & (z[:-2, 1:-1] > 0)
-    ok &= (np.abs(dx[..., 2]) < max_jump) & (np.abs(dy[..., 2]) < max_jump) & (norm > 1e-12)
-    if not ok.any():
-        return np.zeros((6, 6))
-    p = P[1:-1, 1:-1][ok]
-    n = n[ok] / norm[ok][:, None]
-    J = np.concatenate([np.cross(p, n), n * scale_m], 1)  # d(residual) / d(translation / s)
-    return J.T @ J / J.shape[0]
+    acc = information_kernel(np.ascontiguousarray(depth, np.float64), float(K[0, 0]), float(K[1, 1]),
+                             float(K[0, 2]), float(K[1, 2]), float(scale_m), float(max_jump))
+    count = acc[6, 0]
+    return acc[:6] / count if count > 0 else np.zeros((6, 6))
 
 
 def constrained_part(T: np.ndarray, info: np.ndarray, ratio: float, scale_m: float, weak: bool = False) -> np.ndarray:

@@ -11,18 +11,8 @@ from opengs_fusion.query.contrast import (
     active_negatives,
     claimed_gaussians,
     claimed_voxels,
-    head_noun,
     surface_split,
 )
-
-
-@pytest.mark.parametrize(("text", "head"), [
-    ("picture", "picture"), ("pictures on the wall", "pictures"), ("white wall", "wall"), ("floor lamp", "lamp"),
-    ("the cup next to the sink", "cup"), ("something to sit on", "something"), ("Coffee  Table!", "table"),
-    ("on the table", "on the table"),
-])
-def test_head_noun_is_the_last_word_before_the_first_preposition(text: str, head: str) -> None:
-    assert head_noun(text) == head
 
 
 def test_a_negative_the_query_is_about_is_inactive() -> None:

@@ -25,16 +25,10 @@ on the wall" -> "pictures") embeds within ``same_cosine`` of it ("walls", "the f
 from __future__ import annotations
 
 import dataclasses
-import re
 
 import numpy as np
 
 from opengs_fusion.query.clustering import dbscan_clusters
-
-PREPOSITIONS: frozenset[str] = frozenset(
-    "on in at by near under over above below beside behind next against to for with of from between inside "
-    "beneath along across around onto into upon".split())
-"""Words that end a noun phrase: the head noun is the last word before the first of them."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,17 +56,6 @@ class ContrastConfig:
     margin: float = 0.0
     same_cosine: float = 0.93
     surface_fraction: float = 0.8
-
-
-def head_noun(text: str) -> str:
-    """The head noun of a query phrase: the last word before the first preposition (lower case; the whole text
-    when it starts with a preposition)."""
-    words = re.findall(r"[a-z0-9']+", text.lower())
-    for i, w in enumerate(words):
-        if w in PREPOSITIONS:
-            words = words[:i]
-            break
-    return words[-1] if words else text.strip().lower()
 
 
 def active_negatives(head_embedding: np.ndarray, negative_embeddings: np.ndarray, config: ContrastConfig) -> np.ndarray:
@@ -128,5 +111,4 @@ def surface_split(indices: np.ndarray, claimed: np.ndarray, means: np.ndarray, e
     return [rest[p] for p in dbscan_clusters(means[rest], eps, min_samples)]
 
 
-__all__ = ["ContrastConfig", "PREPOSITIONS", "active_negatives", "claimed_gaussians", "claimed_voxels", "head_noun",
-           "surface_split"]
+__all__ = ["ContrastConfig", "active_negatives", "claimed_gaussians", "claimed_voxels", "surface_split"]

@@ -25,12 +25,12 @@ from opengs_fusion.query.contrast import (
     active_negatives,
     claimed_gaussians,
     claimed_voxels,
-    head_noun,
     surface_split,
 )
 from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances, wide_candidates
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
+from opengs_fusion.query.phrase import encoder_phrase, head_noun
 from opengs_fusion.query.relevance import REASON_JUDGE, REASON_NONE, RelevanceConfig, floor_for, relevance_reason
 from opengs_fusion.query.similarity import (
     cosine_similarity,
@@ -163,7 +163,7 @@ class QueryEngine:
 
     def similarity(self, snapshot: MapSnapshot, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(query embedding float32 [D], voxel similarity float32 [V], Gaussian similarity float32 [N])."""
-        q = self._encode(text)
+        q = self._encode(encoder_phrase(text))
         return (q, *self._similarity_to(snapshot, q))
 
     def _similarity_to(self, snapshot: MapSnapshot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -277,7 +277,7 @@ class QueryEngine:
         text = self._checked_text(snapshot, text, mode)
         timings: dict[str, float] = {}
         with _stopwatch(timings, "encode_ms"):
-            q = self._encode(text)
+            q = self._encode(encoder_phrase(text))
         with _stopwatch(timings, "similarity_ms"):
             vsim, gsim, raw = self._similarities(snapshot, q)
         with _stopwatch(timings, "relevance_ms"):

@@ -194,3 +194,48 @@ def test_a_long_object_that_is_not_structure_is_never_cut() -> None:
     off = InstanceConfig(structure_extent=None)
     claimed[:] = True
     assert structure_split(cand, gsim, claimed, sofa, off, eps=0.1, min_samples=10) == [cand]
+
+
+def _flat_sheet(origin: np.ndarray, u: np.ndarray, v: np.ndarray, nu: int, nv: int, step: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a planar grid and the (w, x, y, z) quaternion that turns a Gaussian's z axis to its normal."""
+    from scipy.spatial.transform import Rotation
+
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    pts = origin + (i.reshape(-1, 1) * u + j.reshape(-1, 1) * v) * step
+    R = np.stack([u, v, np.cross(u, v)], 1)
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return pts, np.tile([w, x, y, z], (len(pts), 1))
+
+
+def test_surface_part_removes_the_wall_that_grew_with_a_picture() -> None:
+    """A candidate of a picture and the wall around it (one embedding, context mixing) loses the wall: the
+    Gaussians that continue the claimed wall next to it in plane and colour; the picture stays, and a box
+    standing against the same wall, off its plane, is not cut."""
+    from opengs_fusion.query.instances import gaussian_normals, surface_part
+
+    ex, ey = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])  # the wall: y = 0, facing -y
+    wall, wq = _flat_sheet(np.zeros(3), ex, ey, 60, 50, 0.04)  # 2.4 x 2.0 m
+    pic, pq = _flat_sheet(np.array([0.8, -0.01, 0.8]), ex, ey, 12, 10, 0.04)  # 0.48 x 0.4 m, 1 cm proud
+    box, bq = _flat_sheet(np.array([1.6, -0.3, 0.0]), ex, np.array([0, 0, 1.0]), 10, 10, 0.04)  # 30 cm off
+    near_pic = np.all(np.abs(wall - [1.04, 0, 1.0]) < [0.5, 1, 0.45], axis=1)
+    means = np.concatenate([wall, pic, box])
+    quats = np.concatenate([wq, pq, bq])
+    scales = np.tile([0.02, 0.02, 0.001], (len(means), 1))
+    rng = np.random.default_rng(1)
+    colors = np.concatenate([np.full((len(wall), 3), 0.7), np.tile([0.4, 0.25, 0.1], (len(pic), 1)),
+                             np.full((len(box), 3), 0.7)]) + rng.normal(0, 0.02, (len(means), 3))
+    n_wall, n_pic = len(wall), len(pic)
+    claimed = np.zeros(len(means), bool)
+    claimed[:n_wall] = ~near_pic  # the wall away from the picture is claimed by "wall"
+    sim = np.full(len(means), 0.9, np.float32)
+    normals = gaussian_normals(quats, scales)
+    assert np.allclose(np.abs(normals[:n_wall] @ [0, 1.0, 0]), 1.0)
+    cfg = InstanceConfig()
+    pic_idx = np.arange(n_wall, n_wall + n_pic)
+    cand = Candidate(np.concatenate([np.flatnonzero(near_pic), pic_idx]), 0.8, "stage1", None, 0.9)
+    parts = surface_part(cand, sim, claimed, means, colors, normals, cfg, 0.1, 10)
+    assert len(parts) == 1 and set(pic_idx) <= set(parts[0].indices)
+    assert len(parts[0].indices) - n_pic <= 0.02 * near_pic.sum()  # colour noise keeps a few wall Gaussians
+    box_cand = Candidate(np.arange(n_wall + n_pic, len(means)), 0.8, "stage1", None, 0.9)
+    assert surface_part(box_cand, sim, claimed, means, colors, normals, cfg, 0.1, 10) == [box_cand]

@@ -27,7 +27,14 @@ from opengs_fusion.query.contrast import (
     claimed_voxels,
     surface_split,
 )
-from opengs_fusion.query.instances import Candidate, InstanceConfig, confidence, instances, wide_candidates
+from opengs_fusion.query.instances import (
+    Candidate,
+    InstanceConfig,
+    confidence,
+    gaussian_normals,
+    instances,
+    wide_candidates,
+)
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun
@@ -195,6 +202,15 @@ class QueryEngine:
         neg = np.stack([minmax(cosine_similarity(unit, n)) for n in self._surfaces[active]], axis=1)
         return claimed_gaussians(claimed_voxels(minmax(raw), neg, cfg.margin), rows)
 
+    def _about_surface(self, text: str) -> bool:
+        """Whether the query is about one of the surface negatives ("wall", "floors"): no negative is active."""
+        cfg = self.config.contrast
+        if not cfg.negatives:
+            return False
+        if self._surfaces is None:
+            self._surfaces = np.stack([self._encode(t) for t in cfg.negatives])
+        return not active_negatives(self._encode(head_noun(text)), self._surfaces, cfg).all()
+
     def _surface_split(self, snapshot: MapSnapshot, cands: list[Candidate], claimed: np.ndarray,
                        gsim: np.ndarray) -> list[Candidate]:
         """Candidates after the structure contrast: a mostly-claimed one is replaced by the parts left on it."""
@@ -352,9 +368,15 @@ class QueryEngine:
         unit, rows = self._prepared(snapshot)
         means = np.asarray(snapshot.gaussians.means, np.float64)
         icfg, a = self.config.instances, self.config.adaptive
-        claims = self._claimed(snapshot, text, raw, always=True) if wide_candidates(cands, means, icfg) else None
+        surface = None
+        if icfg.surface_colour is not None and not self._about_surface(text):
+            g = snapshot.gaussians
+            surface = (np.asarray(g.colors, np.float64), gaussian_normals(np.asarray(g.quats, np.float64),
+                                                                          np.asarray(g.scales, np.float64)))
+        need = surface is not None or wide_candidates(cands, means, icfg)
+        claims = self._claimed(snapshot, text, raw, always=True) if need else None
         cands = instances(cands, means, gsim, rows, unit, q, icfg, snapshot.voxel_size, claims,
-                          (a.dbscan_eps_voxels, a.dbscan_min_samples))
+                          (a.dbscan_eps_voxels, a.dbscan_min_samples), surface)
         objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)
                 for c in cands]
         objs.sort(key=lambda o: -o.confidence)

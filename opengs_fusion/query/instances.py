@@ -13,6 +13,10 @@ passes grows into a room-sized blob of structure with the objects on it. This st
    ``structure_step`` until no DBSCAN component of it is that wide; the components are the new candidates, less
    those a surface claims mostly (``structure_part_claimed``). A long object that is not structure (a 3 m sofa,
    little of it claimed) is never cut;
+0b. removes the wall that grew into a candidate (:func:`surface_part`): Gaussians that continue the claimed
+   wall next to the candidate in plane and colour (a picture's seed grows into the wall around it when context
+   mixing made the wall as picture-like as the picture; the two differ in colour, not in embedding); the rest is
+   split into DBSCAN components. Off when the query is about a surface;
 1. drops candidates with fewer than ``min_gaussians`` Gaussians or whose normalised score (mean similarity of their
    Gaussians) is more than ``score_margin`` below the query's best candidate (:func:`weak_candidates`);
 2. merges the survivors that are parts of one instance (:func:`stacked_groups`): their core embeddings agree
@@ -48,6 +52,18 @@ class InstanceConfig:
         structure_step: threshold step of the re-split, normalised similarity (assumption: 0.05).
         structure_part_claimed: a part of a split blob this much claimed is the surface itself and is dropped
             (assumption: 0.8 = ``ContrastConfig.surface_fraction``).
+        surface_colour: RGB distance (colours in [0, 1], Euclidean) under which a Gaussian of a candidate has the
+            colour of the surface next to it (step 0b; assumption: 0.1: wall patches that grew with a picture's seed
+            are 0.045-0.069 (median) from the wall around them, the pictures 0.25-0.84; None disables the step).
+        surface_plane: metres; a Gaussian this close to the plane of the surface next to it (and turned like it)
+            lies on that surface (assumption: 0.02, under half a voxel; a chair seat is 0.4 m above the floor).
+        surface_max_up: only surfaces whose normal's vertical component is below this are removed, i.e. walls
+            (assumption: 0.5, tilted more than 60 degrees from the floor; on the floor, a lamp's base and a chair's
+            feet lie on the floor's plane with the floor's colour, and removing them cost every lamp its box).
+        surface_ring: metres; the surface next to a candidate is the map within this of it (assumption: 0.15, three
+            voxels).
+        surface_min_removed: a candidate is cut only when at least this fraction of it is surface (assumption:
+            0.1).
         min_gaussians: assumption: 30. Smaller candidates are dropped (the wall patches behind a plant had 33-43
             Gaussians, a chair-leg cluster 18; the smallest whole object in the synthetic rooms, a vase, has 150+).
         score_margin: assumption: 0.15. Candidates whose normalised score is more than this below the best
@@ -65,6 +81,11 @@ class InstanceConfig:
     structure_claimed: float = 0.3
     structure_step: float = 0.05
     structure_part_claimed: float = 0.8
+    surface_colour: float | None = 0.1
+    surface_plane: float = 0.02
+    surface_max_up: float = 0.5
+    surface_ring: float = 0.15
+    surface_min_removed: float = 0.1
     min_gaussians: int = 30
     score_margin: float = 0.15
     merge_cosine: float = 0.85
@@ -128,6 +149,70 @@ def structure_split(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarr
             return [dataclasses.replace(cand, indices=p, threshold=t, score=float(gaussian_sim[p].mean()))
                     for p in parts if claimed[p].mean() < config.structure_part_claimed]
     return []
+
+
+def gaussian_normals(quats: np.ndarray, scales: np.ndarray, flat: float = 0.5) -> np.ndarray:
+    """float64 [N, 3] unit normals of flat Gaussians: the rotation's axis of the smallest scale (quats [N, 4] as
+    (w, x, y, z), scales [N, 3] metres); 0 where the Gaussian is not flat (smallest scale above ``flat`` x the
+    middle one: no plane to lie on)."""
+    q = quats / np.linalg.norm(quats, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+    k = np.argmin(scales, axis=1)
+    srt = np.sort(scales, axis=1)
+    return np.where((srt[:, 0] <= flat * srt[:, 1])[:, None], R[np.arange(len(k)), :, k], 0.0)
+
+
+def surface_part(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarray, means: np.ndarray,
+                 colors: np.ndarray, normals: np.ndarray, config: InstanceConfig, eps: float, min_samples: int
+                 ) -> list[Candidate]:
+    """Step 0b for one candidate: ``[cand]``, or its parts once the surface in it is removed.
+
+    A picture's seed grows into the wall around it when context mixing made that wall as picture-like as the
+    picture; wall and picture then differ in colour, not in embedding. A Gaussian of the candidate is surface
+    when its nearest claimed Gaussian outside it (of those within ``surface_ring`` of it; claimed: a surface
+    negative explains it better than the query, which the object's own unselected parts are not) has its
+    colour (closer than ``surface_colour``) and it lies on that Gaussian's plane (within ``surface_plane``,
+    normals within 25 degrees), a wall's (``surface_max_up``): the wall continued into the candidate. When that
+    is at least ``surface_min_removed`` of the candidate it is removed and the rest split into DBSCAN components
+    (those of at least ``min_samples``). A picture keeps its own colour; a chair is off the wall's plane.
+
+    Args:
+        cand: the candidate. gaussian_sim: float32 [N] normalised similarity. claimed: bool [N] (as
+            :func:`structure_split`). means: float [N, 3] world metres. colors: float [N, 3] RGB in [0, 1].
+        normals: float [N, 3] unit normals (:func:`gaussian_normals`).
+        config: thresholds. eps: DBSCAN radius, metres. min_samples: DBSCAN core size.
+    """
+    from scipy.spatial import cKDTree
+
+    idx = cand.indices
+    r = config.surface_ring
+    lo, hi = means[idx].min(0) - r, means[idx].max(0) + r
+    near = np.flatnonzero(claimed & np.all((means >= lo) & (means <= hi), axis=1))
+    ring = np.setdiff1d(near, idx)
+    if ring.size < min_samples:
+        return [cand]
+    d_ring, _ = cKDTree(means[idx]).query(means[ring], k=1, distance_upper_bound=r)
+    ring = ring[np.isfinite(d_ring)]
+    if ring.size < min_samples:
+        return [cand]
+    _, j = cKDTree(means[ring]).query(means[idx], k=1)
+    nb = ring[j]
+    n = normals[nb]
+    on_plane = np.abs(((means[idx] - means[nb]) * n).sum(1)) < config.surface_plane
+    turned = np.abs((normals[idx] * n).sum(1)) > np.cos(np.radians(25.0))
+    turned &= np.abs(n[:, 2]) < config.surface_max_up  # a wall, not the floor
+    same = np.linalg.norm(colors[idx] - colors[nb], axis=1) < config.surface_colour
+    surface = on_plane & turned & same
+    if surface.sum() < config.surface_min_removed * idx.size:
+        return [cand]
+    rest = idx[~surface]
+    if rest.size < min_samples:
+        return []
+    return [dataclasses.replace(cand, indices=rest[p], score=float(gaussian_sim[rest[p]].mean()))
+            for p in dbscan_clusters(means[rest], eps, min_samples) if p.size >= min_samples]
 
 
 def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool]:
@@ -227,7 +312,8 @@ def wide_candidates(cands: list[Candidate], means: np.ndarray, config: InstanceC
 
 def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarray, rows: np.ndarray,
               unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float,
-              claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10)) -> list[Candidate]:
+              claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10),
+              surface: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
     """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts.
 
     Args:
@@ -238,12 +324,18 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
         claimed: bool [N] Gaussians a surface negative claims (``contrast.claimed_gaussians``), or None to skip
             step 0.
         dbscan: (radius in voxel edges, core size) of the re-split's DBSCAN (``AdaptiveConfig``'s).
+        surface: (colours float [N, 3] RGB in [0, 1], unit normals float [N, 3]) for step 0b, or None to skip it
+            (a query about a surface).
     """
     if not config.enabled or not cands:
         return list(cands)
+    eps, min_samples = dbscan[0] * voxel_size, int(dbscan[1])
     if claimed is not None:
-        eps, min_samples = dbscan[0] * voxel_size, int(dbscan[1])
         cands = [p for c in cands for p in structure_split(c, gaussian_sim, claimed, means, config, eps, min_samples)]
+    if claimed is not None and surface is not None and config.surface_colour is not None:
+        colors, normals = surface
+        cands = [p for c in cands
+                 for p in surface_part(c, gaussian_sim, claimed, means, colors, normals, config, eps, min_samples)]
     kept = [c for c, weak in zip(cands, weak_candidates(cands, config)) if not weak]
     emb = [core_embedding(c.indices, rows, unit, query) for c in kept]
     return [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]

@@ -12,6 +12,7 @@ import argparse
 import importlib
 import logging
 import sys
+import warnings
 
 from opengs_fusion.commands.common import error_line
 
@@ -70,7 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     mod = modules[args.command]
     runner = getattr(mod, f"run_{args.command.replace('-', '_')}", None) or mod.run  # type: ignore[attr-defined]
     try:
-        return int(runner(args) or 0)
+        with warnings.catch_warnings():
+            # a skipped frame is logged and warned (``datasets.base.warn_skip``); here the log line says it once
+            warnings.filterwarnings("ignore", message=r".*: skipping ", category=UserWarning)
+            return int(runner(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -113,3 +115,10 @@ def test_a_run_in_which_every_frame_is_skipped_fails_saying_so(tmp_path: Path, c
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: ") and str(room) in err[-1] and "no frame could be mapped" in err[-1]
+    # as a command, each skip is said once (the log line), not again as a Python warning
+    run = subprocess.run([sys.executable, "-m", "opengs_fusion.cli", "map", "--data", str(room), "--format",
+                          "7scenes", "--out", str(tmp_path / "run2"), "--no-progress", "--poses", "dataset"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    for i in range(2):
+        assert run.stderr.count(f"skipping frame {i}:") == 1, run.stderr

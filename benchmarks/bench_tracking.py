@@ -8,9 +8,10 @@ Per sequence (320x240):
 
 Runs: (1) mapping with tracked poses (the tracker registers each frame against the map being built; lost frames are
 not mapped), giving the trajectory, ``tracking_ms_per_frame`` and the mapping FPS including tracking; (2) mapping
-with the dataset poses; (3) plain frame-to-frame Open3D RGB-D odometry (``rgbd_odometry_multi_scale``, hybrid,
-Open3D's default criteria, full 320x240) chained over the sequence, the baseline. ATE RMSE after Umeyama alignment
-(SE(3)) and RPE (consecutive frames) with evo. PSNR on each run's keyframes, rendered at that run's keyframe poses.
+with the dataset poses (both ``--repeats`` times, interleaved; the FPS of each is its best run); (3) plain
+frame-to-frame Open3D RGB-D odometry (``rgbd_odometry_multi_scale``, hybrid, Open3D's default criteria, full
+320x240) chained over the sequence, the baseline. ATE RMSE after Umeyama alignment (SE(3)) and RPE (consecutive
+frames) with evo. PSNR on each run's keyframes, rendered at that run's keyframe poses.
 
 Prints one JSON line last with keys 7scenes and synthetic (each: ate_rmse_cm, rpe_trans_cm, lost_frames,
 tracking_ms_per_frame, baseline_ate_rmse_cm, psnr_tracked, psnr_dataset, fps_tracked, fps_dataset, ...), targets
@@ -121,7 +122,11 @@ def warm_up(frame: Frame) -> None:
         tracker.track(frame, lambda K, T, w, h: raycast_tsdf(tsdf, K, T, w, h))
 
 
-def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline: bool = True) -> dict:
+def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline: bool = True,
+        repeats: int = 2) -> dict:
+    """Both mapping runs ``repeats`` times, interleaved (tracked, dataset, tracked, ...): the FPS of each mode is
+    its best run (the optimiser's time moves by about 10 % between identical runs on a shared machine, which a
+    single pair turns into +-0.15 on the ratio); trajectory and PSNR figures are the first tracked run's."""
     config = MapperConfig.for_format(fmt)
     if photometric is not None:
         tracker = dataclasses.replace(config.tracker, photometric=dataclasses.replace(
@@ -133,7 +138,15 @@ def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline:
     out["frames"] = len(frames)
     if not baseline:
         return out
-    out.update(map_dataset(frames, config))
+    fps = {"fps_tracked": [out["fps_tracked"]], "fps_dataset": []}
+    for i in range(max(1, repeats)):
+        if i > 0:
+            fps["fps_tracked"].append(map_tracked(frames, config)["fps_tracked"])
+        d = map_dataset(frames, config)
+        fps["fps_dataset"].append(d["fps_dataset"])
+        out.setdefault("psnr_dataset", d["psnr_dataset"])
+    out["fps_runs"] = fps
+    out["fps_tracked"], out["fps_dataset"] = max(fps["fps_tracked"]), max(fps["fps_dataset"])
     out["baseline_ate_rmse_cm"] = frame_to_frame(frames)
     out["psnr_gap_db"] = round(out["psnr_dataset"] - out["psnr_tracked"], 2)
     out["fps_ratio"] = round(out["fps_tracked"] / out["fps_dataset"], 3)
@@ -158,6 +171,7 @@ def main() -> int:
     ap.add_argument("--photometric", type=int, default=None, metavar="N",
                     help="photometric refinement steps per frame (TrackerConfig.photometric.iterations; default: "
                          "the format's config, off)")
+    ap.add_argument("--repeats", type=int, default=2, help="mapping runs per pose mode, interleaved; FPS = best")
     ap.add_argument("--no-baseline", action="store_true", help="skip the dataset-pose mapping run and the "
                     "frame-to-frame baseline (a tracker variant against an earlier full run)")
     args = ap.parse_args()
@@ -173,7 +187,7 @@ def main() -> int:
             from opengs_fusion.datasets.sevenscenes import SevenScenesSource
 
             seven = list(SevenScenesSource(SEVEN, SourceOptions(max_frames=args.frames, resize=(320, 240))))
-            res["7scenes"] = run(seven, "7scenes", args.photometric, not args.no_baseline)
+            res["7scenes"] = run(seven, "7scenes", args.photometric, not args.no_baseline, args.repeats)
             del seven
         else:
             res["7scenes"] = f"skipped: {SEVEN} not present"
@@ -181,7 +195,7 @@ def main() -> int:
         # the trajectory is always the 300-frame one (fewer frames would mean larger steps); --frames cuts it
         syn_cfg = SyntheticConfig(num_frames=300, width=320, height=240, depth_noise=True)
         syn = list(SyntheticSource(syn_cfg, SourceOptions(max_frames=args.frames)))
-        res["synthetic"] = run(syn, "synthetic", args.photometric, not args.no_baseline)
+        res["synthetic"] = run(syn, "synthetic", args.photometric, not args.no_baseline, args.repeats)
         del syn
     res["loadavg_end"] = os.getloadavg()[0]  # the machine is shared: timings scale with the load
     res["peak_rss_mb"] = round(peak_rss_mb(), 1)

@@ -186,30 +186,30 @@ class QueryEngine:
         vsim = minmax(raw)
         return vsim, gaussian_similarity(vsim, rows), raw
 
-    def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray, always: bool = False) -> np.ndarray:
+    def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray, always: bool = False,
+                 active: np.ndarray | None = None) -> np.ndarray:
         """bool [N]: Gaussians whose voxel an active surface negative explains better than the query
         (``query.contrast``; all False when the step is off, unless ``always`` (the instance stage's structure
-        split uses the claims with the step off), or when every negative is what the query is about)."""
+        split uses the claims with the step off), or when every negative is what the query is about). ``active``:
+        :meth:`_active_surfaces` of ``text`` when the caller has it."""
         cfg = self.config.contrast
         unit, rows = self._prepared(snapshot)
         if not (cfg.enabled or always) or not cfg.negatives:
             return np.zeros(rows.shape[0], dtype=bool)
-        if self._surfaces is None:
-            self._surfaces = np.stack([self._encode(t) for t in cfg.negatives])
-        active = active_negatives(self._encode(head_noun(text)), self._surfaces, cfg)
+        active = self._active_surfaces(text) if active is None else active
         if not active.any():
             return np.zeros(rows.shape[0], dtype=bool)
         neg = np.stack([minmax(cosine_similarity(unit, n)) for n in self._surfaces[active]], axis=1)
         return claimed_gaussians(claimed_voxels(minmax(raw), neg, cfg.margin), rows)
 
-    def _about_surface(self, text: str) -> bool:
-        """Whether the query is about one of the surface negatives ("wall", "floors"): no negative is active."""
+    def _active_surfaces(self, text: str) -> np.ndarray:
+        """bool [K]: the surface negatives (``contrast.negatives``) the query is not about (``active_negatives``)."""
         cfg = self.config.contrast
         if not cfg.negatives:
-            return False
+            return np.zeros(0, dtype=bool)
         if self._surfaces is None:
             self._surfaces = np.stack([self._encode(t) for t in cfg.negatives])
-        return not active_negatives(self._encode(head_noun(text)), self._surfaces, cfg).all()
+        return active_negatives(self._encode(head_noun(text)), self._surfaces, cfg)
 
     def _surface_split(self, snapshot: MapSnapshot, cands: list[Candidate], claimed: np.ndarray,
                        gsim: np.ndarray) -> list[Candidate]:
@@ -368,13 +368,14 @@ class QueryEngine:
         unit, rows = self._prepared(snapshot)
         means = np.asarray(snapshot.gaussians.means, np.float64)
         icfg, a = self.config.instances, self.config.adaptive
+        active = self._active_surfaces(text)
         surface = None
-        if icfg.surface_colour is not None and not self._about_surface(text):
+        if icfg.surface_colour is not None and active.size and active.all():  # not a query about a surface
             g = snapshot.gaussians
             surface = (np.asarray(g.colors, np.float64), gaussian_normals(np.asarray(g.quats, np.float64),
                                                                           np.asarray(g.scales, np.float64)))
         need = surface is not None or wide_candidates(cands, means, icfg)
-        claims = self._claimed(snapshot, text, raw, always=True) if need else None
+        claims = self._claimed(snapshot, text, raw, always=True, active=active) if need else None
         cands = instances(cands, means, gsim, rows, unit, q, icfg, snapshot.voxel_size, claims,
                           (a.dbscan_eps_voxels, a.dbscan_min_samples), surface)
         objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)

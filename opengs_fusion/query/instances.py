@@ -155,11 +155,12 @@ def gaussian_normals(quats: np.ndarray, scales: np.ndarray, flat: float = 0.5) -
     """float64 [N, 3] unit normals of flat Gaussians: the rotation's axis of the smallest scale (quats [N, 4] as
     (w, x, y, z), scales [N, 3] metres); 0 where the Gaussian is not flat (smallest scale above ``flat`` x the
     middle one: no plane to lie on)."""
-    q = quats / np.linalg.norm(quats, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+    import torch
+
+    from opengs_fusion.map.gaussians import quat_to_rotmat
+
+    q = torch.from_numpy(np.asarray(quats, np.float64))
+    R = quat_to_rotmat(q / q.norm(dim=1, keepdim=True)).numpy()
     k = np.argmin(scales, axis=1)
     srt = np.sort(scales, axis=1)
     return np.where((srt[:, 0] <= flat * srt[:, 1])[:, None], R[np.arange(len(k)), :, k], 0.0)

@@ -94,7 +94,8 @@ def map_dataset(frames: list[Frame], config: MapperConfig) -> dict:
 
 def frame_to_frame(frames: list[Frame]) -> float:
     """ATE RMSE (cm) of chained frame-to-frame Open3D RGB-D odometry (hybrid, Open3D's default criteria)."""
-    cfg = TrackerConfig(scale=1, method="hybrid", iterations=(3, 5, 10))  # Open3D's defaults, coarsest first
+    # Open3D's defaults: iterations coarsest first, no early exit before 1e-6 relative change
+    cfg = TrackerConfig(scale=1, method="hybrid", iterations=(3, 5, 10), relative_change=1e-6)
     poses = [np.eye(4)]
     for a, b in zip(frames, frames[1:], strict=False):
         K = a.K.copy()

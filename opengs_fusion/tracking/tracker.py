@@ -83,6 +83,11 @@ class TrackerConfig:
         iterations: Gauss-Newton iterations per pyramid level, coarsest level first (assumption: (10, 5), two
             levels: 80x60 and 160x120 at the default scale; a third level at 40x30 made the point-to-plane solve
             singular or diverge on the synthetic room within two frames).
+        relative_change: a pyramid level stops early once an iteration changes both the inlier fitness and the
+            inlier RMSE by less than this fraction (Open3D's ``OdometryConvergenceCriteria`` relative_fitness and
+            relative_rmse; its default 1e-6 runs every iteration). Assumption: 1e-3; on both benchmark sequences
+            (tracker alone, 300 frames) it cut the odometry's time by 25-30 % and moved ATE by less than 0.05 cm,
+            within the run-to-run spread (docs/decisions.md).
         frame_iterations: iterations per level of a first registration to the last good *frame* (coarsest first;
             () = off, register to the model only; assumption: (10, 5)). The model view is then ray-cast at that
             estimate and the frame registered to it (``iterations``), which removes the frame-to-frame drift. On
@@ -152,6 +157,7 @@ class TrackerConfig:
     scale: int = 2
     method: str = "point_to_plane"
     iterations: tuple[int, ...] = (10, 5)
+    relative_change: float = 1e-3
     frame_iterations: tuple[int, ...] = (10, 5)
     frame_method: str = "point_to_plane"
     frame_refine_iterations: tuple[int, ...] = (5, 5)
@@ -182,6 +188,8 @@ class TrackerConfig:
         for name in ("method", "frame_method"):
             if getattr(self, name) not in ("point_to_plane", "hybrid"):
                 raise ValueError(f"{name} must be 'point_to_plane' or 'hybrid', got {getattr(self, name)!r}")
+        if not 0.0 <= self.relative_change < 1.0:
+            raise ValueError(f"relative_change must be in [0, 1), got {self.relative_change}")
         if not self.iterations or min(self.iterations) < 1:
             raise ValueError(f"iterations must be positive per level, got {self.iterations}")
 
@@ -305,7 +313,9 @@ def rgbd_odometry(source_depth: np.ndarray, source_color: np.ndarray, target_dep
     """
     m = _OD.Method.Hybrid if (method or config.method) == "hybrid" else _OD.Method.PointToPlane
     # Open3D lists the criteria finest level first
-    criteria = [_OD.OdometryConvergenceCriteria(int(n)) for n in reversed(tuple(iterations or config.iterations))]
+    rel = float(config.relative_change)
+    criteria = [_OD.OdometryConvergenceCriteria(int(n), rel, rel)
+                for n in reversed(tuple(iterations or config.iterations))]
     params = _OD.OdometryLossParams(config.depth_outlier_trunc, config.depth_huber_delta, config.intensity_huber_delta)
     try:
         res = _OD.rgbd_odometry_multi_scale(

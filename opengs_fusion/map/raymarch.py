@@ -273,31 +273,51 @@ def _scatter_kernel(keys: np.ndarray, active: np.ndarray, t_all: np.ndarray, w_a
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _reach_max(flag: np.ndarray, n: int) -> np.ndarray:
-    """uint8 [A, B, C // n]: per cell of ``n`` voxels along the last axis of ``flag`` (uint8 [A, B, C]), the
-    largest flag of its voxels and of the one voxel beyond each end (a trilinear read reaches one voxel out)."""
-    A, B, C = flag.shape
-    out = np.zeros((A, B, C // n), np.uint8)
-    for a in numba.prange(A):
-        for b in range(B):
-            for c in range(C // n):
-                m = 0
-                for v in range(max(c * n - 1, 0), min(c * n + n + 1, C)):
-                    if flag[a, b, v] > m:
-                        m = flag[a, b, v]
-                out[a, b, c] = m
+def _cell_reach(flag: np.ndarray, n: int) -> np.ndarray:
+    """uint8 [X/n, Y/n, Z/n]: per cell of ``n`` voxels a side, the largest flag of its voxels and of the one-voxel
+    shell around it (a trilinear read reaches one voxel out), from ``flag`` uint8 [X, Y, Z]. Separable: the max
+    over the reach along z, then y, then x, each pass in the arrays' own C order (no transposed copies)."""
+    X, Y, Z = flag.shape
+    CX, CY, CZ = X // n, Y // n, Z // n
+    mz = np.empty((X, Y, CZ), np.uint8)
+    for x in numba.prange(X):
+        for y in range(Y):
+            for c in range(CZ):
+                b = c * n
+                m = flag[x, y, b]
+                for v in range(1, n):
+                    m = max(m, flag[x, y, b + v])
+                if b > 0:
+                    m = max(m, flag[x, y, b - 1])
+                if b + n < Z:
+                    m = max(m, flag[x, y, b + n])
+                mz[x, y, c] = m
+    my = np.empty((X, CY, CZ), np.uint8)
+    for x in numba.prange(X):
+        for c in range(CY):
+            for z in range(CZ):
+                my[x, c, z] = 0
+            for v in range(max(c * n - 1, 0), min(c * n + n + 1, Y)):
+                for z in range(CZ):
+                    if mz[x, v, z] > my[x, c, z]:
+                        my[x, c, z] = mz[x, v, z]
+    out = np.zeros((CX, CY, CZ), np.uint8)
+    for c in numba.prange(CX):
+        for v in range(max(c * n - 1, 0), min(c * n + n + 1, X)):
+            for y in range(CY):
+                for z in range(CZ):
+                    if my[v, y, z] > out[c, y, z]:
+                        out[c, y, z] = my[v, y, z]
     return out
 
 
 def _kinds(flag: np.ndarray, cell: int, res: int) -> tuple[np.ndarray, np.ndarray]:
     """Cell and block kinds from voxel flags uint8 [X, Y, Z] (0 unobserved, 1 observed, 2 band): int8
     [X/cell, Y/cell, Z/cell] and [X/res, Y/res, Z/res], 0 a surface band within reach of a trilinear read, 1
-    observed free space only, 2 nothing observed. The one-voxel reach is a separable dilation (one axis at a time);
-    a block's reach is the union of its cells' reaches, so its kind is the best of its cells'."""
-    m = _reach_max(np.ascontiguousarray(flag), cell)  # [X, Y, Z/cell]
-    m = _reach_max(np.ascontiguousarray(m.transpose(0, 2, 1)), cell)  # [X, Z/cell, Y/cell]
-    m = _reach_max(np.ascontiguousarray(m.transpose(2, 1, 0)), cell)  # [Y/cell, Z/cell, X/cell]
-    m = m.transpose(2, 0, 1)  # [X/cell, Y/cell, Z/cell]
+    observed free space only, 2 nothing observed. The one-voxel reach is a separable dilation
+    (:func:`_cell_reach`); a block's reach is the union of its cells' reaches, so its kind is the best of its
+    cells'."""
+    m = _cell_reach(np.ascontiguousarray(flag), cell)
     k = res // cell
     b = m.reshape(m.shape[0] // k, k, m.shape[1] // k, k, m.shape[2] // k, k).max(axis=(1, 3, 5))
     return (2 - m).astype(np.int8), (2 - b).astype(np.int8)

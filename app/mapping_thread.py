@@ -34,7 +34,7 @@ from opengs_fusion.mapping.pose_log import RowLog
 
 log = logging.getLogger(__name__)
 
-STATES = ("starting", "running", "paused", "done", "error", "stopped")
+STATES = ("starting", "running", "waiting", "paused", "done", "error", "stopped")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +42,12 @@ class MappingStatus:
     """A copy of the controller's progress.
 
     Attributes:
-        state: one of ``STATES``.
+        state: one of ``STATES``; "waiting": running on a live source that has sent no frame for
+            ``idle_after_s`` (the stream paused or ended without closing).
         generation: increases on every (re)start; a new generation has a new, empty map.
         frames_done: frames stepped in this generation. total: frames the source will yield.
-        fps: mapping frames per second over the last ``fps_window`` frames (step time only, pauses excluded).
+        fps: mapping frames per second over the last ``fps_window`` frames (step time only, pauses excluded);
+            0 while "waiting" (the last window's rate would say the stream is still coming).
         mean_fps: frames_done / total step time of this generation.
         keyframes, gaussians, semantic_voxels: map counts (``HybridMap.stats()``).
         rss_mb: resident memory of this process, MiB.
@@ -102,6 +104,8 @@ class MappingController:
             server starts).
         skip_frames: frames of each generation's source not stepped (a map resumed after that many frames of
             the same source; 0 = none). Ignored for a live source.
+        idle_after_s: a running live source with no frame for this long reports "waiting" (assumption: 2 s,
+            about 60 frames of a 30 Hz camera).
     """
 
     def __init__(
@@ -115,6 +119,7 @@ class MappingController:
         refine_at_end: bool = True,
         first_source: FrameSource | None = None,
         skip_frames: int = 0,
+        idle_after_s: float = 2.0,
     ) -> None:
         if max_frames is not None and max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {max_frames}")
@@ -122,6 +127,8 @@ class MappingController:
         self._make_mapper = make_mapper
         self._first_source = first_source
         self.skip_frames = max(0, int(skip_frames))
+        self.idle_after_s = float(idle_after_s)
+        self._last_frame_t = time.monotonic()  # a frame was last recorded (or the generation began)
         self._live: FrameSource | None = None  # the current generation's source when it is live
         self.max_frames = max_frames
         self.refine_at_end = refine_at_end
@@ -258,6 +265,8 @@ class MappingController:
             busy, err, info = self._busy_s, self._error, self._last_info
             if self._live is not None:  # frames done + waiting; grows with the stream
                 total = done + int(getattr(self._live.counters(), "queued", 0))
+                if state == "running" and time.monotonic() - self._last_frame_t > self.idle_after_s:
+                    state, times = "waiting", []
         st = m.map.stats() if m is not None else {}
         fps = len(times) / sum(times) if times and sum(times) > 0 else 0.0
         return MappingStatus(
@@ -317,6 +326,7 @@ class MappingController:
             self._lost.clear()
             self._camera = None
             self._last_info = None
+            self._last_frame_t = time.monotonic()
             self._error = ""
             self._state = "paused" if self._paused else "running"
 
@@ -446,6 +456,7 @@ class MappingController:
             if mapper is not self._mapper:  # restarted meanwhile
                 return False
             self._frames_done += 1
+            self._last_frame_t = time.monotonic()
             self._busy_s += dt
             self._times.append(dt)
             self._last_info = info

@@ -326,6 +326,7 @@ class QueryPanel:
     def _done(self, req: QueryRequest, result: QueryResult | None, err: str) -> None:
         self.run_btn.disabled = False
         self.cancel_btn.disabled = True
+        self.stage_md.content = ""  # the stage line is live progress: the status line now holds the outcome
         try:
             self._show_result(req, result, err)
         except Exception as e:  # the form is already given back; say what went wrong
@@ -357,8 +358,9 @@ class QueryPanel:
         self.on_result(result)
 
     def clear(self) -> None:
-        """Remove the heatmap (a new map)."""
+        """Remove the heatmap and the last query's stage line (a new map)."""
         self.server.scene.remove_by_name("/heatmap")
+        self.stage_md.content = ""
         self._heat = None
 
     def discard(self, reason: str) -> None:

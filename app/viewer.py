@@ -398,7 +398,8 @@ class ViewerApp:
         if self.errors:
             err += f"  \n**last app error:** {escape_markdown(self.errors[-1], 500)}"
         self.stats_md.content = (
-            f"**{escape_markdown(st.state)}** frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
+            f"**{escape_markdown(st.state)}**{' for frames' if st.state == 'waiting' else ''} "
+            f"frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
             f"{tracking_line(st)}{ingest_line(live, self.ingest_latency_ms)}"
             f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"

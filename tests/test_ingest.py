@@ -53,7 +53,7 @@ class Live:
         end = time.monotonic() + timeout
         while self.queue.counters().integrated < n:
             assert time.monotonic() < end, f"integrated {self.queue.counters()} < {n}"
-            assert self.controller.status().state in ("running", "paused"), self.controller.status().error
+            assert self.controller.status().state in ("running", "waiting", "paused"), self.controller.status().error
             time.sleep(0.05)
 
 
@@ -167,6 +167,25 @@ def test_client_frames_reach_the_map(live: Live, frames: list[Frame]) -> None:
     assert live.server.url.startswith("ws://127.0.0.1:") and live.server.url.endswith("/ingest")
 
 
+def test_idle_stream_reports_waiting_with_no_rate_then_running_again(frames: list[Frame]) -> None:
+    """A live source that stops sending (without closing) is "waiting" with 0 FPS, not "running" at the last
+    window's rate; the next frame makes it "running" again."""
+    queue = FrameQueue(QueueConfig(capacity=16, hurry_backlog=None, interleave=False))
+    ctl = MappingController(lambda: queue, lambda: Mapper(fast_config()), first_source=queue,
+                            idle_after_s=0.3).start()
+    try:
+        for f in frames[:3]:
+            queue.put(f)
+        st = ctl.wait_for(lambda s: s.frames_done == 3, 120)
+        st = ctl.wait_for(lambda s: s.state == "waiting", 10)
+        assert st.fps == 0.0 and st.mean_fps > 0 and st.frames_done == 3
+        queue.put(frames[3])
+        st = ctl.wait_for(lambda s: s.frames_done == 4, 60)  # polled every 20 ms: seen well within 0.3 s
+        assert st.state == "running" and st.fps > 0
+    finally:
+        ctl.stop()
+
+
 def test_wrong_token_refused_and_not_logged(live: Live, frames: list[Frame], caplog) -> None:
     caplog.set_level(logging.DEBUG)
     wrong = "not-the-token-b7c2"
@@ -197,7 +216,7 @@ def test_corrupt_png_and_size_mismatch_are_refused_and_mapping_goes_on(live: Liv
         c.send(frames[3])  # the same connection goes on
     live.wait_integrated(2)
     c_ = live.queue.counters()
-    assert c_.rejected == 2 and c_.received == 2 and live.controller.status().state == "running"
+    assert c_.rejected == 2 and c_.received == 2 and live.controller.status().state in ("running", "waiting")
 
 
 def test_client_gone_mid_message_keeps_what_it_sent(live: Live, frames: list[Frame], caplog) -> None:

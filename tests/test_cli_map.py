@@ -122,3 +122,25 @@ def test_a_run_in_which_every_frame_is_skipped_fails_saying_so(tmp_path: Path, c
     assert run.returncode == 2
     for i in range(2):
         assert run.stderr.count(f"skipping frame {i}:") == 1, run.stderr
+
+
+def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, capsys) -> None:
+    """Every frame lost (all-zero depth, tracked poses): Open3D writes no file for an empty mesh, so ``mesh.ply`` is
+    left out with a warning naming it, and the checkpoint, trajectory and summary (with the lost frames) are saved."""
+    from PIL import Image
+
+    room = tmp_path / "seq"
+    room.mkdir()
+    for i in range(3):
+        Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(room / f"frame-{i:06d}.color.png")
+        Image.fromarray(np.zeros((120, 160), np.uint16)).save(room / f"frame-{i:06d}.depth.png")
+    out = tmp_path / "run"
+    assert main(["map", "--data", str(room), "--format", "7scenes", "--out", str(out), "--no-progress",
+                 "--poses", "track"]) == 0
+    err = capsys.readouterr().err
+    assert f"{out / 'mesh.ply'}: not written: the map has no TSDF surface" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["lost_frames"] == 3 and summary["mesh_triangles"] == 0 and summary["lost_reasons"] == {"no depth": 3}
+    assert not (out / "mesh.ply").exists() and (out / "map.ckpt").is_file()
+    lines = (out / "trajectory.txt").read_text().splitlines()
+    assert lines and all(line.startswith("#") for line in lines)  # the header only: lost frames are left out

@@ -74,10 +74,11 @@ def draw_mesh(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | 
 
 
 def write_thumbnail(mesh_path: Path, png_path: Path, size: tuple[int, int] = (320, 240)) -> Path:
-    """Draw the mesh file (PLY, read with open3d) to ``png_path``."""
+    """Draw the mesh file (PLY, read with open3d) to ``png_path``; a missing file (a map with no surface, for which
+    ``map`` writes no mesh) draws an empty picture."""
     import open3d as o3d
 
-    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path)) if Path(mesh_path).is_file() else o3d.geometry.TriangleMesh()
     if len(mesh.triangles) > MAX_TRIANGLES:  # merge vertices on a coarser grid: fewer triangles, no holes
         extent = float(np.max(mesh.get_max_bound() - mesh.get_min_bound()))
         mesh = mesh.simplify_vertex_clustering(voxel_size=extent / 160)

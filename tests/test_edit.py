@@ -190,6 +190,8 @@ def test_registry_resolution_and_no_change_on_errors():
     ("the chair", ("chair", "chair", False)),
     ("the office chair", ("office chair", "office chair", False)),
     ("the shelves", ("shelves", "shelf", True)),
+    ("the bins next to the sofa", ("bins next to sofa", "bin next to sofa", True)),
+    ("the chair by the tables", ("chair by tables", "chair by table", False)),
     ("object 3", None),
     ("the", None),
 ])

@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from opengs_fusion.edit.operations import EditError, EditOp
 from opengs_fusion.query.engine import QueryResult
 from opengs_fusion.query.objects import QueryObject
+from opengs_fusion.query.relations import parse_relation
 
 #: text -> what a query found: a QueryResult (its ``reason`` is quoted when it found nothing) or its objects.
 Finder = Callable[[str], "QueryResult | Sequence[QueryObject]"]
@@ -203,7 +204,8 @@ def target_query(text: str) -> tuple[str, str, bool] | None:
     phrase ("object 3") or a phrase without content words.
 
     "the bins" -> ("bins", "bin", True); "the office chair" -> ("office chair", "office chair", False);
-    "all chairs" -> ("chairs", "chair", True).
+    "all chairs" -> ("chairs", "chair", True); with a spatial relation (``query.relations``) the target's noun
+    decides the number: "the bins next to the sofa" -> ("bins next to sofa", "bin next to sofa", True).
     """
     t = text.strip().lower()
     if _ID_RE.match(t):
@@ -212,8 +214,15 @@ def target_query(text: str) -> tuple[str, str, bool] | None:
     content = [w for w in words if w not in _ARTICLES and w not in _PLURAL_QUANT]
     if not content:
         return None
-    plural = any(w in _PLURAL_QUANT for w in words) or singular(content[-1]) != content[-1]
-    return " ".join(content), " ".join(normalize_name(" ".join(content))), plural
+    said = " ".join(content)
+    rel = parse_relation(said)
+    head = _words(rel.target) if rel is not None else content
+    plural = any(w in _PLURAL_QUANT for w in words) or singular(head[-1]) != head[-1]
+    if rel is not None:
+        query = f"{' '.join(normalize_name(rel.target))} {rel.word} {' '.join(normalize_name(rel.anchor))}"
+    else:
+        query = " ".join(normalize_name(said))
+    return said, query, plural
 
 
 @dataclasses.dataclass

@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from opengs_fusion.map.snapshot import MapSnapshot
 from opengs_fusion.query.adaptive import (
@@ -37,7 +38,8 @@ from opengs_fusion.query.instances import (
 )
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
-from opengs_fusion.query.phrase import encoder_phrase, head_noun
+from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
+from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds
 from opengs_fusion.query.relevance import REASON_JUDGE, REASON_NONE, RelevanceConfig, floor_for, relevance_reason
 from opengs_fusion.query.similarity import (
     cosine_similarity,
@@ -77,6 +79,7 @@ class QueryConfig:
             whose Gaussians a wall / floor / ceiling negative explains better is that surface; what lies on it is
             split off (``query.contrast``).
         instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
+        relations: spatial relations in the phrase ("pictures on the wall"; ``query.relations``), every mode.
     """
 
     fixed_threshold: float = 0.6
@@ -87,6 +90,7 @@ class QueryConfig:
     relevance: RelevanceConfig = dataclasses.field(default_factory=RelevanceConfig)
     contrast: ContrastConfig = dataclasses.field(default_factory=ContrastConfig)
     instances: InstanceConfig = dataclasses.field(default_factory=InstanceConfig)
+    relations: RelationConfig = dataclasses.field(default_factory=RelationConfig)
 
 
 @dataclasses.dataclass
@@ -277,7 +281,9 @@ class QueryEngine:
 
         Args:
             snapshot: the map.
-            text: the query ("trash bin").
+            text: the query ("trash bin"; with a spatial relation, "pictures on the wall", the target and the
+                anchor are queried on their own and the target's objects in the relation are returned, see
+                ``query.relations``).
             mode: "adaptive" (paper AT-MLLM), "fixed" (threshold, default ``config.fixed_threshold``) or "topk"
                 (the k Gaussians with the highest similarity, default ``config.topk``).
             threshold: overrides the fixed threshold (mode "fixed").
@@ -291,6 +297,9 @@ class QueryEngine:
         """
         t_start = time.perf_counter()
         text = self._checked_text(snapshot, text, mode)
+        rel = parse_relation(text) if self.config.relations.enabled else None
+        if rel is not None:
+            return self._relational(snapshot, text, rel, mode, threshold, k, on_progress, cancel)
         timings: dict[str, float] = {}
         with _stopwatch(timings, "encode_ms"):
             q = self._encode(encoder_phrase(text))
@@ -332,6 +341,41 @@ class QueryEngine:
             snapshot_version=snapshot.version,
             reason="" if objects else (reason or REASON_NONE),
         )
+
+    def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
+                    k: int | None, on_progress: Callable[[QueryProgress], None] | None,
+                    cancel: threading.Event | Callable[[], bool] | None) -> QueryResult:
+        """A phrase with a spatial relation (``query.relations``): the target's objects (a query of their own, in
+        ``mode``) that are in the relation with some object of the anchor (a fixed-threshold query of its core,
+        ``RelationConfig.anchor_threshold``); labelled with the whole phrase."""
+        t_start = time.perf_counter()
+        args = (mode, threshold, k, on_progress, cancel)
+        target = self.query(snapshot, rel.target, *args)
+        timings = {f"target_{name}": v for name, v in target.timings.items()}
+        calls, fallbacks = target.judge_calls, target.judge_fallbacks
+        objects: list[QueryObject] = []
+        reason = target.reason
+        if target.objects:
+            at = self.config.relations.anchor_threshold
+            anchor = (self.query(snapshot, rel.anchor, *args) if at is None
+                      else self.query(snapshot, rel.anchor, "fixed", at, None, on_progress, cancel))
+            timings.update({f"anchor_{name}": v for name, v in anchor.timings.items()})
+            calls, fallbacks = calls + anchor.judge_calls, fallbacks + anchor.judge_fallbacks
+            if not anchor.objects:
+                reason = f"no {rel.anchor} found ({anchor.reason or REASON_NONE})"
+            else:
+                means = snapshot.gaussians.means
+                tree = cKDTree(np.concatenate([means[o.gaussian_index] for o in anchor.objects]).astype(np.float64))
+                objects = [dataclasses.replace(o, query=text) for o in target.objects
+                           if relation_holds(means[o.gaussian_index], tree, rel.kind, self.config.relations)]
+                limit = self.config.relations.touch_m if rel.kind == "touching" else self.config.relations.near_m
+                reason = "" if objects else (
+                    f"{len(target.objects)} {rel.target} found, none within {limit:.2f} m of any "
+                    f"{strip_determiners(rel.anchor)} ({len(anchor.objects)} found)")
+        timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+        return QueryResult(text, mode, objects, target.similarity, target.gaussian_similarity, timings,
+                           judge_calls=calls, judge_fallbacks=fallbacks, snapshot_version=snapshot.version,
+                           reason=reason if not objects else "")
 
     def _checked_text(self, snapshot: MapSnapshot, text: str, mode: str) -> str:
         """The stripped query text, after checking the text, the mode and that the map can be queried."""

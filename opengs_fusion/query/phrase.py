@@ -61,13 +61,19 @@ def singular(word: str) -> str:
     return s if isinstance(s, str) and s else word
 
 
+def strip_determiners(text: str) -> str:
+    """``text`` without its leading determiners ("the chair" -> "chair"); unchanged when it has only those."""
+    words = text.strip().split()
+    while len(words) > 1 and words[0].lower() in DETERMINERS:
+        words = words[1:]
+    return " ".join(words)
+
+
 def encoder_phrase(text: str) -> str:
     """The phrase the text encoder embeds for a query: lower case, leading determiners dropped, head noun (the
     last word before the first preposition) in the singular. "The bins" -> "bin", "pictures on the wall" ->
     "picture on the wall", "something to sit on" unchanged; a phrase of determiners only is kept as it is."""
-    words = text.strip().lower().split()
-    while len(words) > 1 and words[0] in DETERMINERS:
-        words = words[1:]
+    words = strip_determiners(text.lower()).split()
     end = next((i for i, w in enumerate(words) if i > 0 and w in PREPOSITIONS), len(words))
     if end > 0 and _WORD.fullmatch(words[end - 1]):
         words[end - 1] = singular(words[end - 1])
@@ -75,4 +81,4 @@ def encoder_phrase(text: str) -> str:
 
 
 __all__ = ["DETERMINERS", "KEEP_AS_TYPED", "PREPOSITIONS", "SINGULAR_ENDINGS", "encoder_phrase", "head_noun",
-           "singular"]
+           "singular", "strip_determiners"]

@@ -1,0 +1,101 @@
+"""Spatial relations in a query: "pictures on the wall", "the chair next to the table", "lamp near the sofa".
+
+A text encoder embeds such a phrase as one sentence, so "picture on the wall" lands between "picture" and "wall"
+and its best regions are often the wall itself. The engine instead answers the phrase in three steps
+(:meth:`~opengs_fusion.query.engine.QueryEngine.query`): the *target* ("pictures") is queried on its own (in the
+query's mode), the *anchor* ("the wall") by a fixed-threshold query of its core regions
+(``RelationConfig.anchor_threshold``), and the target's objects are kept when the relation holds with some anchor
+object:
+
+* "touching" (on, against): some Gaussian of the target lies within ``RelationConfig.touch_m`` of one of the
+  anchor's (assumption: 0.10 m, two 5 cm voxels: a picture hangs on the wall's surface, a lamp stands on the
+  table's top);
+* "near" (near, next to, beside, by): within ``RelationConfig.near_m`` (assumption: 1.0 m, within reach).
+
+Only these two kinds are parsed; words such as "under" or "above" need a gravity direction the map does not always
+have, and stay part of the phrase the encoder reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from opengs_fusion.query.phrase import DETERMINERS
+
+RELATION_WORDS: dict[tuple[str, ...], str] = {
+    ("next", "to"): "near",
+    ("close", "to"): "near",
+    ("near",): "near",
+    ("beside",): "near",
+    ("by",): "near",
+    ("on",): "touching",
+    ("against",): "touching",
+}
+"""Relation words (as word tuples, longest first when matched) -> relation kind."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RelationConfig:
+    """Spatial relations in queries.
+
+    Attributes:
+        enabled: parse relations (False: the whole phrase goes to the encoder, as before).
+        touch_m: largest gap between target and anchor Gaussians for "touching", metres (assumption: 0.10).
+        near_m: ... for "near", metres (assumption: 1.0).
+        anchor_threshold: the anchor is found by a fixed-threshold query at this normalised similarity, its
+            core regions (assumption: 0.8; the relation needs where the anchor is, not its instances, and an
+            adaptive query of "wall", a large class, took 3-7 s on the synthetic rooms). None = the query's own
+            mode for the anchor too.
+    """
+
+    enabled: bool = True
+    touch_m: float = 0.10
+    near_m: float = 1.0
+    anchor_threshold: float | None = 0.8
+
+
+@dataclasses.dataclass(frozen=True)
+class Relation:
+    """A parsed relation: ``target`` (typed words before it), ``word`` (as typed, e.g. "next to"), ``kind``
+    ("touching" or "near") and ``anchor`` (typed words after it)."""
+
+    target: str
+    word: str
+    kind: str
+    anchor: str
+
+
+def parse_relation(text: str) -> Relation | None:
+    """The first relation of ``text`` with words on both sides, or None ("something to sit on", "table").
+
+    The anchor must hold a word besides determiners ("the chair on the" is no relation); the target keeps its
+    words as typed.
+    """
+    words = text.strip().split()
+    lower = [w.lower() for w in words]
+    for i in range(1, len(words) - 1):
+        for key in sorted(RELATION_WORDS, key=len, reverse=True):
+            if tuple(lower[i:i + len(key)]) != key:
+                continue
+            anchor = words[i + len(key):]
+            if not [w for w in anchor if w.lower() not in DETERMINERS]:
+                continue
+            return Relation(" ".join(words[:i]), " ".join(words[i:i + len(key)]), RELATION_WORDS[key],
+                            " ".join(anchor))
+    return None
+
+
+def relation_holds(target: np.ndarray, anchor: cKDTree, kind: str, config: RelationConfig) -> bool:
+    """Whether ``target`` (float [P, 3] Gaussian means, world metres) is in relation ``kind`` with the anchor
+    points (a KD-tree over them): the nearest pair is within ``touch_m`` ("touching") or ``near_m`` ("near")."""
+    if target.shape[0] == 0 or anchor.n == 0:
+        return False
+    limit = config.touch_m if kind == "touching" else config.near_m
+    d, _ = anchor.query(np.asarray(target, np.float64), k=1, distance_upper_bound=limit)
+    return bool(np.isfinite(d).any())
+
+
+__all__ = ["RELATION_WORDS", "Relation", "RelationConfig", "parse_relation", "relation_holds"]

@@ -31,3 +31,16 @@ def test_singular_keeps_words_that_are_not_plurals() -> None:
     words = ("bus", "cactus", "lens", "this", "glass", "sofa", "lamp", "vases", "beds", "mice", "couches", "rugs")
     assert [singular(w) for w in words] == ["bus", "cactus", "lens", "this", "glass", "sofa", "lamp", "vase", "bed",
                                             "mouse", "couch", "rug"]
+
+
+def test_a_singular_query_does_not_load_inflect() -> None:
+    """inflect takes about 3 s to import: a word that cannot be a plural ("plant") never loads it; "chairs" does."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from opengs_fusion.query.phrase import encoder_phrase; "
+            "a = encoder_phrase('the potted plant'), 'inflect' in sys.modules; "
+            "b = encoder_phrase('chairs'), 'inflect' in sys.modules; print(a, b)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "('potted plant', False) ('chair', True)"

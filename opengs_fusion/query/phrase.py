@@ -52,10 +52,18 @@ KEEP_AS_TYPED: frozenset[str] = frozenset(
 """Nouns ending in s that are singular, or have no singular a person would type (assumption)."""
 
 
+PLURAL_ENDINGS: tuple[str, ...] = ("s", "men", "mice", "lice", "geese", "feet", "teeth", "children", "people", "oxen",
+                                   "i", "ae", "ia", "ta", "na")
+"""Only words with one of these endings can be English plurals (regular ones end in s; the rest are the irregular
+and Latin or Greek forms); others are left as typed without asking inflect, whose import (about 3 s: it is
+instrumented by typeguard) a query such as "plant" then never pays."""
+
+
 def singular(word: str) -> str:
     """The singular of an English noun ("bins" -> "bin", "shelves" -> "shelf", "mice" -> "mouse"); the word
-    itself when it is not a plural (inflect's rules, with :data:`SINGULAR_ENDINGS` and :data:`KEEP_AS_TYPED`)."""
-    if word in KEEP_AS_TYPED or word.endswith(SINGULAR_ENDINGS):
+    itself when it is not a plural (inflect's rules, with :data:`SINGULAR_ENDINGS` and :data:`KEEP_AS_TYPED`;
+    words without a :data:`PLURAL_ENDINGS` ending are not looked up)."""
+    if word in KEEP_AS_TYPED or word.endswith(SINGULAR_ENDINGS) or not word.endswith(PLURAL_ENDINGS):
         return word
     s = _inflect().singular_noun(word)
     return s if isinstance(s, str) and s else word
@@ -80,5 +88,5 @@ def encoder_phrase(text: str) -> str:
     return " ".join(words) if words else text.strip()
 
 
-__all__ = ["DETERMINERS", "KEEP_AS_TYPED", "PREPOSITIONS", "SINGULAR_ENDINGS", "encoder_phrase", "head_noun",
+__all__ = ["DETERMINERS", "KEEP_AS_TYPED", "PLURAL_ENDINGS", "PREPOSITIONS", "SINGULAR_ENDINGS", "encoder_phrase", "head_noun",
            "singular", "strip_determiners"]

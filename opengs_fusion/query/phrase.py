@@ -88,5 +88,5 @@ def encoder_phrase(text: str) -> str:
     return " ".join(words) if words else text.strip()
 
 
-__all__ = ["DETERMINERS", "KEEP_AS_TYPED", "PLURAL_ENDINGS", "PREPOSITIONS", "SINGULAR_ENDINGS", "encoder_phrase", "head_noun",
-           "singular", "strip_determiners"]
+__all__ = ["DETERMINERS", "KEEP_AS_TYPED", "PLURAL_ENDINGS", "PREPOSITIONS", "SINGULAR_ENDINGS", "encoder_phrase",
+           "head_noun", "singular", "strip_determiners"]

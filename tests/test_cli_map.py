@@ -124,7 +124,7 @@ def test_a_run_in_which_every_frame_is_skipped_fails_saying_so(tmp_path: Path, c
         assert run.stderr.count(f"skipping frame {i}:") == 1, run.stderr
 
 
-def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, capsys) -> None:
+def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, caplog) -> None:
     """Every frame lost (all-zero depth, tracked poses): Open3D writes no file for an empty mesh, so ``mesh.ply`` is
     left out with a warning naming it, and the checkpoint, trajectory and summary (with the lost frames) are saved."""
     from PIL import Image
@@ -137,8 +137,7 @@ def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, cap
     out = tmp_path / "run"
     assert main(["map", "--data", str(room), "--format", "7scenes", "--out", str(out), "--no-progress",
                  "--poses", "track"]) == 0
-    err = capsys.readouterr().err
-    assert f"{out / 'mesh.ply'}: not written: the map has no TSDF surface" in err
+    assert f"{out / 'mesh.ply'}: not written: the map has no TSDF surface" in caplog.text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["lost_frames"] == 3 and summary["mesh_triangles"] == 0 and summary["lost_reasons"] == {"no depth": 3}
     assert not (out / "mesh.ply").exists() and (out / "map.ckpt").is_file()

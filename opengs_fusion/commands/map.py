@@ -289,8 +289,8 @@ def save_outputs(args: argparse.Namespace, mapper: Mapper, source: FrameSource, 
         with atomic_path(out / "mesh.ply") as tmp:
             o3d.io.write_triangle_mesh(str(tmp), mesh)
     else:  # Open3D writes no file for an empty mesh; the rest (checkpoint, trajectory, summary) is still saved
-        print(f"{out / 'mesh.ply'}: not written: the map has no TSDF surface ({mapper.map.tsdf.frames_integrated} "
-              f"frames integrated, {mapper.lost_frames} lost)", file=sys.stderr, flush=True)
+        log.warning("%s: not written: the map has no TSDF surface (%d frames integrated, %d lost)",
+                    out / "mesh.ply", mapper.map.tsdf.frames_integrated, mapper.lost_frames)
     semantics_info = {"kind": args.semantics, "clip_dir": args.clip_dir, "sam_dir": args.sam_dir,
                       "dim": mapper.map.semantics.dim}
     save_checkpoint(out / "map.ckpt", mapper.map, mapper_config=mapper.config, mapper_state=mapper.state(),

@@ -85,9 +85,9 @@ class TrackerConfig:
             singular or diverge on the synthetic room within two frames).
         relative_change: a pyramid level stops early once an iteration changes both the inlier fitness and the
             inlier RMSE by less than this fraction (Open3D's ``OdometryConvergenceCriteria`` relative_fitness and
-            relative_rmse; its default 1e-6 runs every iteration). Assumption: 1e-3; on both benchmark sequences
-            (tracker alone, 300 frames) it cut the odometry's time by 25-30 % and moved ATE by less than 0.05 cm,
-            within the run-to-run spread (docs/decisions.md).
+            relative_rmse; its default 1e-6 lets almost every call run all its iterations). Assumption: 1e-3; on
+            both benchmark sequences (tracker alone, 300 frames) it cut the odometry's time by 25-30 % and moved
+            ATE by less than 0.05 cm, within the run-to-run spread (docs/decisions.md).
         frame_iterations: iterations per level of a first registration to the last good *frame* (coarsest first;
             () = off, register to the model only; assumption: (10, 5)). The model view is then ray-cast at that
             estimate and the frame registered to it (``iterations``), which removes the frame-to-frame drift. On

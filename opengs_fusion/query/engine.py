@@ -39,7 +39,7 @@ from opengs_fusion.query.instances import (
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
-from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds
+from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds, relation_limit
 from opengs_fusion.query.relevance import REASON_JUDGE, REASON_NONE, RelevanceConfig, floor_for, relevance_reason
 from opengs_fusion.query.similarity import (
     cosine_similarity,
@@ -368,9 +368,9 @@ class QueryEngine:
                 tree = cKDTree(np.concatenate([means[o.gaussian_index] for o in anchor.objects]).astype(np.float64))
                 objects = [dataclasses.replace(o, query=text) for o in target.objects
                            if relation_holds(means[o.gaussian_index], tree, rel.kind, self.config.relations)]
-                limit = self.config.relations.touch_m if rel.kind == "touching" else self.config.relations.near_m
                 reason = "" if objects else (
-                    f"{len(target.objects)} {rel.target} found, none within {limit:.2f} m of any "
+                    f"{len(target.objects)} {rel.target} found, none within "
+                    f"{relation_limit(rel.kind, self.config.relations):.2f} m of any "
                     f"{strip_determiners(rel.anchor)} ({len(anchor.objects)} found)")
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(text, mode, objects, target.similarity, target.gaussian_similarity, timings,

@@ -88,14 +88,18 @@ def parse_relation(text: str) -> Relation | None:
     return None
 
 
+def relation_limit(kind: str, config: RelationConfig) -> float:
+    """The largest target-anchor gap of relation ``kind``, metres: ``touch_m`` ("touching") or ``near_m``."""
+    return config.touch_m if kind == "touching" else config.near_m
+
+
 def relation_holds(target: np.ndarray, anchor: cKDTree, kind: str, config: RelationConfig) -> bool:
     """Whether ``target`` (float [P, 3] Gaussian means, world metres) is in relation ``kind`` with the anchor
-    points (a KD-tree over them): the nearest pair is within ``touch_m`` ("touching") or ``near_m`` ("near")."""
+    points (a KD-tree over them): the nearest pair is within :func:`relation_limit`."""
     if target.shape[0] == 0 or anchor.n == 0:
         return False
-    limit = config.touch_m if kind == "touching" else config.near_m
-    d, _ = anchor.query(np.asarray(target, np.float64), k=1, distance_upper_bound=limit)
+    d, _ = anchor.query(np.asarray(target, np.float64), k=1, distance_upper_bound=relation_limit(kind, config))
     return bool(np.isfinite(d).any())
 
 
-__all__ = ["RELATION_WORDS", "Relation", "RelationConfig", "parse_relation", "relation_holds"]
+__all__ = ["RELATION_WORDS", "Relation", "RelationConfig", "parse_relation", "relation_holds", "relation_limit"]

@@ -83,9 +83,12 @@ class MiniLMTextEncoder:
             raise ValueError(f"prompt must contain '{{}}', got {prompt!r}")
         self.prompt = prompt
         self._model = load_minilm(model_path)
-        get_dim = (getattr(self._model, "get_embedding_dimension", None)
-                   or getattr(self._model, "get_sentence_embedding_dimension", None))
-        self.dim = int((get_dim() if get_dim else self._model.dim) or MINILM_DIM)
+        if isinstance(self._model, BertSentenceEncoder):
+            self.dim = self._model.dim
+        else:
+            get_dim = (getattr(self._model, "get_embedding_dimension", None)
+                       or self._model.get_sentence_embedding_dimension)
+            self.dim = int(get_dim() or MINILM_DIM)
         self._lock = threading.Lock()
 
     def encode_text(self, texts: list[str]) -> np.ndarray:

@@ -362,7 +362,7 @@ class QueryEngine:
             timings.update({f"anchor_{name}": v for name, v in anchor.timings.items()})
             calls, fallbacks = calls + anchor.judge_calls, fallbacks + anchor.judge_fallbacks
             if not anchor.objects:
-                reason = f"no {rel.anchor} found ({anchor.reason or REASON_NONE})"
+                reason = f"no {strip_determiners(rel.anchor)} found ({anchor.reason or REASON_NONE})"
             else:
                 means = snapshot.gaussians.means
                 tree = cKDTree(np.concatenate([means[o.gaussian_index] for o in anchor.objects]).astype(np.float64))

@@ -20,7 +20,7 @@ from mllm_server import MLLMServer, Scripted
 from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot, SemanticArrays
 from opengs_fusion.map.voxels import voxel_ids
 from opengs_fusion.query import AdaptiveConfig, QueryCancelled, QueryConfig, QueryEngine, QueryProgress
-from opengs_fusion.query.clustering import dbscan_clusters
+from opengs_fusion.query.clustering import dbscan_clusters, dbscan_labels
 from opengs_fusion.query.judges import (
     JudgeContext,
     JudgeDecision,
@@ -328,3 +328,21 @@ def test_abstentions_do_not_drag_the_threshold_to_the_window_floor(query_room) -
     old = QueryConfig(adaptive=AdaptiveConfig(iterations=3, seed_floor=None, ignore_abstentions=False))
     drift = QueryEngine(FakeTextEncoder(), AbstainingJudge(), old).query(snap, "bin")
     assert all(o.threshold == pytest.approx(0.3) for o in drift.objects)  # the floor of the refined windows
+
+
+def test_dbscan_labels_are_scikit_learns() -> None:
+    """The k-d tree DBSCAN gives scikit-learn's labels exactly: cluster numbers, noise, and which cluster a border
+    point between two clusters joins."""
+    from sklearn.cluster import DBSCAN
+
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        n = int(rng.integers(1, 2500))
+        centres = rng.random((int(rng.integers(1, 8)), 3)) * 2
+        pts = centres[rng.integers(len(centres), size=n)] + rng.normal(scale=rng.uniform(0.02, 0.2), size=(n, 3))
+        eps, min_samples = float(rng.uniform(0.02, 0.2)), int(rng.integers(1, 15))
+        ref = DBSCAN(eps=eps, min_samples=min_samples, algorithm="kd_tree").fit(pts).labels_
+        assert np.array_equal(dbscan_labels(pts, eps, min_samples), ref)
+    assert dbscan_labels(np.zeros((0, 3)), 0.1, 3).shape == (0,)
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [5.0, 0, 0]])  # one core, two borders, one noise
+    assert dbscan_labels(line, 0.15, 3).tolist() == [0, 0, 0, -1]

@@ -1,9 +1,15 @@
-"""Density clustering of selected Gaussians (paper Sec. III-D, Stage 1) and seed-guided cleaning."""
+"""Density clustering of selected Gaussians (paper Sec. III-D, Stage 1) and seed-guided cleaning.
+
+DBSCAN on a SciPy k-d tree and connected components, labelled as scikit-learn's ``DBSCAN`` labels them (its
+import took 1.4 s of every query process): clusters are numbered in the order of their lowest-index core point,
+and a border point within reach of several clusters joins the lowest-numbered one (the first to reach it when
+scikit-learn expands clusters in index order). tests/test_query_adaptive.py checks the labels against
+scikit-learn's.
+"""
 
 from __future__ import annotations
 
 import numpy as np
-from sklearn.cluster import DBSCAN
 
 
 def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
@@ -21,7 +27,34 @@ def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarra
         return np.zeros(0, dtype=np.int64)
     if eps <= 0 or min_samples < 1:
         raise ValueError(f"DBSCAN needs eps > 0 and min_samples >= 1, got eps={eps}, min_samples={min_samples}")
-    return DBSCAN(eps=eps, min_samples=min_samples, algorithm="kd_tree").fit(pts).labels_.astype(np.int64)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = pts.shape[0]
+    pairs = cKDTree(pts).query_pairs(eps, output_type="ndarray")  # [E, 2], i < j, distance <= eps
+    i, j = pairs[:, 0], pairs[:, 1]
+    core = np.bincount(np.concatenate([i, j]), minlength=n) + 1 >= min_samples  # the point counts itself
+    both = core[i] & core[j]
+    graph = coo_matrix((np.ones(int(both.sum()), np.int8), (i[both], j[both])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    labels = np.full(n, -1, np.int64)
+    core_idx = np.flatnonzero(core)
+    # number the clusters by their lowest-index core point
+    _, first = np.unique(comp[core_idx], return_index=True)
+    order = np.empty(comp.max() + 1, np.int64)
+    order[comp[core_idx[np.sort(first)]]] = np.arange(first.size)
+    labels[core_idx] = order[comp[core_idx]]
+    # border points: the lowest cluster number among their core neighbours
+    src = np.concatenate([i, j])
+    dst = np.concatenate([j, i])
+    edge = core[src] & ~core[dst]
+    if edge.any():
+        border = np.full(n, np.iinfo(np.int64).max, np.int64)
+        np.minimum.at(border, dst[edge], labels[src[edge]])
+        hit = border != np.iinfo(np.int64).max
+        labels[hit] = border[hit]
+    return labels
 
 
 def dbscan_clusters(points: np.ndarray, eps: float, min_samples: int) -> list[np.ndarray]:

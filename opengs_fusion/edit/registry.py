@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from opengs_fusion.edit.operations import EditError, EditOp
 from opengs_fusion.query.engine import QueryResult
 from opengs_fusion.query.objects import QueryObject
+from opengs_fusion.query.phrase import singular
 from opengs_fusion.query.relations import parse_relation
 
 #: text -> what a query found: a QueryResult (its ``reason`` is quoted when it found nothing) or its objects.
@@ -37,27 +38,7 @@ Finder = Callable[[str], "QueryResult | Sequence[QueryObject]"]
 
 _ARTICLES = {"the", "a", "an", "this", "that", "my", "our"}
 _PLURAL_QUANT = {"all", "every", "each", "both", "these", "those"}
-_IRREGULAR = {
-    "people": "person", "children": "child", "mice": "mouse", "feet": "foot", "teeth": "tooth",
-    "leaves": "leaf", "shelves": "shelf", "knives": "knife", "wives": "wife", "lives": "life", "halves": "half",
-    "glasses": "glass", "boxes": "box", "couches": "couch", "benches": "bench", "cacti": "cactus",
-    "series": "series", "species": "species",
-}  # fmt: skip
 _ID_RE = re.compile(r"^(?:object|obj|id|#)\s*#?\s*(\d+)$")
-
-
-def singular(word: str) -> str:
-    """English singular of one lowercase word (rules + a few irregulars; unchanged if already singular)."""
-    w = word.lower()
-    if w in _IRREGULAR:
-        return _IRREGULAR[w]
-    if len(w) > 3 and w.endswith("ies"):
-        return w[:-3] + "y"
-    if len(w) > 3 and re.search(r"(ches|shes|sses|xes|zes)$", w):
-        return w[:-2]
-    if len(w) > 2 and w.endswith("s") and not re.search(r"(ss|us|is)$", w):
-        return w[:-1]
-    return w
 
 
 def confidence_of(obj: QueryObject) -> float:

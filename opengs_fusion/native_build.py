@@ -158,3 +158,25 @@ class JitExtension:
             tmp.write_bytes(data)
             os.replace(tmp, target)
         return dst
+
+
+def prebuild() -> dict[str, str]:
+    """Build (or find in the cache) every JIT extension of the project now, so that no first render or first query
+    waits for a compiler; the install recipe runs it. Returns {label: "ok" | the reason it failed} (a failure is
+    not fatal: each caller falls back to its pure-torch path)."""
+    from opengs_fusion.query import native
+    from opengs_fusion.render import cpp_backend
+
+    status = {}
+    for ext in (cpp_backend.EXTENSION, native.EXTENSION):
+        try:
+            ext.load()
+            status[ext.label] = "ok"
+        except RuntimeError as e:
+            status[ext.label] = str(e)
+    return status
+
+
+if __name__ == "__main__":
+    for label, state in prebuild().items():
+        print(f"{label}: {state}")

@@ -22,3 +22,6 @@ else
   "$PY" -m pip install -q -e .
 fi
 "$PY" -c "import torch, open3d, opengs_fusion; print('installed: torch', torch.__version__, '| open3d', open3d.__version__)"
+# the C++ rasteriser and the native similarity are compiled once here (about a minute each on 2 cores, then
+# cached), not at the first render or the first query; a failed build only means the pure-torch fallback
+"$PY" -m opengs_fusion.native_build || true

@@ -67,7 +67,7 @@ def map_tracked(frames: list[Frame], config: MapperConfig) -> dict:
         ms.append(info.tracking.ms)
     elapsed = time.perf_counter() - t0
     gt = {f.timestamp: f.T_wc for f in frames}
-    est = Trajectory.from_lists(mapper.trajectory.timestamps(), mapper.trajectory.poses())
+    est = Trajectory.from_lists(*mapper.trajectory_estimate())
     ref = Trajectory.from_lists(list(est.timestamps), [gt[t] for t in est.timestamps])
     e = evaluate(est, ref)
     return {

@@ -281,7 +281,7 @@ def ate_figures(scene: SceneSpec, mapper: Mapper) -> dict[str, Any]:
         ref = [(f.timestamp, f.T_wc) for f in gt if f.T_wc is not None]
         if not ref:
             return {"ate_rmse_cm": None, "ate_note": "the dataset has no ground-truth poses"}
-        est = Trajectory.from_lists(mapper.trajectory.timestamps(), mapper.trajectory.poses())
+        est = Trajectory.from_lists(*mapper.trajectory_estimate())
         e = evaluate(est, Trajectory.from_lists([t for t, _ in ref], [T for _, T in ref]))
     except (DatasetError, ValueError, ImportError) as e:
         return {"ate_rmse_cm": None, "ate_note": str(e).splitlines()[0][:200]}

@@ -264,11 +264,12 @@ def progress_fields(mapper: Mapper, info: StepInfo) -> dict[str, object]:
 
 
 def write_trajectory(mapper: Mapper, path: Path) -> Path:
-    """The mapped frames' camera-to-world poses (dataset or tracked; lost frames left out) as a TUM file."""
+    """The mapped frames' camera-to-world poses (dataset or tracked, with the keyframe-pose refinement's
+    corrections: ``Mapper.trajectory_estimate``; lost frames left out) as a TUM file."""
     from opengs_fusion.io.atomic import atomic_path
     from opengs_fusion.tracking.trajectory import Trajectory, write_tum
 
-    traj = Trajectory.from_lists(mapper.trajectory.timestamps(), mapper.trajectory.poses())
+    traj = Trajectory.from_lists(*mapper.trajectory_estimate())
     with atomic_path(path) as tmp:
         write_tum(tmp, traj)
     return path

@@ -21,6 +21,7 @@ optimisation iteration are pure functions of tensors), so it can never wait on a
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -91,6 +92,11 @@ class HybridMap:
         with self.mutate():
             self.keyframes.append(info)
             return len(self.keyframes) - 1
+
+    def set_keyframe_pose(self, k: int, T_wc: np.ndarray) -> None:
+        """Replace keyframe k's camera-to-world pose (float64 [4, 4]; the mapper's keyframe-pose refinement)."""
+        with self.mutate():
+            self.keyframes[k] = dataclasses.replace(self.keyframes[k], T_wc=np.asarray(T_wc, np.float64).copy())
 
     def fuse_semantics(self, vox: np.ndarray, embeddings: np.ndarray, confidences: np.ndarray) -> int:
         """Eq. (4) for many (voxel, embedding, confidence) triples; returns new semantic voxels."""

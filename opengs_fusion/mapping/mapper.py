@@ -34,6 +34,7 @@ from opengs_fusion.mapping.densify import (
     per_voxel_cap,
     snap_to_surface,
 )
+from opengs_fusion.mapping.keyframe_poses import KeyframePoseConfig, KeyframePoses
 from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.mapping.pose_log import PoseLog
 from opengs_fusion.render.api import Camera, RasterSettings
@@ -109,6 +110,8 @@ class MapperConfig:
             pose (``T_wc`` None) is tracked either way. A frame the tracker reports lost is not integrated and adds
             no Gaussians.
         tracker: tracking settings (used when tracking).
+        keyframe_poses: refinement of tracked keyframes' poses during the optimisation
+            (:class:`~opengs_fusion.mapping.keyframe_poses.KeyframePoseConfig`).
         seed: seed of the keyframe sampling (0; determinism, resumable runs).
         device: torch device for the Gaussians ("cpu"; "cuda" where available).
     """
@@ -154,6 +157,7 @@ class MapperConfig:
     refine_iterations: int = 0
     poses: str = "dataset"
     tracker: TrackerConfig = dataclasses.field(default_factory=TrackerConfig)
+    keyframe_poses: KeyframePoseConfig = dataclasses.field(default_factory=KeyframePoseConfig)
     seed: int = 0
     device: str = "cpu"
 
@@ -241,7 +245,9 @@ class Mapper:
         self._targets: dict[tuple[int, int], tuple[Camera, torch.Tensor | np.ndarray, torch.Tensor]] = {}
         self.skipped_iterations = 0  # optimisation iterations skipped for a non-finite loss
         self.tracker: Tracker | None = None  # created on the first frame that is tracked
-        self.trajectory = PoseLog()  # (timestamp s, T_wc) of every mapped frame
+        self.keyframe_poses = KeyframePoses(self.config.keyframe_poses)
+        self.trajectory = PoseLog()  # (timestamp s, T_wc) of every mapped frame, the pose it was fused with
+        self._keyframe_rows: dict[int, int] = {}  # keyframe index -> the trajectory row of its frame
         self.lost_frames = 0
         self.lost_reasons: dict[str, int] = {}
         # called between two optimisation iterations (None = nothing): a live source integrates the frames that
@@ -298,6 +304,42 @@ class Mapper:
         return frame, StepInfo(frame_index=frame.index, keyframe=False, seconds=secs, tracking=tracking,
                                T_wc=frame.T_wc.copy(), hurried=hurry)
 
+    def trajectory_estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """The best pose of every mapped frame: (timestamps float64 [N] s, camera-to-world float64 [N, 4, 4]).
+
+        A keyframe has its refined pose; a frame between two keyframes is moved by their corrections
+        (T_refined T_fused^-1, world side) blended by its position between them (rotation slerp, translation
+        lerp), so the refinement adds no jumps at keyframes; frames after the last keyframe take its correction.
+        With dataset poses this is ``trajectory`` itself."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        ts, poses = self.trajectory.timestamps(), self.trajectory.poses()
+        rows, C = self._corrections(poses)
+        if not any(self.keyframe_poses.refines(k) for k in self._keyframe_rows):
+            return ts, poses
+        out = poses.copy()
+        for j, r0 in enumerate(rows):
+            r1 = rows[j + 1] if j + 1 < len(rows) else len(poses)
+            if j + 1 == len(rows) or r1 - r0 <= 1:
+                out[r0:r1] = C[j] @ poses[r0:r1]
+                continue
+            a = (np.arange(r0, r1) - r0) / (r1 - r0)
+            R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([C[j][:3, :3], C[j + 1][:3, :3]])))(a).as_matrix()
+            B = np.tile(np.eye(4), (r1 - r0, 1, 1))
+            B[:, :3, :3] = R
+            B[:, :3, 3] = (1 - a)[:, None] * C[j][:3, 3] + a[:, None] * C[j + 1][:3, 3]
+            out[r0:r1] = B @ poses[r0:r1]
+        return ts, out
+
+    def _corrections(self, poses: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+        """(trajectory rows of the keyframes, ascending; each one's correction T_keyframe T_fused^-1, float64
+        [4, 4], the identity for keyframes that are not refined)."""
+        items = sorted((r, k) for k, r in self._keyframe_rows.items() if r < len(poses))
+        with self.map.read() as m:
+            C = [m.keyframes[k].T_wc @ np.linalg.inv(poses[r]) if self.keyframe_poses.refines(k) else np.eye(4)
+                 for r, k in items]
+        return [r for r, _ in items], C
+
     def tracks(self, frame: Frame) -> bool:
         """Whether this frame's pose comes from the tracker (``poses="track"`` or no pose)."""
         return self.config.poses == "track" or frame.T_wc is None
@@ -337,7 +379,14 @@ class Mapper:
         t = time.perf_counter()
         regions = self.semantics.extract(frame) if self.semantics is not None else None
         info.seconds["semantics"] = time.perf_counter() - t
+        if info.tracking is not None and self.keyframe_poses.config.enabled and self._keyframe_rows:
+            # start from the last keyframe's correction: the map's frame near here, not the tracker's
+            _, C = self._corrections(self.trajectory.poses())
+            frame = dataclasses.replace(frame, T_wc=C[-1] @ frame.T_wc)
         kf_index = self.map.add_keyframe(_keyframe_record(frame, regions))
+        self._keyframe_rows[kf_index] = len(self.trajectory) - 1
+        if info.tracking is not None:
+            self.keyframe_poses.add(kf_index)
 
         t = time.perf_counter()
         pts = self._densify_samples(frame)
@@ -479,6 +528,9 @@ class Mapper:
                 settings = base_settings
                 if c.random_background:
                     settings = dataclasses.replace(settings, background=tuple(float(x) for x in self.rng.random(3)))
+                refined = self.keyframe_poses.refines(k)
+                if refined:
+                    a["quats"].retain_grad()  # the pose step reads the loss gradients of means and rotations
                 out = render(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], cam, settings,
                              backend=c.render_backend)
                 loss = mapping_loss(out.color, out.depth, gt_c.to(out.color.device), gt_d.to(out.color.device),
@@ -493,6 +545,10 @@ class Mapper:
                                 self.skipped_iterations)
                     continue
                 loss.backward()
+                if refined:
+                    T_wc = self.keyframe_poses.step(k, m.keyframes[k].T_wc, a["means"].detach(), a["quats"].detach(),
+                                                    a["means"].grad, a["quats"].grad)
+                    m.set_keyframe_pose(k, T_wc)
                 m.adam_step(c.adam)
                 loss_v = float(loss.detach())
             if self.interleave is not None:
@@ -502,7 +558,8 @@ class Mapper:
     def _target(self, k: int, scale: int) -> tuple[Camera, torch.Tensor, torch.Tensor]:
         """Camera and float32 targets (rgb [h, w, 3] in [0, 1], depth [h, w] metres) of keyframe k at 1 / scale.
 
-        Cached per (keyframe, scale) (keyframes are immutable once added). At full resolution the cache holds the
+        Cached per (keyframe, scale) (a keyframe's images never change; a refined keyframe's camera is made from
+        its current pose on every call). At full resolution the cache holds the
         map's own uint8 colour and float32 depth arrays (no copy) and the colour is made float per call: a float32
         copy of every keyframe's colour grew with the map at four times the size of its images (issue 15's soak)."""
         key = (k, scale)
@@ -510,6 +567,10 @@ class Mapper:
         if hit is None:
             hit = self._targets[key] = self._make_target(k, scale)
         cam, rgb, depth = hit
+        if self.keyframe_poses.refines(k):  # its pose moves: the camera is made from the current one
+            with self.map.read() as m:
+                T_cw = np.linalg.inv(m.keyframes[k].T_wc)
+            cam = dataclasses.replace(cam, T_cw=torch.from_numpy(T_cw).float())
         if isinstance(rgb, np.ndarray):  # uint8, the map's own array: the same float32 values as a cached copy
             rgb = torch.from_numpy(rgb.astype(np.float32) / 255.0)
         return cam, rgb, depth
@@ -563,6 +624,8 @@ class Mapper:
             "trajectory": [[t, T.tolist()] for t, T in self.trajectory],
             "lost_frames": self.lost_frames,
             "lost_reasons": dict(self.lost_reasons),
+            "keyframe_rows": [[k, r] for k, r in self._keyframe_rows.items()],
+            "refined_keyframes": self.keyframe_poses.refined(),
         }
 
     def load_state(self, state: dict[str, object]) -> None:
@@ -575,6 +638,9 @@ class Mapper:
         self.trajectory = PoseLog((float(t), np.asarray(T, np.float64)) for t, T in traj)  # type: ignore[union-attr]
         self.lost_frames = int(state.get("lost_frames", 0))  # type: ignore[arg-type]
         self.lost_reasons = dict(state.get("lost_reasons", {}))  # type: ignore[arg-type]
+        self._keyframe_rows = {int(k): int(r) for k, r in state.get("keyframe_rows", [])}  # type: ignore[union-attr]
+        for k in state.get("refined_keyframes", []):  # type: ignore[union-attr]
+            self.keyframe_poses.add(int(k))  # fresh Adam moments: they are not checkpointed
 
 
 def downscale_target(K: np.ndarray, rgb: np.ndarray, depth: np.ndarray, scale: int,

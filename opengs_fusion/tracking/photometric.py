@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from opengs_fusion.render.api import Camera, RasterSettings
+from opengs_fusion.render.pose_delta import apply_delta, quat_mul, quat_of_rotmat, quat_of_rotvec, rotmat_of_quat
 
 
 @dataclasses.dataclass
@@ -52,38 +53,6 @@ class PhotometricConfig:
     backend: str = "auto"
 
 
-def _quat_of_rotvec(phi: torch.Tensor) -> torch.Tensor:
-    """Unit quaternion (w, x, y, z) [4] of a rotation vector [3] (radians), differentiable at 0."""
-    theta2 = (phi * phi).sum()
-    theta = torch.sqrt(theta2 + 1e-24)
-    half = 0.5 * theta
-    k = torch.where(theta2 > 1e-12, torch.sin(half) / theta, 0.5 - theta2 / 48.0)
-    return torch.cat([torch.cos(half).reshape(1), k * phi])
-
-
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product a * b of quaternions (w, x, y, z): a [4] or [N, 4], b [N, 4] -> [N, 4]."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def _rotmat_of_quat(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])])
-
-
-def _quat_of_rotmat(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return np.array([w, x, y, z])
-
-
 def refine_pose(gaussians: dict[str, torch.Tensor], rgb: np.ndarray, depth: np.ndarray, K: np.ndarray,
                 T_wc: np.ndarray, config: PhotometricConfig) -> tuple[np.ndarray, float, float]:
     """Refine a camera pose by the rendered colour + depth loss against one frame.
@@ -114,7 +83,7 @@ def refine_pose(gaussians: dict[str, torch.Tensor], rgb: np.ndarray, depth: np.n
         means0 = gaussians["means"] @ R0.T + t0  # camera frame of the estimate
         keep = means0[:, 2] > 0.05  # in front of the camera: the rest never renders
         means0 = means0[keep]
-        quats0 = _quat_mul(torch.from_numpy(_quat_of_rotmat(T_cw0[:3, :3]).astype(np.float32)),
+        quats0 = quat_mul(torch.from_numpy(quat_of_rotmat(T_cw0[:3, :3]).astype(np.float32)),
                            gaussians["quats"][keep] / gaussians["quats"][keep].norm(dim=-1, keepdim=True))
         scales, opac, colors = (gaussians[k][keep] for k in ("scales", "opacities", "colors"))
     cam = Camera(torch.from_numpy(Ks.astype(np.float32)), torch.eye(4), W, H)
@@ -126,9 +95,9 @@ def refine_pose(gaussians: dict[str, torch.Tensor], rgb: np.ndarray, depth: np.n
     valid = gt_d > 0
     first = last = float("nan")
     for it in range(int(config.iterations)):
-        q = _quat_of_rotvec(phi)
-        means = means0 @ _rotmat_of_quat(q).T + rho
-        out = render(means, _quat_mul(q, quats0), scales, opac, colors, cam, settings, backend=config.backend)
+        q = quat_of_rotvec(phi)
+        means = means0 @ rotmat_of_quat(q).T + rho
+        out = render(means, quat_mul(q, quats0), scales, opac, colors, cam, settings, backend=config.backend)
         mask = valid & (out.alpha.detach() > config.min_alpha)
         if float(mask.float().mean()) < config.min_pixels:
             return np.asarray(T_wc, np.float64).copy(), float("nan"), float("nan")
@@ -141,8 +110,4 @@ def refine_pose(gaussians: dict[str, torch.Tensor], rgb: np.ndarray, depth: np.n
         last = float(loss.detach())
         if it == 0:
             first = last
-    with torch.no_grad():
-        R_e = _rotmat_of_quat(_quat_of_rotvec(phi)).double().numpy()
-        D = np.eye(4)
-        D[:3, :3], D[:3, 3] = R_e, rho.detach().double().numpy()
-    return np.linalg.inv(D @ T_cw0), first, last
+    return np.linalg.inv(apply_delta(T_cw0, phi, rho)), first, last

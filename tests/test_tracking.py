@@ -11,10 +11,11 @@ import pytest
 
 from opengs_fusion.datasets.base import Frame
 from opengs_fusion.datasets.synthetic import SyntheticConfig, SyntheticSource
-from opengs_fusion.map.raycast import quiet_open3d, raycast_tsdf
+from opengs_fusion.map.raycast import ModelView, quiet_open3d, raycast_tsdf
 from opengs_fusion.map.tsdf import TSDFConfig, TSDFVolume
 from opengs_fusion.tracking.tracker import (
     COLOUR_MISMATCH,
+    EMPTY_MODEL,
     LOST_REASONS,
     NO_DEPTH,
     Tracker,
@@ -155,6 +156,34 @@ def test_noise_zero_depth_and_jump_are_lost_and_tracking_resumes(room: Synthetic
             assert np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3]) < 0.02
     assert run.tracker.lost_frames == 3
     assert run.tracker.lost_reasons.get(NO_DEPTH) == 1
+
+
+def test_the_track_comes_back_after_the_camera_moved_far_during_a_loss(room: SyntheticSource) -> None:
+    """For 12 frames the model is out of reach (an empty view: every frame lost) while the camera goes on along the
+    room's fast trajectory, 78 cm and 22 degrees in all, farther than a registration from the last good pose can
+    reach. The lost frames are registered frame to frame (dead reckoning, nothing integrated), so the first frame
+    with the model back is found again at its true pose."""
+    run = _Run()
+    outage = range(8, 20)
+
+    def empty(K: np.ndarray, T_wc: np.ndarray, width: int, height: int) -> ModelView:
+        return ModelView(np.zeros((height, width), np.float32), np.zeros((height, width, 3), np.float32))
+
+    frames = [room.frame(i) for i in range(23)]
+    for i, f in enumerate(frames):
+        integrated = run.tsdf.frames_integrated
+        r = run.tracker.track(f, empty if i in outage else run.raycast)
+        if r.ok:
+            run.tsdf.integrate(f.depth, f.K, r.T_wc, f.rgb)
+        if i in outage:
+            assert not r.ok and r.reason == EMPTY_MODEL and run.tsdf.frames_integrated == integrated
+        else:
+            assert r.ok, (i, r)
+            err = np.linalg.inv(_relative(frames[0].T_wc, f.T_wc)) @ r.T_wc
+            assert np.linalg.norm(err[:3, 3]) < 0.02 and rotation_deg(err[:3, :3]) < 0.5, (i, err)
+    moved = _relative(frames[7].T_wc, frames[20].T_wc)
+    assert np.linalg.norm(moved[:3, 3]) > 0.5 and rotation_deg(moved[:3, :3]) > 15  # beyond max_correction_*
+    assert run.tracker.lost_frames == 12
 
 
 @pytest.mark.slow

@@ -2,17 +2,21 @@
 
 Per frame (like kiss-icp's ``register_frame``, in named steps):
 
-1. predict the pose with a constant-velocity model (after a lost frame: from the last good pose);
+1. predict the pose with a constant-velocity model from the reference frame: the last good frame, or during a
+   loss the last dead-reckoned one;
 2. ray-cast the map at the predicted pose (:class:`ModelRaycast`, e.g. ``HybridMap.raycast``);
 3. register the frame to that model view with Open3D's multi-scale RGB-D odometry
    (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``; point-to-plane or hybrid photometric + geometric),
    source = the new frame, target = the model view, so the estimated source-to-target transform ``T`` gives
-   ``T_wc = T_wc_predicted @ T``; before it, the frame is registered to the last good frame (point-to-plane, then
+   ``T_wc = T_wc_predicted @ T``; before it, the frame is registered to the reference frame (point-to-plane, then
    hybrid for the directions point-to-plane leaves weak, e.g. the slide along a wall-and-floor corner), and the
    model correction is kept only in the directions the model view constrains (:func:`constrained_part`);
-4. check the result against the model (inlier fraction, residual, size of the correction) and report a lost
-   frame with its reason instead of a pose when a check fails;
-5. after repeated losses, try again from the poses of older keyframes (relocalisation against the model).
+4. check the result against the model (inlier fraction, residual, size of the correction, colour) and report a
+   lost frame with its reason instead of a pose when a check fails;
+5. through a loss, dead-reckon: a lost frame that registers to the reference frame becomes the next reference, so
+   the prediction follows the camera; nothing is integrated until the model checks pass again, from a wider
+   registration to the model (``TrackerConfig.recover_method``) or, after repeated losses, from the poses of
+   older keyframes (relocalisation against the model).
 
 The first frame with depth defines the world frame (identity, or ``TrackerConfig.initial_pose``). The tracker is
 stateful (last poses, velocity, keyframe poses) and does not touch the map: the caller integrates a frame only
@@ -142,6 +146,16 @@ class TrackerConfig:
             alone; the model view only checks it (assumption: 5). A TSDF of one or two frames at 5 cm voxels pulls
             the pose: on the synthetic room (a known 1.5 cm / 0.6 degree step) the model stage added 0.3 cm of error
             per step over the first frames, error that then stays in the map.
+        recover_method: during a loss the frame is registered to the model from a dead-reckoned pose (the frames
+            since the last good one chained frame to frame), which is farther off than a prediction in tracking:
+            a first, wider registration uses this loss (assumption: "hybrid": the colour pulls where the
+            depth residuals are cut), then the normal one (``method``, ``iterations``) starts from its result and
+            the whole correction is kept. Assumption, measured on the synthetic room of seed 7 (a fast turn; tracker
+            alone): without it the track, once lost at frame 122, never came back (178 of 300 frames lost); with
+            it 116-119, back at frame 203 (docs/decisions.md, "Losing the track and coming back").
+        recover_iterations: iterations per level of that registration, coarsest first (assumption: (20, 10)).
+        recover_outlier_trunc: its ``depth_outlier_trunc``, metres (assumption: 0.15: a dead-reckoned pose 5 cm
+            and 5 degrees off moves surfaces at 2 m by up to 20 cm, which the tracking value 0.07 cuts away).
         relocalise_after: after this many consecutive lost frames, also try the poses of older keyframes
             (assumption: 2).
         relocalise_candidates: how many keyframe poses (most recent first) to try (assumption: 5).
@@ -175,6 +189,9 @@ class TrackerConfig:
     max_correction_deg: float = 20.0
     min_colour_ncc: float = 0.8
     model_warmup: int = 5
+    recover_method: str = "hybrid"
+    recover_iterations: tuple[int, ...] = (20, 10)
+    recover_outlier_trunc: float = 0.15
     relocalise_after: int = 2
     relocalise_candidates: int = 5
     keyframe_every: int = 10
@@ -190,8 +207,12 @@ class TrackerConfig:
                 raise ValueError(f"{name} must be 'point_to_plane' or 'hybrid', got {getattr(self, name)!r}")
         if not 0.0 <= self.relative_change < 1.0:
             raise ValueError(f"relative_change must be in [0, 1), got {self.relative_change}")
-        if not self.iterations or min(self.iterations) < 1:
-            raise ValueError(f"iterations must be positive per level, got {self.iterations}")
+        if self.recover_method not in ("point_to_plane", "hybrid"):
+            raise ValueError(f"recover_method must be 'point_to_plane' or 'hybrid', got {self.recover_method!r}")
+        for name in ("iterations", "recover_iterations"):
+            its = getattr(self, name)
+            if not its or min(its) < 1:
+                raise ValueError(f"{name} must be positive per level, got {its}")
 
 
 @dataclasses.dataclass
@@ -226,6 +247,7 @@ class _Registration:
     rmse: float
     correction_m: float
     correction_deg: float
+    T_frame: np.ndarray | None = None  # the pose after the frame stage (None: not registered to a frame)
 
 
 @dataclasses.dataclass
@@ -286,6 +308,17 @@ def rigid(T: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = R
     out[:3, 3] = T[:3, 3]
+    return out
+
+
+def _per_frame(T: np.ndarray, frames: int) -> np.ndarray:
+    """The constant per-frame motion (float64 [4, 4]) that composes to ``T`` over ``frames`` frames (its rotation
+    vector and translation divided by ``frames``, the screw-free approximation the prediction needs)."""
+    if frames <= 1:
+        return rigid(T)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(rigid(T)[:3, :3]).as_rotvec() / frames).as_matrix()
+    out[:3, 3] = T[:3, 3] / frames
     return out
 
 
@@ -437,8 +470,10 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
         self._last: np.ndarray | None = None  # last good T_wc
-        self._last_input: _Input | None = None  # the last good frame at tracking resolution
-        self._velocity = np.eye(4)  # T_prev^-1 T_last of the last two good frames (camera frame)
+        self._ref: np.ndarray | None = None  # T_wc of the frame the next one is registered to (dead reckoning)
+        self._ref_input: _Input | None = None  # that frame at tracking resolution
+        self._ref_gap = 1  # frames from the reference to the next frame
+        self._velocity = np.eye(4)  # per-frame motion T_prev^-1 T_ref of the last two references (camera frame)
         self._keyframes: list[np.ndarray] = []
         self._since_keyframe = 0
         self._tracked = 0  # frames accepted so far
@@ -460,7 +495,7 @@ class Tracker:
         """Go on from a known pose (e.g. the last mapped pose of a checkpoint): the next frame is registered to the
         model from ``T_wc`` (no velocity, no previous frame)."""
         self._last = rigid(np.asarray(T_wc, np.float64))
-        self._last_input = None
+        self._ref, self._ref_input, self._ref_gap = self._last.copy(), None, 1
         self._velocity = np.eye(4)
         self._keyframes = [self._last.copy()]
         self._since_keyframe = 0
@@ -484,16 +519,18 @@ class Tracker:
             return self._lost(NO_DEPTH, t0)
         if self._last is None:
             return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)
-        best, reason = self._register_candidates(inp, raycast, self._candidates())
+        best, reason, frame_pose = self._register_candidates(inp, raycast, self._candidates())
         if best is None and self.consecutive_lost + 1 >= self.config.relocalise_after:
-            best, reloc_reason = self._register_candidates(inp, raycast, self._keyframe_candidates(), False)
+            best, reloc_reason, _ = self._register_candidates(inp, raycast, self._keyframe_candidates(), False)
             if best is not None:
                 return self._accept(best.T_wc, RELOCALISED, best.fitness, best.rmse, t0, inp)
             reason = reason or reloc_reason
         if best is None:
+            self._dead_reckon(inp, frame_pose)
             return self._lost(reason or LOW_FITNESS, t0)
         T_wc = best.T_wc if refine is None else refine(frame, best.T_wc)
-        return self._accept(T_wc, TRACKED, best.fitness, best.rmse, t0, inp)
+        return self._accept(T_wc, RELOCALISED if self.consecutive_lost else TRACKED, best.fitness, best.rmse, t0,
+                            inp)
 
     # ------------------------------------------------------------------------------------------------------------
     def _prepare(self, frame: Frame) -> _Input:
@@ -513,12 +550,29 @@ class Tracker:
         return np.eye(4) if p is None else np.asarray(p, np.float64).copy()
 
     def _candidates(self) -> list[np.ndarray]:
-        """Predicted poses to register from: constant velocity, and after a loss also the last good pose."""
-        assert self._last is not None
-        pred = rigid(self._last @ np.linalg.matrix_power(self._velocity, 1 + self.consecutive_lost))
+        """Predicted poses to register from: constant velocity from the reference frame (the last good one, or
+        during a loss the last dead-reckoned one), and after a loss also the last good pose."""
+        assert self._last is not None and self._ref is not None
+        pred = rigid(self._ref @ np.linalg.matrix_power(self._velocity, self._ref_gap))
         if self.consecutive_lost == 0:
             return [pred]
         return [pred, self._last.copy()]
+
+    def _dead_reckon(self, inp: _Input, frame_pose: np.ndarray | None) -> None:
+        """Carry the motion through a lost frame: when the frame stage registered it to the reference frame with
+        at least ``min_fitness`` of its pixels within ``inlier_distance``, that pose becomes the reference (the
+        next frame is predicted and registered from it); else the reference stays and the prediction extrapolates
+        one more frame. Nothing is integrated from it: only a pose the model checks accept is."""
+        c = self.config
+        ref, prev = self._ref, self._ref_input
+        if frame_pose is not None and ref is not None and prev is not None:
+            T = invert_pose(ref) @ frame_pose
+            fitness, _, _ = model_fit(inp, T, ModelView(prev.depth, prev.color), c.inlier_distance, c.depth_max)
+            if fitness >= c.min_fitness:
+                self._velocity = _per_frame(T, self._ref_gap)
+                self._ref, self._ref_input, self._ref_gap = rigid(frame_pose), inp, 1
+                return
+        self._ref_gap += 1
 
     def _keyframe_candidates(self) -> list[np.ndarray]:
         """Older keyframe poses, most recent first (relocalisation)."""
@@ -526,27 +580,31 @@ class Tracker:
         return [T.copy() for T in reversed(self._keyframes[-n:])]
 
     def _register_candidates(self, inp: _Input, raycast: ModelRaycast, candidates: Sequence[np.ndarray],
-                             use_frame: bool = True) -> tuple[_Registration | None, str | None]:
+                             use_frame: bool = True) -> tuple[_Registration | None, str | None, np.ndarray | None]:
         """Register from each candidate pose; the best (highest fitness) that passes the checks, or the reason the
-        first candidate failed."""
+        first candidate failed; and the first candidate's pose after the frame stage (None when it had none)."""
         best: _Registration | None = None
         first_reason: str | None = None
-        for T_pred in candidates:
+        frame_pose: np.ndarray | None = None
+        for i, T_pred in enumerate(candidates):
             reg, reason = self._register(inp, raycast, T_pred, use_frame)
+            if i == 0:
+                frame_pose = reg.T_frame
             if reason is not None:
                 first_reason = first_reason or reason
                 continue
             if best is None or reg.fitness > best.fitness:
                 best = reg
-        return best, (None if best is not None else first_reason)
+        return best, (None if best is not None else first_reason), frame_pose
 
     def _register(self, inp: _Input, raycast: ModelRaycast, T_pred: np.ndarray,
                   use_frame: bool = True) -> tuple[_Registration, str | None]:
         """Register the frame from ``T_pred`` (to the last good frame when ``use_frame``, then to the model ray-cast
         there) and check the result; returns the attempt and its failure (or None)."""
         c = self.config
-        fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0)
         T_start = self._frame_to_frame(inp, T_pred) if use_frame else T_pred
+        T_frame = T_start if T_start is not T_pred else None
+        fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0, T_frame)
         view = raycast(inp.K_project, T_start, inp.width, inp.height)
         if view.valid_fraction < c.min_model_fraction:
             return fail, EMPTY_MODEL
@@ -557,7 +615,8 @@ class Tracker:
         T_wc = T_start @ T
         fitness, rmse, ncc = model_fit(inp, T, view, c.inlier_distance, c.depth_max)
         corr = invert_pose(T_pred) @ T_wc
-        reg = _Registration(T_wc, fitness, rmse, float(np.linalg.norm(corr[:3, 3])), rotation_deg(corr[:3, :3]))
+        reg = _Registration(T_wc, fitness, rmse, float(np.linalg.norm(corr[:3, 3])), rotation_deg(corr[:3, :3]),
+                            T_frame)
         if not np.all(np.isfinite(reg.T_wc)):
             return fail, LOW_FITNESS
         if reg.correction_m > c.max_correction_m or reg.correction_deg > c.max_correction_deg:
@@ -574,10 +633,10 @@ class Tracker:
         """The pose from registering to the last good frame from ``T_pred`` (see ``TrackerConfig.frame_iterations``);
         ``T_pred`` when off, at the start, or when the solve is singular."""
         c = self.config
-        prev = self._last_input
-        if not c.frame_iterations or prev is None or self._last is None:
+        prev = self._ref_input
+        if not c.frame_iterations or prev is None or self._ref is None:
             return T_pred
-        init = invert_pose(self._last) @ T_pred
+        init = invert_pose(self._ref) @ T_pred
         T = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, init, c, c.frame_method,
                           c.frame_iterations)
         if T is None:
@@ -588,13 +647,22 @@ class Tracker:
             if T_hybrid is not None:  # its change, in the directions point-to-plane leaves weak
                 T = T @ constrained_part(invert_pose(T) @ T_hybrid, prev.information, c.constrained_ratio,
                                          prev.scale_m, weak=True)
-        return self._last @ T
+        return self._ref @ T
 
     def _model_correction(self, inp: _Input, view: ModelView, free: bool) -> np.ndarray | None:
         """Register the frame to the model view (source-to-target, float64 [4, 4]; None when singular); with
         ``free`` (the pose came from the frame stages) only the part the model view constrains is kept
-        (``constrained_ratio``)."""
+        (``constrained_ratio``). During a loss a wider registration comes first (``recover_*``) and the whole
+        correction is kept."""
         c = self.config
+        if self.consecutive_lost:
+            wide = dataclasses.replace(c, depth_outlier_trunc=c.recover_outlier_trunc)
+            T0 = rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), wide,
+                               c.recover_method, c.recover_iterations)
+            if T0 is None:
+                return None
+            T = rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, T0, c)
+            return T0 if T is None else T
         T = rgbd_odometry(inp.depth, inp.color, view.depth, view.color, inp.K, np.eye(4), c)
         if T is None or not free or c.constrained_ratio <= 0:
             return T
@@ -607,12 +675,12 @@ class Tracker:
         c = self.config
         T_wc = rigid(T_wc)
         self._tracked += 1
-        if self._last is not None and self.consecutive_lost == 0:
-            self._velocity = rigid(invert_pose(self._last) @ T_wc)
+        if self._ref is not None:
+            self._velocity = _per_frame(invert_pose(self._ref) @ T_wc, self._ref_gap)
         else:
-            self._velocity = np.eye(4)  # after a loss (or at the start) the motion is unknown
+            self._velocity = np.eye(4)  # at the start (or after a resume) the motion is unknown
         self._last = T_wc.copy()
-        self._last_input = inp
+        self._ref, self._ref_input, self._ref_gap = T_wc.copy(), inp, 1
         self.consecutive_lost = 0
         if not self._keyframes or self._since_keyframe + 1 >= c.keyframe_every:
             self._keyframes.append(T_wc.copy())

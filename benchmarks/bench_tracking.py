@@ -4,7 +4,9 @@ odometry baseline, and mapping with tracked vs dataset poses.
 Per sequence (320x240):
 - ``7scenes``: the 7-Scenes RedKitchen sample (../shared/data/7scenes_redkitchen, 300 real Kinect frames), its GT
   poses used only for scoring;
-- ``synthetic``: the synthetic room (300 frames) with Kinect-like depth noise.
+- ``synthetic``: the synthetic room (300 frames) with Kinect-like depth noise;
+- ``fast_turn``: the synthetic room of seed 7 (300 frames, depth noise), whose camera turns 4-5 degrees a frame
+  around frame 120: mapping with tracked poses only, for the lost frames and where the track comes back.
 
 Runs: (1) mapping with tracked poses (the tracker registers each frame against the map being built; lost frames are
 not mapped), giving the trajectory, ``tracking_ms_per_frame`` and the mapping FPS including tracking; (2) mapping
@@ -13,9 +15,9 @@ frame-to-frame Open3D RGB-D odometry (``rgbd_odometry_multi_scale``, hybrid, Ope
 320x240) chained over the sequence, the baseline. ATE RMSE after Umeyama alignment (SE(3)) and RPE (consecutive
 frames) with evo. PSNR on each run's keyframes, rendered at that run's keyframe poses.
 
-Prints one JSON line last with keys 7scenes and synthetic (each: ate_rmse_cm, rpe_trans_cm, lost_frames,
-tracking_ms_per_frame, baseline_ate_rmse_cm, psnr_tracked, psnr_dataset, fps_tracked, fps_dataset, ...), targets
-and peak_rss_mb.
+Prints one JSON line last with keys 7scenes, synthetic (each: ate_rmse_cm, rpe_trans_cm, lost_frames,
+tracking_ms_per_frame, baseline_ate_rmse_cm, psnr_tracked, psnr_dataset, fps_tracked, fps_dataset, ...), fast_turn
+(lost_frames, lost_runs, ate_rmse_cm), targets and peak_rss_mb.
 """
 
 from __future__ import annotations
@@ -154,6 +156,32 @@ def run(frames: list[Frame], fmt: str, photometric: int | None = None, baseline:
     return out
 
 
+def lost_runs(ok: list[bool]) -> list[list[int]]:
+    """The runs of lost frames, each [first, last] frame index (inclusive)."""
+    runs: list[list[int]] = []
+    for i, good in enumerate(ok):
+        if good:
+            continue
+        if runs and runs[-1][1] == i - 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return runs
+
+
+def fast_turn(frames: list[Frame]) -> dict:
+    """Mapping with tracked poses on a sequence with a fast turn (4-5 degrees and 6 cm a frame): how many frames
+    are lost, where the track goes and where it comes back, and the ATE of the frames that were placed."""
+    config = MapperConfig.for_format("synthetic")
+    mapper = Mapper(dataclasses.replace(config, poses="track"))
+    ok = [mapper.step(f).tracking.ok for f in frames]
+    gt = {f.timestamp: f.T_wc for f in frames}
+    est = Trajectory.from_lists(*mapper.trajectory_estimate())
+    e = evaluate(est, Trajectory.from_lists(list(est.timestamps), [gt[t] for t in est.timestamps]))
+    return {"frames": len(frames), "lost_frames": mapper.lost_frames, "lost_runs": lost_runs(ok),
+            "lost_reasons": dict(mapper.lost_reasons), "ate_rmse_cm": round(100 * e.ate_rmse_m, 2)}
+
+
 def _cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -168,7 +196,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--quick", action="store_true", help="60 frames per sequence (a before/after check)")
-    ap.add_argument("--only", choices=("7scenes", "synthetic"), default=None)
+    ap.add_argument("--only", choices=("7scenes", "synthetic", "fast_turn"), default=None)
     ap.add_argument("--photometric", type=int, default=None, metavar="N",
                     help="photometric refinement steps per frame (TrackerConfig.photometric.iterations; default: "
                          "the format's config, off)")
@@ -198,6 +226,9 @@ def main() -> int:
         syn = list(SyntheticSource(syn_cfg, SourceOptions(max_frames=args.frames)))
         res["synthetic"] = run(syn, "synthetic", args.photometric, not args.no_baseline, args.repeats)
         del syn
+    if args.only in (None, "fast_turn"):
+        fast_cfg = SyntheticConfig(seed=7, num_frames=300, width=320, height=240, depth_noise=True)
+        res["fast_turn"] = fast_turn(list(SyntheticSource(fast_cfg, SourceOptions(max_frames=args.frames))))
     res["loadavg_end"] = os.getloadavg()[0]  # the machine is shared: timings scale with the load
     res["peak_rss_mb"] = round(peak_rss_mb(), 1)
     res["targets"] = TARGETS

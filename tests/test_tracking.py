@@ -158,6 +158,21 @@ def test_noise_zero_depth_and_jump_are_lost_and_tracking_resumes(room: Synthetic
     assert run.tracker.lost_reasons.get(NO_DEPTH) == 1
 
 
+def test_a_fast_turn_is_tracked_where_point_to_plane_stops_short() -> None:
+    """The room of seed 7 turns 3-5 degrees a frame from frame 112 on (depth noise). There point-to-plane against
+    the last frame stops short of the turn (0.3-0.6 degrees a frame, a worse depth fit than the hybrid solve's); the
+    frame stage then takes the whole hybrid result, and the turn is tracked without a lost frame."""
+    fast = SyntheticSource(SyntheticConfig(seed=7, num_frames=300, width=320, height=240, depth_noise=True))
+    frames = [fast.frame(i) for i in range(112, 130)]
+    run = _Run()
+    for f in frames:
+        r = run.step(f)
+        assert r.ok, (f.index, r)
+        err = np.linalg.inv(_relative(frames[0].T_wc, f.T_wc)) @ r.T_wc
+        assert np.linalg.norm(err[:3, 3]) < 0.025 and rotation_deg(err[:3, :3]) < 0.6, (f.index, err)
+    assert rotation_deg(_relative(frames[0].T_wc, frames[-1].T_wc)[:3, :3]) > 45
+
+
 def test_the_track_comes_back_after_the_camera_moved_far_during_a_loss(room: SyntheticSource) -> None:
     """For 12 frames the model is out of reach (an empty view: every frame lost) while the camera goes on along the
     room's fast trajectory, 78 cm and 22 degrees in all, farther than a registration from the last good pose can

@@ -9,7 +9,8 @@ Per frame (like kiss-icp's ``register_frame``, in named steps):
    (``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale``; point-to-plane or hybrid photometric + geometric),
    source = the new frame, target = the model view, so the estimated source-to-target transform ``T`` gives
    ``T_wc = T_wc_predicted @ T``; before it, the frame is registered to the reference frame (point-to-plane, then
-   hybrid for the directions point-to-plane leaves weak, e.g. the slide along a wall-and-floor corner), and the
+   hybrid for the directions point-to-plane leaves weak, e.g. the slide along a wall-and-floor corner, or for all of
+   them where the hybrid result fits the depth better), and the
    model correction is kept only in the directions the model view constrains (:func:`constrained_part`);
 4. check the result against the model (inlier fraction, residual, size of the correction, colour) and report a
    lost frame with its reason instead of a pose when a check fails;
@@ -105,9 +106,12 @@ class TrackerConfig:
             point-to-plane leaves weak (``constrained_ratio``) (() = off; assumption: (5, 5)). Where the view holds
             only planes that leave a direction free (a wall and the floor: the slide along their corner line) only
             the texture fixes it: on the synthetic room point-to-plane slid 3-30 cm there in two frames (the 58.8 cm
-            ATE of the first full benchmark run). Not the whole hybrid result: Open3D's hybrid (and intensity-only)
-            odometry is biased on the synthetic room, 0.5-0.9 cm off a noise-free 1.5 cm step from the true pose,
-            where point-to-plane is 0.04 cm off.
+            ATE of the first full benchmark run). Not the whole hybrid result as a rule: Open3D's hybrid (and
+            intensity-only) odometry is biased on the synthetic room, 0.5-0.9 cm off a noise-free 1.5 cm step from the
+            true pose, where point-to-plane is 0.04 cm off. But the whole result where it fits the depth better
+            (truncated squared depth residual against the last frame): in fast turns point-to-plane stops short
+            (0.3-0.6 degrees a frame at 4-5 degrees a frame on the synthetic room of seed 7, where hybrid is 0.01-0.03
+            degrees off and fits the depth better; docs/decisions.md, "Losing the track and coming back").
         constrained_ratio: a direction (eigenvector of the point-to-plane information,
             :func:`point_to_plane_information`) counts as constrained when its eigenvalue is at least this fraction
             of the largest (assumption: 0.1; 0 = all directions constrained: no colour, whole model correction).
@@ -644,10 +648,23 @@ class Tracker:
         if c.frame_refine_iterations and c.constrained_ratio > 0:
             T_hybrid = rgbd_odometry(inp.depth, inp.color, prev.depth, prev.color, inp.K, T, c, "hybrid",
                                      c.frame_refine_iterations)
-            if T_hybrid is not None:  # its change, in the directions point-to-plane leaves weak
-                T = T @ constrained_part(invert_pose(T) @ T_hybrid, prev.information, c.constrained_ratio,
-                                         prev.scale_m, weak=True)
+            if T_hybrid is not None:  # its change, in the directions point-to-plane leaves weak ...
+                T_weak = T @ constrained_part(invert_pose(T) @ T_hybrid, prev.information, c.constrained_ratio,
+                                              prev.scale_m, weak=True)
+                # ... or all of it where it also fits the depth better (point-to-plane stopped short)
+                T = T_hybrid if self._depth_cost(inp, prev, T_hybrid) < self._depth_cost(inp, prev, T_weak) else T_weak
         return self._ref @ T
+
+    def _depth_cost(self, inp: _Input, prev: _Input, T: np.ndarray) -> float:
+        """Truncated squared depth residual of the frame against ``prev`` under the source-to-target ``T``: the mean
+        over the frame's valid pixels of min(d, ``inlier_distance``)^2 (d = depth difference at the projection;
+        pixels that miss ``prev`` count as truncated), metres^2: the point-to-plane objective's robust form, by
+        which the frame stage's two results are compared."""
+        c = self.config
+        sums = fit_kernel(inp.depth, inp.color, prev.depth, prev.color, inp.K, np.asarray(T, np.float64),
+                          float(c.inlier_distance), float(c.depth_max))
+        n, k = sums[0], sums[1]
+        return float((sums[2] + (n - k) * c.inlier_distance**2) / n) if n else 0.0
 
     def _model_correction(self, inp: _Input, view: ModelView, free: bool) -> np.ndarray | None:
         """Register the frame to the model view (source-to-target, float64 [4, 4]; None when singular); with

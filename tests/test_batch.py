@@ -350,11 +350,28 @@ def test_job_plan_keeps_jobs_times_threads_within_the_cores() -> None:
         plan_jobs(2, jobs=0)
 
 
+def test_a_tracked_scene_is_mapped_and_scored_against_the_dataset_poses(tmp_path: Path) -> None:
+    """A scene with ``poses = "track"`` runs the real tracker in its job: no frame lost on the first 20 frames of a
+    300-frame room at 160x120, ATE and RPE in its row and the report's table, the tracked trajectory written."""
+    from opengs_fusion.batch.report import table_html
+    from opengs_fusion.datasets.base import SourceOptions
+
+    write_synthetic(SyntheticSource(SyntheticConfig(seed=0, num_frames=300, width=160, height=120),
+                                    SourceOptions(max_frames=20)), tmp_path / "room")
+    (tmp_path / "spec.toml").write_text('[defaults]\nformat = "synthetic"\niters = 4\nkeyframe_every = 4\n'
+                                        '[[scene]]\nname = "r"\ndata = "room"\nposes = "track"\n')
+    row = run_scene(load_spec(tmp_path / "spec.toml").scenes[0], tmp_path / "out", JobConfig(threads=1))
+    assert row["status"] == "ok" and row["poses"] == "track" and row["lost_frames"] == 0, row
+    assert 0 < row["ate_rmse_cm"] < 2.0 and 0 < row["rpe_trans_cm"] < 2.0, row
+    assert "ATE cm" in table_html([row])
+    lines = (tmp_path / "out" / "scenes" / "r" / "trajectory.txt").read_text().split("\n")
+    assert len([x for x in lines if x and not x.startswith("#")]) == 20
+
+
 def test_ate_is_reported_when_tracking_ran(tmp_path: Path) -> None:
     """A scene mapped with ``poses = "track"`` gets ATE / RPE against the dataset's poses in its row and the
     report's table; with the dataset's poses there is no ATE. The trajectory here is the ground truth with a known
-    error (+-1 cm along x on alternate frames), not a tracker run: Open3D's ray-cast inside the tracker can stall on
-    tiny images (see the batch section of docs/decisions.md), and the figure under test is the evaluation's."""
+    error (+-1 cm along x on alternate frames), so the figures have an exact reference: the evaluation's."""
     from opengs_fusion.batch.job import ate_figures
     from opengs_fusion.batch.report import table_html
     from opengs_fusion.datasets.synthetic import SyntheticDirSource

@@ -31,6 +31,7 @@ from opengs_fusion.datasets.base import Frame, FrameSource
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.mapping.mapper import Mapper, StepInfo
 from opengs_fusion.mapping.pose_log import RowLog
+from opengs_fusion.tracking.tracker import TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -233,8 +234,8 @@ class MappingController:
             return self._mapper
 
     def trajectory(self) -> np.ndarray:
-        """float64 [T, 3] camera centres (world) of the frames processed in this generation (a lost frame: the last
-        good pose, see :meth:`lost_mask`)."""
+        """float64 [T, 3] camera centres (world) of the frames processed in this generation (a lost frame: its
+        dead-reckoned pose, else the last good pose; see :meth:`lost_mask`)."""
         with self._cond:
             return self._trajectory.array()
 
@@ -460,8 +461,9 @@ class MappingController:
             self._busy_s += dt
             self._times.append(dt)
             self._last_info = info
-            # the pose the frame was mapped with (tracked or the dataset's); a lost frame: the last good pose
-            T_wc = info.T_wc if info.T_wc is not None else (info.tracking.T_wc if info.tracking else frame.T_wc)
+            # the pose the frame was mapped with (tracked or the dataset's); a lost frame: where dead reckoning put
+            # it, else the last good pose
+            T_wc = info.T_wc if info.T_wc is not None else _lost_pose(info.tracking) if info.tracking else frame.T_wc
             if T_wc is None:  # lost before any pose was known
                 return True
             self._trajectory.append(np.asarray(T_wc, np.float64)[:3, 3])
@@ -482,3 +484,9 @@ class MappingController:
         with self._cond:
             if mapper is self._mapper:
                 self._state = "done"
+
+
+def _lost_pose(tracking: TrackResult) -> np.ndarray:
+    """The pose to draw a tracking result at: a lost frame's dead-reckoned pose when it has one (where the camera
+    probably was), else the result's pose (for a lost frame the last good one)."""
+    return tracking.T_wc_reckoned if tracking.T_wc_reckoned is not None else tracking.T_wc

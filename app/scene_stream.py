@@ -168,7 +168,7 @@ class SceneStreamer:
     # ------------------------------------------------------------------------------------------------------------
     def push_camera(self, trajectory: np.ndarray, camera: CameraPose | None, lost: np.ndarray | None = None) -> None:
         """Trajectory (float [T, 3] camera centres) as line segments, the frames the tracker lost (bool [T]) as red
-        points at the last good pose, and the latest camera as a frustum."""
+        points (at their dead-reckoned pose, else the last good pose), and the latest camera as a frustum."""
         if len(trajectory) >= 2 and len(trajectory) != self._traj_len:
             self._traj_len = len(trajectory)
             seg = np.stack([trajectory[:-1], trajectory[1:]], axis=1).astype(np.float32)

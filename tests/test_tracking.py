@@ -192,6 +192,12 @@ def test_the_track_comes_back_after_the_camera_moved_far_during_a_loss(room: Syn
             run.tsdf.integrate(f.depth, f.K, r.T_wc, f.rgb)
         if i in outage:
             assert not r.ok and r.reason == EMPTY_MODEL and run.tsdf.frames_integrated == integrated
+            # the dead-reckoned pose (what the viewer draws) follows the camera; the result's pose stays behind
+            assert r.T_wc_reckoned is not None
+            truth = _relative(frames[0].T_wc, f.T_wc)
+            assert np.linalg.norm(r.T_wc_reckoned[:3, 3] - truth[:3, 3]) < 0.05, (i, r.T_wc_reckoned)
+            if i == outage[-1]:
+                assert np.linalg.norm(r.T_wc[:3, 3] - truth[:3, 3]) > 0.5  # the last good pose, frame 7's
         else:
             assert r.ok, (i, r)
             err = np.linalg.inv(_relative(frames[0].T_wc, f.T_wc)) @ r.T_wc

@@ -232,6 +232,9 @@ class TrackResult:
             (1.0 for "init", 0.0 when not registered).
         rmse: RMS depth difference of those inliers, metres (0.0 when not registered).
         ms: wall time of the call, milliseconds.
+        T_wc_reckoned: a lost frame's dead-reckoned pose, float64 [4, 4] camera-to-world: its registration to the
+            reference frame, where the camera probably was (None when that registration failed, and for good
+            frames). Not checked against the model and never integrated: for display and diagnosis only.
     """
 
     T_wc: np.ndarray
@@ -240,6 +243,7 @@ class TrackResult:
     fitness: float = 0.0
     rmse: float = 0.0
     ms: float = 0.0
+    T_wc_reckoned: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -530,8 +534,8 @@ class Tracker:
                 return self._accept(best.T_wc, RELOCALISED, best.fitness, best.rmse, t0, inp)
             reason = reason or reloc_reason
         if best is None:
-            self._dead_reckon(inp, frame_pose)
-            return self._lost(reason or LOW_FITNESS, t0)
+            reckoned = self._dead_reckon(inp, frame_pose)
+            return self._lost(reason or LOW_FITNESS, t0, reckoned=reckoned)
         T_wc = best.T_wc if refine is None else refine(frame, best.T_wc)
         return self._accept(T_wc, RELOCALISED if self.consecutive_lost else TRACKED, best.fitness, best.rmse, t0,
                             inp)
@@ -562,11 +566,12 @@ class Tracker:
             return [pred]
         return [pred, self._last.copy()]
 
-    def _dead_reckon(self, inp: _Input, frame_pose: np.ndarray | None) -> None:
+    def _dead_reckon(self, inp: _Input, frame_pose: np.ndarray | None) -> np.ndarray | None:
         """Carry the motion through a lost frame: when the frame stage registered it to the reference frame with
         at least ``min_fitness`` of its pixels within ``inlier_distance``, that pose becomes the reference (the
-        next frame is predicted and registered from it); else the reference stays and the prediction extrapolates
-        one more frame. Nothing is integrated from it: only a pose the model checks accept is."""
+        next frame is predicted and registered from it) and is returned; else the reference stays, the prediction
+        extrapolates one more frame and None is returned. Nothing is integrated from it: only a pose the model
+        checks accept is."""
         c = self.config
         ref, prev = self._ref, self._ref_input
         if frame_pose is not None and ref is not None and prev is not None:
@@ -575,8 +580,9 @@ class Tracker:
             if fitness >= c.min_fitness:
                 self._velocity = _per_frame(T, self._ref_gap)
                 self._ref, self._ref_input, self._ref_gap = rigid(frame_pose), inp, 1
-                return
+                return self._ref.copy()
         self._ref_gap += 1
+        return None
 
     def _keyframe_candidates(self) -> list[np.ndarray]:
         """Older keyframe poses, most recent first (relocalisation)."""
@@ -707,8 +713,10 @@ class Tracker:
             self._since_keyframe += 1
         return TrackResult(T_wc.copy(), True, reason, fitness, rmse, 1e3 * (time.perf_counter() - t0))
 
-    def _lost(self, reason: str, t0: float, fitness: float = 0.0, rmse: float = 0.0) -> TrackResult:
+    def _lost(self, reason: str, t0: float, fitness: float = 0.0, rmse: float = 0.0,
+              reckoned: np.ndarray | None = None) -> TrackResult:
         self.consecutive_lost += 1
         self.lost_frames += 1
         self.lost_reasons[reason] = self.lost_reasons.get(reason, 0) + 1
-        return TrackResult(self.last_pose, False, reason, fitness, rmse, 1e3 * (time.perf_counter() - t0))
+        return TrackResult(self.last_pose, False, reason, fitness, rmse, 1e3 * (time.perf_counter() - t0),
+                           reckoned)

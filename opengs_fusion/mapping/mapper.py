@@ -314,9 +314,9 @@ class Mapper:
         from scipy.spatial.transform import Rotation, Slerp
 
         ts, poses = self.trajectory.timestamps(), self.trajectory.poses()
-        rows, C = self._corrections(poses)
         if not any(self.keyframe_poses.refines(k) for k in self._keyframe_rows):
             return ts, poses
+        rows, C = self._corrections(poses)
         out = poses.copy()
         for j, r0 in enumerate(rows):
             r1 = rows[j + 1] if j + 1 < len(rows) else len(poses)

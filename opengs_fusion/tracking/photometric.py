@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from opengs_fusion.render.api import Camera, RasterSettings
-from opengs_fusion.render.pose_delta import apply_delta, quat_mul, quat_of_rotmat, quat_of_rotvec, rotmat_of_quat
+from opengs_fusion.render.pose_delta import apply_delta, quat_mul, quat_of_rotvec, rotmat_of_quat, to_camera
 
 
 @dataclasses.dataclass
@@ -77,14 +77,10 @@ def refine_pose(gaussians: dict[str, torch.Tensor], rgb: np.ndarray, depth: np.n
     gt_c = torch.from_numpy(np.ascontiguousarray(rgb[s // 2::s, s // 2::s][:H, :W], np.float32) / 255.0)
     gt_d = torch.from_numpy(np.ascontiguousarray(depth[s // 2::s, s // 2::s][:H, :W], np.float32))
     T_cw0 = np.linalg.inv(np.asarray(T_wc, np.float64))
-    R0 = torch.from_numpy(T_cw0[:3, :3].astype(np.float32))
-    t0 = torch.from_numpy(T_cw0[:3, 3].astype(np.float32))
     with torch.no_grad():
-        means0 = gaussians["means"] @ R0.T + t0  # camera frame of the estimate
+        means0, quats0 = to_camera(gaussians["means"], gaussians["quats"], T_cw0)  # camera frame of the estimate
         keep = means0[:, 2] > 0.05  # in front of the camera: the rest never renders
-        means0 = means0[keep]
-        quats0 = quat_mul(torch.from_numpy(quat_of_rotmat(T_cw0[:3, :3]).astype(np.float32)),
-                           gaussians["quats"][keep] / gaussians["quats"][keep].norm(dim=-1, keepdim=True))
+        means0, quats0 = means0[keep], quats0[keep]
         scales, opac, colors = (gaussians[k][keep] for k in ("scales", "opacities", "colors"))
     cam = Camera(torch.from_numpy(Ks.astype(np.float32)), torch.eye(4), W, H)
     settings = RasterSettings(depth_mode=config.depth_mode)

@@ -667,10 +667,8 @@ class Tracker:
         pixels that miss ``prev`` count as truncated), metres^2: the point-to-plane objective's robust form, by
         which the frame stage's two results are compared."""
         c = self.config
-        sums = fit_kernel(inp.depth, inp.color, prev.depth, prev.color, inp.K, np.asarray(T, np.float64),
-                          float(c.inlier_distance), float(c.depth_max))
-        n, k = sums[0], sums[1]
-        return float((sums[2] + (n - k) * c.inlier_distance**2) / n) if n else 0.0
+        fitness, rmse, _ = model_fit(inp, T, ModelView(prev.depth, prev.color), c.inlier_distance, c.depth_max)
+        return fitness * rmse**2 + (1.0 - fitness) * c.inlier_distance**2
 
     def _model_correction(self, inp: _Input, view: ModelView, free: bool) -> np.ndarray | None:
         """Register the frame to the model view (source-to-target, float64 [4, 4]; None when singular); with

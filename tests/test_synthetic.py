@@ -302,6 +302,22 @@ def test_disk_round_trip(tmp_path) -> None:
         SyntheticDirSource(out)
 
 
+def test_a_non_finite_pose_is_named_when_poses_are_read_and_ignored_when_tracking(tmp_path) -> None:
+    """A NaN in poses.txt stops the opening with the file and line (not mid-map); opened with its poses ignored
+    (``SourceOptions(poses=False)``, what ``--poses track`` does) the frames carry no pose and all of them read."""
+    out = write_synthetic(SyntheticSource(SMALL, SourceOptions(stride=75)), tmp_path / "seq")
+    lines = (out / "poses.txt").read_text().splitlines()
+    row = lines[2].split()
+    row[3] = "nan"
+    lines[2] = " ".join(row)
+    (out / "poses.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=r"poses.txt:3: the pose of frame 2 is not finite"):
+        SyntheticDirSource(out)
+    assert len(SyntheticDirSource(out, SourceOptions(max_frames=2))) == 2  # frame 2 not selected: fine
+    frames = list(SyntheticDirSource(out, SourceOptions(poses=False)))
+    assert len(frames) == 4 and all(f.T_wc is None for f in frames)
+
+
 def _cli(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     synth_cmd.add_arguments(p)

@@ -201,8 +201,9 @@ def _read_meta(root: Path) -> dict[str, Any]:
 class SyntheticDirSource:
     """Reads the layout written by :func:`write_synthetic` (a :class:`~opengs_fusion.datasets.base.FrameSource`).
 
-    All files of the selected frames are checked to exist up front; a missing or unreadable file raises
-    :class:`DatasetError` naming it.
+    All files of the selected frames are checked to exist up front, and their poses to be finite when they are
+    read; a missing or unreadable file or a non-finite pose raises :class:`DatasetError` naming it. With
+    ``SourceOptions.poses`` False the poses are not used (frames carry ``T_wc`` None; the mapper tracks).
     """
 
     def __init__(self, root: str | Path, options: SourceOptions | None = None) -> None:
@@ -247,6 +248,12 @@ class SyntheticDirSource:
         if not all(np.isfinite(self._stamps)):
             raise DatasetError(f"{mpath}: timestamps must be finite numbers (NaN/inf found)")
         self._indices = select_indices(n, self.options)
+        self.has_poses = self.options.poses
+        if self.has_poses:
+            bad = [k for k in self._indices if not np.all(np.isfinite(self._poses[k]))]
+            if bad:
+                raise DatasetError(f"{ppath}:{bad[0] + 1}: the pose of frame {bad[0]} is not finite (NaN/inf; "
+                                   f"{len(bad)} such frames); --poses track maps without the poses")
         for k in self._indices:
             for sub in ("rgb", "depth", "instance", "class"):
                 p = self._path(sub, k)
@@ -274,7 +281,7 @@ class SyntheticDirSource:
             rgb=rgb,
             depth=depth,
             K=self.K.copy(),
-            T_wc=self._poses[k].copy(),
+            T_wc=self._poses[k].copy() if self.has_poses else None,
             index=self._frame_indices[k],
             timestamp=self._stamps[k],
             instance_mask=self._read_plane("instance", k).astype(np.int32),

@@ -96,7 +96,7 @@ def map_dataset(frames: list[Frame], config: MapperConfig) -> dict:
 
 def frame_to_frame(frames: list[Frame]) -> float:
     """ATE RMSE (cm) of chained frame-to-frame Open3D RGB-D odometry (hybrid, Open3D's default criteria)."""
-    # Open3D's defaults: iterations coarsest first, no early exit before 1e-6 relative change
+    # Open3D's defaults ([10, 5, 3] coarsest first; ours are listed finest first), no early exit before 1e-6
     cfg = TrackerConfig(scale=1, method="hybrid", iterations=(3, 5, 10), relative_change=1e-6)
     poses = [np.eye(4)]
     for a, b in zip(frames, frames[1:], strict=False):

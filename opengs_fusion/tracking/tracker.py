@@ -85,15 +85,17 @@ class TrackerConfig:
             drop about fourfold).
         method: Open3D odometry loss, "point_to_plane" or "hybrid" (photometric + geometric) (assumption:
             "point_to_plane"; measured in the bench, see docs/decisions.md).
-        iterations: Gauss-Newton iterations per pyramid level, coarsest level first (assumption: (10, 5), two
-            levels: 80x60 and 160x120 at the default scale; a third level at 40x30 made the point-to-plane solve
+        iterations: Gauss-Newton iterations per pyramid level, finest level first (the levels run coarsest
+            first; assumption: (10, 5), two levels: 10 at 160x120 and 5 at 80x60 at the default scale; Open3D's
+            criteria list is coarsest first and the code passes it reversed, docs/decisions.md "Iterations per
+            pyramid level"; a third level at 40x30 made the point-to-plane solve
             singular or diverge on the synthetic room within two frames).
         relative_change: a pyramid level stops early once an iteration changes both the inlier fitness and the
             inlier RMSE by less than this fraction (Open3D's ``OdometryConvergenceCriteria`` relative_fitness and
             relative_rmse; its default 1e-6 lets almost every call run all its iterations). Assumption: 1e-3; on
             both benchmark sequences (tracker alone, 300 frames) it cut the odometry's time by 25-30 % and moved
             ATE by less than 0.05 cm, within the run-to-run spread (docs/decisions.md).
-        frame_iterations: iterations per level of a first registration to the last good *frame* (coarsest first;
+        frame_iterations: iterations per level of a first registration to the last good *frame* (finest first;
             () = off, register to the model only; assumption: (10, 5)). The model view is then ray-cast at that
             estimate and the frame registered to it (``iterations``), which removes the frame-to-frame drift. On
             its own, frame-to-model at 5 cm voxels was the weaker stage: a one-frame TSDF is a coarse surface
@@ -157,7 +159,7 @@ class TrackerConfig:
             the whole correction is kept. Assumption, measured on the synthetic room of seed 7 (a fast turn; tracker
             alone): without it the track, once lost at frame 122, never came back (178 of 300 frames lost); with
             it 116-119, back at frame 203 (docs/decisions.md, "Losing the track and coming back").
-        recover_iterations: iterations per level of that registration, coarsest first (assumption: (20, 10)).
+        recover_iterations: iterations per level of that registration, finest first (assumption: (20, 10)).
         recover_outlier_trunc: its ``depth_outlier_trunc``, metres (assumption: 0.15: a dead-reckoned pose 5 cm
             and 5 degrees off moves surfaces at 2 m by up to 20 cm, which the tracking value 0.07 cuts away).
         relocalise_after: after this many consecutive lost frames, also try the poses of older keyframes
@@ -347,13 +349,13 @@ def rgbd_odometry(source_depth: np.ndarray, source_color: np.ndarray, target_dep
             [h, w, 3] in [0, 1]. K: float64 [3, 3] for that size. init: float64 [4, 4] initial source-to-target.
         config: thresholds (and the default method and iterations).
         method: "point_to_plane" or "hybrid" (None = ``config.method``).
-        iterations: per pyramid level, coarsest first (None = ``config.iterations``).
+        iterations: per pyramid level, finest (the given size) first (None = ``config.iterations``).
     Returns:
         float64 [4, 4] source-to-target transform (maps source-camera points into the target camera), or None when
         Open3D reports a singular system (too few correspondences at some pyramid level).
     """
     m = _OD.Method.Hybrid if (method or config.method) == "hybrid" else _OD.Method.PointToPlane
-    # Open3D lists the criteria finest level first
+    # Open3D lists the criteria coarsest level first; ours are finest first
     rel = float(config.relative_change)
     criteria = [_OD.OdometryConvergenceCriteria(int(n), rel, rel)
                 for n in reversed(tuple(iterations or config.iterations))]

@@ -83,6 +83,13 @@ class TrackerConfig:
         scale: track at 1 / scale of the frame resolution (every scale-th pixel; assumption: 2, i.e. 160x120 for
             320x240 input: at 5 cm voxels the model holds no finer detail, and the ray-cast and odometry cost
             drop about fourfold).
+        model_scale: the model stage (ray-cast model view, registration to it, and the checks) runs at a further
+            1 / model_scale of the tracking resolution (assumption: 2, i.e. 80x60 for 320x240 input; the frame stage
+            stays at the tracking resolution and gives the fine alignment, the model stage removes its drift).
+            Measured, tracker alone, 300 frames, 2 AMD EPYC cores (docs/decisions.md "The model stage at half the
+            tracking resolution"): the ray-cast is half of a tracked frame at 1, and 2 took the synthetic room from
+            29-37 to 20-23 ms a frame (ATE 1.25-1.30 -> 1.08-1.19 cm) and 7-Scenes from 19.3 to 9.8 ms (ATE 3.10 ->
+            3.29 cm; 2.02 -> 1.86 cm with the mapper's keyframe refinement).
         method: Open3D odometry loss, "point_to_plane" or "hybrid" (photometric + geometric) (assumption:
             "point_to_plane"; measured in the bench, see docs/decisions.md).
         iterations: Gauss-Newton iterations per pyramid level, finest level first (the levels run coarsest
@@ -175,6 +182,7 @@ class TrackerConfig:
     """
 
     scale: int = 2
+    model_scale: int = 2
     method: str = "point_to_plane"
     iterations: tuple[int, ...] = (10, 5)
     relative_change: float = 1e-3
@@ -206,8 +214,9 @@ class TrackerConfig:
     photometric: PhotometricConfig = dataclasses.field(default_factory=PhotometricConfig)
 
     def __post_init__(self) -> None:
-        if self.scale < 1:
-            raise ValueError(f"scale must be >= 1, got {self.scale}")
+        for name in ("scale", "model_scale"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("method", "frame_method"):
             if getattr(self, name) not in ("point_to_plane", "hybrid"):
                 raise ValueError(f"{name} must be 'point_to_plane' or 'hybrid', got {getattr(self, name)!r}")
@@ -269,6 +278,7 @@ class _Input:
     depth: np.ndarray
     color: np.ndarray
     K: np.ndarray
+    _scaled: dict[int, _Input] = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def width(self) -> int:
@@ -288,6 +298,18 @@ class _Input:
     def information(self) -> np.ndarray:
         """float64 [6, 6] point-to-plane information of this frame's depth (:func:`point_to_plane_information`)."""
         return point_to_plane_information(self.depth, self.K, self.scale_m)
+
+    def at_scale(self, k: int) -> _Input:
+        """This input at 1 / k of its size (every k-th pixel; Open3D's convention keeps K / k exact); k = 1: self."""
+        if k <= 1:
+            return self
+        hit = self._scaled.get(k)
+        if hit is None:
+            K = self.K.copy()
+            K[:2] /= k
+            hit = self._scaled[k] = _Input(depth=np.ascontiguousarray(self.depth[::k, ::k]),
+                                           color=np.ascontiguousarray(self.color[::k, ::k]), K=K)
+        return hit
 
     @property
     def K_project(self) -> np.ndarray:
@@ -617,6 +639,7 @@ class Tracker:
         T_start = self._frame_to_frame(inp, T_pred) if use_frame else T_pred
         T_frame = T_start if T_start is not T_pred else None
         fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0, T_frame)
+        inp = inp.at_scale(c.model_scale)  # the model stage's resolution
         view = raycast(inp.K_project, T_start, inp.width, inp.height)
         if view.valid_fraction < c.min_model_fraction:
             return fail, EMPTY_MODEL

@@ -336,3 +336,26 @@ def test_evaluate_is_alignment_invariant_and_measures_error() -> None:
     assert 0.003 < e.ate_rmse_m < 0.007 and 0.008 < e.rpe_trans_m < 0.012
     with pytest.raises(TrajectoryError):
         evaluate(Trajectory(gt.timestamps[:2] + 100.0, gt.poses[:2]), gt)
+
+
+def test_model_stage_runs_at_a_quarter_of_the_pixels_unless_asked_for_the_full_view(room: SyntheticSource) -> None:
+    """``TrackerConfig.model_scale`` 2: the model view is ray-cast at half the tracking resolution (80x60 for
+    320x240 input at ``scale`` 2); ``track(..., fine=True)`` (the mapper's frames due as keyframes) ray-casts it at
+    the tracking resolution. Both track the known motion."""
+    run = _Run(dataclasses.replace(GEOMETRY_ONLY, model_scale=2))
+    sizes: list[tuple[int, int]] = []
+
+    def recording(K: np.ndarray, T: np.ndarray, w: int, h: int):
+        sizes.append((w, h))
+        return run.raycast(K, T, w, h)
+
+    frames = _screw_frames(room, 8, start=90)
+    for i, f in enumerate(frames):
+        sizes.clear()
+        r = run.tracker.track(f, recording, fine=(i % 4 == 3))
+        assert r.ok, r.reason
+        run.tsdf.integrate(f.depth, f.K, r.T_wc, f.rgb)
+        if i > 0:
+            assert sizes == ([(160, 120)] if i % 4 == 3 else [(80, 60)])
+        gt = _relative(frames[0].T_wc, f.T_wc)
+        assert np.linalg.norm(r.T_wc[:3, 3] - gt[:3, 3]) < 0.01

@@ -351,7 +351,9 @@ class Mapper:
                 self.tracker.resume(self.trajectory[-1][1])
         photo = self.config.tracker.photometric
         refine = self._refine_photometric if photo.iterations > 0 and len(self.map.gaussians) > 0 else None
-        return self.tracker.track(frame, self.map.raycast, refine)
+        # a frame due as a keyframe by count gets the tracker's full-resolution model stage: its pose trains Gaussians
+        due = self._last_kf_pose is None or self._since_kf >= self.config.keyframe_every
+        return self.tracker.track(frame, self.map.raycast, refine, fine=due)
 
     def _refine_photometric(self, frame: Frame, T_wc: np.ndarray) -> np.ndarray:
         """The tracker's photometric step: the pose refined against the map's Gaussians (a read snapshot)."""

@@ -509,6 +509,7 @@ class Tracker:
         self._keyframes: list[np.ndarray] = []
         self._since_keyframe = 0
         self._tracked = 0  # frames accepted so far
+        self._model_scale = max(1, int(self.config.model_scale))  # of the frame being tracked (see track)
         self.consecutive_lost = 0
         self.lost_frames = 0
         self.lost_reasons: dict[str, int] = {}
@@ -534,7 +535,8 @@ class Tracker:
         self._tracked = max(self._tracked, self.config.model_warmup)
 
     # ------------------------------------------------------------------------------------------------------------
-    def track(self, frame: Frame, raycast: ModelRaycast, refine: PoseRefiner | None = None) -> TrackResult:
+    def track(self, frame: Frame, raycast: ModelRaycast, refine: PoseRefiner | None = None, *,
+              fine: bool = False) -> TrackResult:
         """Estimate the pose of ``frame`` against the model (``frame.T_wc`` is ignored).
 
         Args:
@@ -542,9 +544,12 @@ class Tracker:
             raycast: the map's model view (see :class:`ModelRaycast`).
             refine: a last step on a registered pose, ``refine(frame, T_wc) -> T_wc`` (the mapper's photometric
                 refinement against its Gaussians); None keeps the geometric pose.
+            fine: run the model stage at the tracking resolution for this frame, not at 1 / ``model_scale`` of it
+                (the mapper asks for it on frames due as keyframes: the Gaussians are trained from their poses).
         Returns:
             :class:`TrackResult`; the tracker's state is updated (last pose, velocity, keyframe poses, loss counts).
         """
+        self._model_scale = 1 if fine else max(1, int(self.config.model_scale))
         t0 = time.perf_counter()
         inp = self._prepare(frame)
         if float((inp.depth > 0).mean()) < self.config.min_valid_depth:
@@ -639,7 +644,7 @@ class Tracker:
         T_start = self._frame_to_frame(inp, T_pred) if use_frame else T_pred
         T_frame = T_start if T_start is not T_pred else None
         fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0, T_frame)
-        inp = inp.at_scale(c.model_scale)  # the model stage's resolution
+        inp = inp.at_scale(self._model_scale)  # the model stage's resolution
         view = raycast(inp.K_project, T_start, inp.width, inp.height)
         if view.valid_fraction < c.min_model_fraction:
             return fail, EMPTY_MODEL

@@ -85,7 +85,8 @@ class TrackerConfig:
             drop about fourfold).
         model_scale: the model stage (ray-cast model view, registration to it, and the checks) runs at a further
             1 / model_scale of the tracking resolution (assumption: 2, i.e. 80x60 for 320x240 input; the frame stage
-            stays at the tracking resolution and gives the fine alignment, the model stage removes its drift).
+            stays at the tracking resolution and gives the fine alignment, the model stage removes its drift;
+            ``Tracker.track(fine=True)``, which the mapper asks for on frames due as keyframes, runs it at 1).
             Measured, tracker alone, 300 frames, 2 AMD EPYC cores (docs/decisions.md "The model stage at half the
             tracking resolution"): the ray-cast is half of a tracked frame at 1, and 2 took the synthetic room from
             29-37 to 20-23 ms a frame (ATE 1.25-1.30 -> 1.08-1.19 cm) and 7-Scenes from 19.3 to 9.8 ms (ATE 3.10 ->

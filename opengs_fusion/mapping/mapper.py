@@ -352,8 +352,7 @@ class Mapper:
         photo = self.config.tracker.photometric
         refine = self._refine_photometric if photo.iterations > 0 and len(self.map.gaussians) > 0 else None
         # a frame due as a keyframe by count gets the tracker's full-resolution model stage: its pose trains Gaussians
-        due = self._last_kf_pose is None or self._since_kf >= self.config.keyframe_every
-        return self.tracker.track(frame, self.map.raycast, refine, fine=due)
+        return self.tracker.track(frame, self.map.raycast, refine, fine=self._keyframe_due())
 
     def _refine_photometric(self, frame: Frame, T_wc: np.ndarray) -> np.ndarray:
         """The tracker's photometric step: the pose refined against the map's Gaussians (a read snapshot)."""
@@ -364,11 +363,13 @@ class Mapper:
         T, _, _ = refine_pose(g, frame.rgb, frame.depth, frame.K, T_wc, self.config.tracker.photometric)
         return T
 
+    def _keyframe_due(self) -> bool:
+        """The next frame is a keyframe by count (the first one, or ``keyframe_every`` frames since the last)."""
+        return self._last_kf_pose is None or self._since_kf >= self.config.keyframe_every
+
     def _is_keyframe(self, frame: Frame) -> bool:
         c = self.config
-        if self._last_kf_pose is None:
-            return True
-        if self._since_kf >= c.keyframe_every:
+        if self._keyframe_due():
             return True
         d = frame.T_wc[:3, 3] - self._last_kf_pose[:3, 3]
         R = self._last_kf_pose[:3, :3].T @ frame.T_wc[:3, :3]

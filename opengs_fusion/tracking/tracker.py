@@ -279,7 +279,6 @@ class _Input:
     depth: np.ndarray
     color: np.ndarray
     K: np.ndarray
-    _scaled: dict[int, _Input] = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def width(self) -> int:
@@ -304,13 +303,10 @@ class _Input:
         """This input at 1 / k of its size (every k-th pixel; Open3D's convention keeps K / k exact); k = 1: self."""
         if k <= 1:
             return self
-        hit = self._scaled.get(k)
-        if hit is None:
-            K = self.K.copy()
-            K[:2] /= k
-            hit = self._scaled[k] = _Input(depth=np.ascontiguousarray(self.depth[::k, ::k]),
-                                           color=np.ascontiguousarray(self.color[::k, ::k]), K=K)
-        return hit
+        K = self.K.copy()
+        K[:2] /= k
+        return _Input(depth=np.ascontiguousarray(self.depth[::k, ::k]),
+                      color=np.ascontiguousarray(self.color[::k, ::k]), K=K)
 
     @property
     def K_project(self) -> np.ndarray:
@@ -510,7 +506,6 @@ class Tracker:
         self._keyframes: list[np.ndarray] = []
         self._since_keyframe = 0
         self._tracked = 0  # frames accepted so far
-        self._model_scale = max(1, int(self.config.model_scale))  # of the frame being tracked (see track)
         self.consecutive_lost = 0
         self.lost_frames = 0
         self.lost_reasons: dict[str, int] = {}
@@ -550,16 +545,17 @@ class Tracker:
         Returns:
             :class:`TrackResult`; the tracker's state is updated (last pose, velocity, keyframe poses, loss counts).
         """
-        self._model_scale = 1 if fine else max(1, int(self.config.model_scale))
         t0 = time.perf_counter()
         inp = self._prepare(frame)
+        model = inp.at_scale(1 if fine else self.config.model_scale)  # the model stage's resolution
         if float((inp.depth > 0).mean()) < self.config.min_valid_depth:
             return self._lost(NO_DEPTH, t0)
         if self._last is None:
             return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)
-        best, reason, frame_pose = self._register_candidates(inp, raycast, self._candidates())
+        best, reason, frame_pose = self._register_candidates(inp, model, raycast, self._candidates())
         if best is None and self.consecutive_lost + 1 >= self.config.relocalise_after:
-            best, reloc_reason, _ = self._register_candidates(inp, raycast, self._keyframe_candidates(), False)
+            best, reloc_reason, _ = self._register_candidates(inp, model, raycast, self._keyframe_candidates(),
+                                                                  False)
             if best is not None:
                 return self._accept(best.T_wc, RELOCALISED, best.fitness, best.rmse, t0, inp)
             reason = reason or reloc_reason
@@ -619,15 +615,16 @@ class Tracker:
         n = self.config.relocalise_candidates
         return [T.copy() for T in reversed(self._keyframes[-n:])]
 
-    def _register_candidates(self, inp: _Input, raycast: ModelRaycast, candidates: Sequence[np.ndarray],
-                             use_frame: bool = True) -> tuple[_Registration | None, str | None, np.ndarray | None]:
+    def _register_candidates(self, inp: _Input, model: _Input, raycast: ModelRaycast,
+                             candidates: Sequence[np.ndarray], use_frame: bool = True
+                             ) -> tuple[_Registration | None, str | None, np.ndarray | None]:
         """Register from each candidate pose; the best (highest fitness) that passes the checks, or the reason the
         first candidate failed; and the first candidate's pose after the frame stage (None when it had none)."""
         best: _Registration | None = None
         first_reason: str | None = None
         frame_pose: np.ndarray | None = None
         for i, T_pred in enumerate(candidates):
-            reg, reason = self._register(inp, raycast, T_pred, use_frame)
+            reg, reason = self._register(inp, model, raycast, T_pred, use_frame)
             if i == 0:
                 frame_pose = reg.T_frame
             if reason is not None:
@@ -637,15 +634,16 @@ class Tracker:
                 best = reg
         return best, (None if best is not None else first_reason), frame_pose
 
-    def _register(self, inp: _Input, raycast: ModelRaycast, T_pred: np.ndarray,
+    def _register(self, inp: _Input, model: _Input, raycast: ModelRaycast, T_pred: np.ndarray,
                   use_frame: bool = True) -> tuple[_Registration, str | None]:
-        """Register the frame from ``T_pred`` (to the last good frame when ``use_frame``, then to the model ray-cast
-        there) and check the result; returns the attempt and its failure (or None)."""
+        """Register the frame from ``T_pred`` (``inp`` to the last good frame when ``use_frame``, then ``model``, the
+        frame at the model stage's resolution, to the model ray-cast there) and check the result; returns the
+        attempt and its failure (or None)."""
         c = self.config
         T_start = self._frame_to_frame(inp, T_pred) if use_frame else T_pred
         T_frame = T_start if T_start is not T_pred else None
         fail = _Registration(T_pred, 0.0, 0.0, 0.0, 0.0, T_frame)
-        inp = inp.at_scale(self._model_scale)  # the model stage's resolution
+        inp = model
         view = raycast(inp.K_project, T_start, inp.width, inp.height)
         if view.valid_fraction < c.min_model_fraction:
             return fail, EMPTY_MODEL

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -21,6 +22,7 @@ from opengs_fusion.map.snapshot import GaussianArrays, KeyframeInfo, MapSnapshot
 from opengs_fusion.map.voxels import voxel_ids
 from opengs_fusion.query import AdaptiveConfig, QueryCancelled, QueryConfig, QueryEngine, QueryProgress
 from opengs_fusion.query.clustering import dbscan_clusters, dbscan_labels
+from opengs_fusion.query.instances import InstanceConfig
 from opengs_fusion.query.judges import (
     JudgeContext,
     JudgeDecision,
@@ -243,22 +245,30 @@ def test_low_seeds_found_only_when_the_judge_vouches_and_rejection() -> None:
     _, _, gsim = QueryEngine(FakeTextEncoder()).similarity(snap, "bin")
     n_blob = 125
     assert gsim[n_blob : 2 * n_blob].max() < 0.8 and gsim[n_blob : 2 * n_blob].min() >= 0.6
-    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, seed_floor=0.6))
+    no_exemplars = InstanceConfig(exemplar_threshold=None)  # the instance stage's step 3 would add it too
+    cfg = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, seed_floor=0.6), instances=no_exemplars)
     events: list[QueryProgress] = []
     res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), cfg).query(snap, "bin", on_progress=events.append)
     found = sorted(int(np.bincount(o.gaussian_index // n_blob).argmax()) for o in res.objects)
     assert found == [0, 1]  # both bins, the atypical one through a low seed
     assert any("below it" in e.message for e in events if e.stage == 1)
     # low seeds are off by default (the paper's Stage 1 only): one bin
-    plain = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2))
+    plain = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2), instances=no_exemplars)
     res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), plain).query(snap, "bin")
     assert len(res.objects) == 1 and np.all(res.objects[0].gaussian_index < n_blob)
+    # ... but the default instance stage adds the atypical bin as an instance shaped like the returned one
+    res = QueryEngine(FakeTextEncoder(), AgreementJudge(0.9), dataclasses.replace(plain, instances=InstanceConfig())
+                      ).query(snap, "bin")
+    assert [o.threshold_source for o in res.objects] == ["adaptive", "exemplar"]
+    assert np.all(res.objects[1].gaussian_index // n_blob == 1)
+    assert res.objects[1].confidence < res.objects[0].confidence
     # a judge that cannot tell (MLLM) never sees low seeds: the paper's behaviour, one bin
     res = QueryEngine(FakeTextEncoder(), AgreementJudge(None), cfg).query(snap, "bin")
     assert len(res.objects) == 1 and np.all(res.objects[0].gaussian_index < n_blob)
     # agreement below min_agreement rejects Stage-1 clusters too; min_agreement=0 keeps them
     assert QueryEngine(FakeTextEncoder(), AgreementJudge(0.05), cfg).query(snap, "bin").objects == []
-    keep = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, min_agreement=0.0, seed_floor=None))
+    keep = QueryConfig(adaptive=AdaptiveConfig(iterations=1, num_views=2, min_agreement=0.0, seed_floor=None),
+                       instances=no_exemplars)
     assert len(QueryEngine(FakeTextEncoder(), AgreementJudge(0.05), keep).query(snap, "bin").objects) == 1
 
 

@@ -239,3 +239,63 @@ def test_surface_part_removes_the_wall_that_grew_with_a_picture() -> None:
     assert len(parts[0].indices) - n_pic <= 0.02 * near_pic.sum()  # colour noise keeps a few wall Gaussians
     box_cand = Candidate(np.arange(n_wall + n_pic, len(means)), 0.8, "stage1", None, 0.9)
     assert surface_part(box_cand, sim, claimed, means, colors, normals, cfg, 0.1, 10) == [box_cand]
+
+
+def test_exemplars_add_the_weaker_instances_shaped_like_a_returned_one() -> None:
+    """An atypical chair (similarity under every seed) shaped like the returned chair is added, with a lower
+    score; a stool (a third of the height), a flat rug and the left-out back of the returned chair (touching it)
+    are not."""
+    from opengs_fusion.query.instances import exemplars
+
+    chair = grid_box(np.array([0.0, 0.0, 0.25]), (0.5, 0.45, 0.5), 0.04)
+    odd = grid_box(np.array([2.0, 0.0, 0.26]), (0.48, 0.5, 0.52), 0.04)  # within 15 % on every side
+    stool = grid_box(np.array([-2.0, 0.0, 0.09]), (0.45, 0.45, 0.18), 0.04)
+    rug = grid_box(np.array([0.0, 2.0, 0.01]), (0.5, 0.45, 0.02), 0.04)
+    back = grid_box(np.array([0.0, 0.27, 0.75]), (0.5, 0.04, 0.5), 0.04)
+    parts = [chair, odd, stool, rug, back]
+    means = np.concatenate(parts).astype(np.float64)
+    inst = np.concatenate([np.full(len(p), k) for k, p in enumerate(parts)])
+    gsim = np.array([0.95, 0.62, 0.62, 0.62, 0.62], np.float32)[inst]
+    claimed = np.zeros(len(means), bool)
+    returned = Candidate(np.flatnonzero(inst == 0), 0.8, "adaptive", 1.0, 0.95)
+    found = exemplars([returned], gsim, claimed, means, InstanceConfig(), eps=0.1, min_samples=10)
+    assert [set(inst[c.indices].tolist()) for c in found] == [{1}]
+    assert found[0].source == "exemplar" and found[0].score == pytest.approx(0.62)
+    # claimed by a surface, below the threshold, or the step off: nothing
+    assert exemplars([returned], gsim, inst == 1, means, InstanceConfig(), 0.1, 10) == []
+    assert exemplars([returned], gsim, claimed, means, InstanceConfig(exemplar_threshold=0.7), 0.1, 10) == []
+    assert exemplars([returned], gsim, claimed, means, InstanceConfig(exemplar_threshold=None), 0.1, 10) == []
+    # through the whole stage, only when the query is not about a surface (``surface`` given)
+    rows = np.full(len(means), -1, np.int64)
+    unit = normalized_embeddings(np.ones((1, D), np.float32))
+    surface = (np.full((len(means), 3), 0.5), np.zeros((len(means), 3)))
+    out = instances([returned], means, gsim, rows, unit, class_vec("chair"), InstanceConfig(), VOXEL, claimed,
+                    (2.0, 10), surface)
+    assert [set(inst[c.indices].tolist()) for c in out] == [{0}, {1}]
+    assert len(instances([returned], means, gsim, rows, unit, class_vec("chair"), InstanceConfig(), VOXEL,
+                         claimed, (2.0, 10))) == 1
+
+
+def test_fragments_are_small_next_to_the_answer_and_small_in_themselves() -> None:
+    """A 40-Gaussian piece of wall beside a 1,000-Gaussian picture is a fragment; the same piece alone (a bin in
+    a map of few frames) or a 130-Gaussian lamp beside a large object is not; through the whole stage the
+    piece is dropped and the picture kept."""
+    from opengs_fusion.query.instances import fragments
+
+    cfg = InstanceConfig()
+    assert fragments([1000, 40], cfg) == [False, True]
+    assert fragments([40], cfg) == [False]
+    assert fragments([32, 30], cfg) == [False, False]
+    assert fragments([2500, 130], cfg) == [False, False]
+    assert fragments([1000, 40], InstanceConfig(fragment_gaussians=None)) == [False, False]
+    picture = grid_box(np.array([0.0, 0.0, 1.5]), (0.02, 1.2, 0.9), 0.03)
+    piece = grid_box(np.array([0.0, 2.0, 1.5]), (0.02, 0.2, 0.2), 0.03)
+    means = np.concatenate([picture, piece]).astype(np.float64)
+    inst = np.concatenate([np.zeros(len(picture)), np.ones(len(piece))]).astype(np.int64)
+    assert len(picture) >= 1000 and 30 <= len(piece) < 100
+    gsim = np.full(len(means), 0.9, np.float32)
+    cands = [Candidate(np.flatnonzero(inst == k), 0.8, "adaptive", 1.0, 0.9) for k in (0, 1)]
+    rows = np.full(len(means), -1, np.int64)
+    unit = normalized_embeddings(np.ones((1, D), np.float32))
+    out = instances(cands, means, gsim, rows, unit, class_vec("chair"), cfg, VOXEL)
+    assert [set(inst[c.indices].tolist()) for c in out] == [{0}]

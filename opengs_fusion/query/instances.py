@@ -23,7 +23,16 @@ passes grows into a room-sized blob of structure with the objects on it. This st
    (cosine >= ``merge_cosine``; the core = the object's voxels at or above its median raw cosine with the query),
    they are stacked (vertical gap between their boxes <= ``merge_vertical_gap`` metres) and one lies over the
    other (at least ``merge_footprint`` of its Gaussians fall inside the other's horizontal footprint, grown by a
-   voxel). Two instances side by side, touching or not, do not lie over one another and stay two.
+   voxel). Two instances side by side, touching or not, do not lie over one another and stay two;
+2b. drops fragments (:func:`fragments`): merged objects small both in Gaussians and next to the answer's largest
+   object, the pieces of wall and floor, and of objects another box holds, that passed every test above;
+3. adds the instances that look like a returned one but score lower (:func:`exemplars`): an atypical chair whose
+   embedding lies further from the class text than the others' reaches no Stage-1 seed, and any threshold low
+   enough for it lets the sofa in first. At ``exemplar_threshold``, the Gaussians that no surface claims and no
+   returned object holds are split into DBSCAN components; a component whose gravity box matches a returned
+   object's (or an already added one's) in every extent (within ``exemplar_tolerance``) and that lies apart from
+   every returned object (``exemplar_gap``) is one more instance of the same kind. Its score is its own mean
+   similarity, so it ranks below the objects it was matched to. Off when the query is about a surface.
 """
 
 from __future__ import annotations
@@ -74,6 +83,25 @@ class InstanceConfig:
         merge_footprint: assumption: 0.3; a pot under its foliage: 0.92-0.94.
         agreement_weight: confidence = score x judge agreement (True) or the score alone (False; default,
             measured: AP@0.25 0.614 vs 0.599 with the weight, bench_objects, 3 rooms, offline judge).
+        exemplar_threshold: normalised similarity at which step 3 looks for more instances like the returned ones
+            (assumption: 0.5; the atypical chairs of the synthetic rooms have median 0.63-0.64, the typical ones
+            0.82-0.93). None disables step 3.
+        exemplar_tolerance: relative difference allowed on each extent (long side, short side, height; relative to
+            the larger of the two) between a component and a returned or already added object (assumption: 0.2;
+            the boxes of the chairs of one synthetic room, as the query returns them, differ by up to 16 %; a stool
+            and a bed's edge differ from a chair by 40 % or more in some extent).
+        exemplar_gap: metres; a component closer than this to a returned object's Gaussians is a part of it the
+            threshold left out, not another instance (assumption: 0.1, two voxels).
+        fragment_gaussians: a merged object (step 2b) with fewer Gaussians than this and than ``fragment_fraction``
+            of the answer's largest object is a fragment and dropped; step 3 adds none (assumption: 100 at the
+            default 5 cm voxels; measured on the adaptive answers of the synthetic rooms: 18 of 33 wrong objects,
+            pieces of wall, floor and of objects another box holds, have 33-80 Gaussians and 0.8-13 % of their
+            answer's largest object; 2 of 140 right ones have fewer than 100; the smallest whole objects, bins
+            and vases, 122+. Unlike a larger ``min_gaussians`` it is applied after the merge, so a lamp's shade
+            and base count together). None disables it.
+        fragment_fraction: the relative half of the fragment test (assumption: 0.25): in a map where every object
+            is small (few frames, low resolution: a bin of 32 Gaussians) an answer's only or largest object is
+            never a fragment.
     """
 
     enabled: bool = True
@@ -92,6 +120,11 @@ class InstanceConfig:
     merge_vertical_gap: float = 0.8
     merge_footprint: float = 0.3
     agreement_weight: bool = False
+    exemplar_threshold: float | None = 0.5
+    exemplar_tolerance: float = 0.2
+    exemplar_gap: float = 0.1
+    fragment_gaussians: int | None = 100
+    fragment_fraction: float = 0.25
 
 
 @dataclasses.dataclass
@@ -225,6 +258,15 @@ def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool
             for c in cands]
 
 
+def fragments(sizes: list[int], config: InstanceConfig, largest: int | None = None) -> list[bool]:
+    """Which objects of an answer (Gaussian counts ``sizes``) step 2b drops: fewer Gaussians than
+    ``fragment_gaussians`` and than ``fragment_fraction`` x the largest (of ``sizes``, or ``largest`` when given)."""
+    if config.fragment_gaussians is None or not sizes:
+        return [False] * len(sizes)
+    top = max(sizes) if largest is None else largest
+    return [n < config.fragment_gaussians and n < config.fragment_fraction * top for n in sizes]
+
+
 def core_embedding(indices: np.ndarray, rows: np.ndarray, unit: UnitEmbeddings, query: np.ndarray) -> np.ndarray:
     """float32 [D] unit mean embedding of the object's voxels whose raw cosine with the query is at or above the
     median over its voxels (zeros when none of its Gaussians has a semantic voxel).
@@ -304,6 +346,58 @@ def merged(cands: list[Candidate], group: list[int], gaussian_sim: np.ndarray) -
                      max(agr) if agr else None, float(gaussian_sim[idx].mean()))
 
 
+def box_extents(points: np.ndarray) -> np.ndarray:
+    """float64 [3] metres: the gravity box of ``points`` (float [P, 3], world, z up) as (long side, short side,
+    height)."""
+    return np.asarray(fit_oriented_box(points).size, np.float64)
+
+
+def shaped_like(extents: np.ndarray, shapes: np.ndarray, tolerance: float) -> bool:
+    """Whether ``extents`` (float [3] metres, :func:`box_extents`) match some row of ``shapes`` (float [K, 3]) on
+    every extent within ``tolerance``, relative to the larger of the two."""
+    rel = np.abs(extents - shapes) / np.maximum(np.maximum(extents, shapes), 1e-6)
+    return bool(np.any(np.all(rel <= tolerance, axis=1)))
+
+
+def exemplars(kept: list[Candidate], gaussian_sim: np.ndarray, claimed: np.ndarray, means: np.ndarray,
+              config: InstanceConfig, eps: float, min_samples: int) -> list[Candidate]:
+    """Step 3 (module docstring): the further instances, each shaped like a returned object; [] when none.
+
+    Args:
+        kept: the returned candidates after step 2 (the exemplars). gaussian_sim: float32 [N] normalised
+            similarity. claimed: bool [N] Gaussians a surface negative claims. means: float [N, 3] world metres.
+        config: thresholds. eps: DBSCAN radius, metres. min_samples: DBSCAN core size.
+    """
+    from scipy.spatial import cKDTree
+
+    if config.exemplar_threshold is None or not kept:
+        return []
+    taken = np.zeros(len(gaussian_sim), bool)
+    for c in kept:
+        taken[c.indices] = True
+    sel = np.flatnonzero((gaussian_sim >= config.exemplar_threshold) & ~claimed & ~taken)
+    if sel.size < config.min_gaussians:
+        return []
+    shapes = [box_extents(means[c.indices]) for c in kept]
+    tree = cKDTree(means[taken])
+    parts = [sel[p] for p in dbscan_clusters(means[sel], eps, min_samples) if p.size >= config.min_gaussians]
+    largest = max(c.indices.size for c in kept)
+    parts = [p for p, small in zip(parts, fragments([p.size for p in parts], config, largest)) if not small]
+    parts = [p for p in parts
+             if not np.isfinite(tree.query(means[p], k=1, distance_upper_bound=config.exemplar_gap)[0]).any()]
+    pending = {k: box_extents(means[p]) for k, p in enumerate(parts)}
+    found: list[Candidate] = []
+    while True:  # an added instance is an exemplar too
+        ref = np.stack(shapes)
+        match = [k for k, e in pending.items() if shaped_like(e, ref, config.exemplar_tolerance)]
+        if not match:
+            return found
+        for k in match:
+            found.append(Candidate(parts[k], float(config.exemplar_threshold), "exemplar", None,
+                                   float(gaussian_sim[parts[k]].mean())))
+            shapes.append(pending.pop(k))
+
+
 def wide_candidates(cands: list[Candidate], means: np.ndarray, config: InstanceConfig) -> bool:
     """Whether any candidate is wider than ``structure_extent`` (then step 0 needs the surface claims)."""
     ext = config.structure_extent
@@ -315,7 +409,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
               unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float,
               claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10),
               surface: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
-    """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts.
+    """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts,
+    add the instances shaped like a returned one.
 
     Args:
         cands: adaptive candidates. means: float [N, 3] Gaussian centres (world metres).
@@ -326,7 +421,7 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
             step 0.
         dbscan: (radius in voxel edges, core size) of the re-split's DBSCAN (``AdaptiveConfig``'s).
         surface: (colours float [N, 3] RGB in [0, 1], unit normals float [N, 3]) for step 0b, or None to skip it
-            (a query about a surface).
+            and step 3 (a query about a surface).
     """
     if not config.enabled or not cands:
         return list(cands)
@@ -339,7 +434,11 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
                  for p in surface_part(c, gaussian_sim, claimed, means, colors, normals, config, eps, min_samples)]
     kept = [c for c, weak in zip(cands, weak_candidates(cands, config)) if not weak]
     emb = [core_embedding(c.indices, rows, unit, query) for c in kept]
-    return [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
+    out = [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
+    out = [c for c, small in zip(out, fragments([c.indices.size for c in out], config)) if not small]
+    if claimed is not None and surface is not None:
+        out += exemplars(out, gaussian_sim, claimed, means, config, eps, min_samples)
+    return out
 
 
 def confidence(score: float, agreement: float | None, weight: bool = False) -> float:
@@ -353,8 +452,12 @@ __all__ = [
     "Candidate",
     "InstanceConfig",
     "confidence",
+    "box_extents",
     "core_embedding",
+    "exemplars",
+    "shaped_like",
     "footprint_fraction",
+    "fragments",
     "horizontal_extent",
     "instances",
     "merged",

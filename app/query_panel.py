@@ -204,7 +204,7 @@ class QueryPanel:
         gui = server.gui
         with gui.add_folder("Query"):
             with gui.add_form("Find objects") as self.form:
-                self.text = gui.add_text("Query", "", hint="e.g. chair, trash bin, couch")
+                self.text = gui.add_text("Query", "", hint="e.g. chair, the bins, couch")
                 self.mode = gui.add_dropdown("Mode", MODES, initial_value="adaptive")
                 self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, config.fixed_threshold,
                                                 hint="fixed mode only")

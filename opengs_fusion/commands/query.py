@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map", help="the folder written by `opengs-fusion map --out`, or its map.ckpt")
-    parser.add_argument("text", help='the object to find, e.g. "chair", "trash bin"')
+    parser.add_argument("text", help='the object to find, e.g. "chair", "the bins"')
     add_query_options(parser)
     parser.add_argument("--save", action="store_true", help="add the objects to MAP's object registry (atomic)")
 

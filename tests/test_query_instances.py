@@ -3,6 +3,8 @@ offline judge and instance stage."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hand_room import grid_box, intrinsics, look_at, zbuffer
@@ -21,8 +23,13 @@ AXIS = {"floor": 0, "sofa": 1, "chair": 2, "bin": 3}
 
 
 def class_vec(name: str) -> np.ndarray:
+    """Unit class embedding; "odd chair" is an atypical chair (raw cosine 0.68 with "chair", normalised about
+    0.65 in these rooms: under every Stage-1 seed)."""
     v = np.zeros(D, np.float32)
-    v[AXIS[name]] = 1.0
+    if name == "odd chair":
+        v[AXIS["chair"]], v[5] = 1.0, 1.126
+    else:
+        v[AXIS[name]] = 1.0
     v[7] = 0.3
     return v / np.linalg.norm(v)
 
@@ -125,6 +132,29 @@ def test_four_chairs_are_four_objects_each_box_containing_its_chair() -> None:
     assert found == {1, 2, 3, 4}
     conf = [o.confidence for o in res.objects]
     assert conf == sorted(conf, reverse=True) and all(0.0 <= c <= 1.0 for c in conf)
+
+
+def test_atypical_chairs_no_seed_reaches_are_found_as_chairs_like_the_returned_ones() -> None:
+    """Two typical and two atypical chairs: the adaptive loop alone returns the two typical ones; the instance
+    stage's exemplar step adds the other two, ranked below them, each box containing its chair."""
+    def solid_chair(center: np.ndarray) -> np.ndarray:  # a chair whose legs the map joins to its seat
+        return np.concatenate([grid_box(center + np.array([0.0, 0.0, 0.3]), (0.45, 0.45, 0.6), 0.03),
+                               grid_box(center + np.array([0.0, 0.2, 0.85]), (0.45, 0.06, 0.5), 0.03)])
+
+    names = ["chair", "odd chair", "chair", "odd chair"]
+    snap, inst = build_room([(n, solid_chair(c)) for n, c in zip(names, CHAIRS)])
+    _, _, gsim = engine().similarity(snap, "chair")
+    odd = np.isin(inst, [2, 4])
+    assert 0.5 < np.median(gsim[odd]) < 0.8
+    plain = QueryEngine(RoomEncoder(), OfflineJudge(), dataclasses.replace(
+        engine().config, instances=InstanceConfig(exemplar_threshold=None)))
+    assert {int(np.bincount(inst[o.gaussian_index]).argmax()) for o in plain.query(snap, "chair").objects} == {1, 3}
+    res = engine().query(snap, "chair")
+    found = [int(np.bincount(inst[o.gaussian_index]).argmax()) for o in res.objects]
+    assert sorted(found) == [1, 2, 3, 4]
+    assert [o.threshold_source for o in res.objects][2:] == ["exemplar", "exemplar"] and set(found[2:]) == {2, 4}
+    for o, k in zip(res.objects, found):
+        assert np.mean(o.box.contains(snap.gaussians.means[inst == k], tol=VOXEL)) > 0.9
 
 
 @pytest.mark.parametrize("mode", ["adaptive", "fixed"])

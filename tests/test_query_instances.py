@@ -329,3 +329,31 @@ def test_fragments_are_small_next_to_the_answer_and_small_in_themselves() -> Non
     unit = normalized_embeddings(np.ones((1, D), np.float32))
     out = instances(cands, means, gsim, rows, unit, class_vec("chair"), cfg, VOXEL)
     assert [set(inst[c.indices].tolist()) for c in out] == [{0}]
+
+
+def test_flat_patches_of_claimed_floor_are_dropped_after_the_merge() -> None:
+    """A flat piece of floor that the floor negative claims is dropped; a rug (flat, little claimed) stays; a lamp
+    whose flat base the floor claims keeps its base, because the base joins the lamp before the test."""
+    from opengs_fusion.query.instances import flat_patch
+
+    patch = grid_box(np.array([2.0, 0.0, 0.0]), (0.8, 0.7, 0.001), 0.04)
+    rug = grid_box(np.array([-2.0, 0.0, 0.005]), (1.6, 1.2, 0.01), 0.04)
+    base = grid_box(np.array([0.0, 2.0, 0.005]), (0.3, 0.3, 0.01), 0.03)
+    shade = grid_box(np.array([0.0, 2.0, 0.75]), (0.3, 0.3, 0.3), 0.03)  # 0.6 m above the base: the pole unseen
+    parts = [patch, rug, base, shade]
+    means = np.concatenate(parts).astype(np.float64)
+    inst = np.concatenate([np.full(len(p), k) for k, p in enumerate(parts)])
+    claimed = np.isin(inst, [0, 2, 3])  # context mixing: the floor claims the lamp too
+    claimed[np.flatnonzero(inst == 1)[::5]] = True  # and a fifth of the rug
+    cands = [Candidate(np.flatnonzero(inst == k), 0.8, "adaptive", 1.0, 0.9) for k in range(4)]
+    cfg = InstanceConfig()
+    assert [flat_patch(c, claimed, means, cfg) for c in cands] == [True, False, True, False]
+    assert not flat_patch(cands[0], claimed, means, InstanceConfig(patch_height=None))
+    # the whole stage: the base merges with the shade above it (same embedding, stacked) and the lamp stays whole
+    snap, _ = build_room([("bin", p) for p in parts])  # one embedding for all four (rows and unit from it)
+    unit = normalized_embeddings(snap.semantics.embeddings)
+    rows = voxel_lookup(snap.semantics.voxel_ids, snap.gaussians.voxel_ids)[-len(means):]
+    gsim = np.full(len(means), 0.9, np.float32)
+    surface = (np.full((len(means), 3), 0.5), np.zeros((len(means), 3)))
+    out = instances(cands, means, gsim, rows, unit, class_vec("bin"), cfg, VOXEL, claimed, (2.0, 10), surface)
+    assert sorted(sorted(set(inst[c.indices].tolist())) for c in out) == [[1], [2, 3]]

@@ -26,6 +26,9 @@ passes grows into a room-sized blob of structure with the objects on it. This st
    voxel). Two instances side by side, touching or not, do not lie over one another and stay two;
 2b. drops fragments (:func:`fragments`): merged objects small both in Gaussians and next to the answer's largest
    object, the pieces of wall and floor, and of objects another box holds, that passed every test above;
+2c. drops flat patches of a surface (:func:`flat_patch`): a merged object a voxel high that a surface negative
+   claims mostly ("floor lamp" reads floor-like to the encoder, so pieces of floor pass its thresholds; a lamp's
+   flat base, claimed as well, has joined its lamp by then). Off when the query is about a surface;
 3. adds the instances that look like a returned one but score lower (:func:`exemplars`): an atypical chair whose
    embedding lies further from the class text than the others' reaches no Stage-1 seed, and any threshold low
    enough for it lets the sofa in first. At ``exemplar_threshold``, the Gaussians that no surface claims and no
@@ -73,6 +76,11 @@ class InstanceConfig:
             voxels).
         surface_min_removed: a candidate is cut only when at least this fraction of it is surface (assumption:
             0.1).
+        patch_height: metres; a candidate flatter than this and mostly claimed (``structure_part_claimed``) is a
+            patch of floor (step 2c; assumption: 0.06, a voxel and a bit: the floor pieces "floor lamp" and
+            "carpet" return are 0.00-0.05 m high and claimed 1.0, the rugs 0.01 m high and claimed 0.08-0.49; no
+            right object of the synthetic rooms' answers, a stool's top 0.03 m high among them, was dropped).
+            None disables step 2c.
         min_gaussians: assumption: 30. Smaller candidates are dropped (the wall patches behind a plant had 33-43
             Gaussians, a chair-leg cluster 18; the smallest whole object in the synthetic rooms, a vase, has 150+).
         score_margin: assumption: 0.15. Candidates whose normalised score is more than this below the best
@@ -114,6 +122,7 @@ class InstanceConfig:
     surface_max_up: float = 0.5
     surface_ring: float = 0.15
     surface_min_removed: float = 0.1
+    patch_height: float | None = 0.06
     min_gaussians: int = 30
     score_margin: float = 0.15
     merge_cosine: float = 0.85
@@ -247,6 +256,23 @@ def surface_part(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarray,
         return []
     return [dataclasses.replace(cand, indices=rest[p], score=float(gaussian_sim[rest[p]].mean()))
             for p in dbscan_clusters(means[rest], eps, min_samples) if p.size >= min_samples]
+
+
+def flat_patch(cand: Candidate, claimed: np.ndarray, means: np.ndarray, config: InstanceConfig) -> bool:
+    """Step 2c for one object: whether it is a patch of floor (or of another horizontal surface) and nothing
+    else: flat (gravity-box height under ``patch_height``) and claimed by a surface negative for at least
+    ``structure_part_claimed`` of its Gaussians. A rug is as flat but the floor claims little of it; a lamp that
+    the floor claims almost wholly (context mixing) is not flat.
+
+    Args:
+        cand: the candidate. claimed: bool [N] (as :func:`structure_split`). means: float [N, 3] world metres.
+        config: thresholds.
+    """
+    idx = cand.indices
+    if config.patch_height is None or idx.size == 0:
+        return False
+    flat = box_extents(means[idx])[2] < config.patch_height
+    return bool(flat and claimed[idx].mean() >= config.structure_part_claimed)
 
 
 def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool]:
@@ -437,6 +463,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
     out = [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
     out = [c for c, small in zip(out, fragments([c.indices.size for c in out], config)) if not small]
     if claimed is not None and surface is not None:
+        out = [c for c in out if not flat_patch(c, claimed, means, config)]
+    if claimed is not None and surface is not None:
         out += exemplars(out, gaussian_sim, claimed, means, config, eps, min_samples)
     return out
 
@@ -457,6 +485,7 @@ __all__ = [
     "exemplars",
     "shaped_like",
     "footprint_fraction",
+    "flat_patch",
     "fragments",
     "horizontal_extent",
     "instances",

@@ -349,6 +349,11 @@ def test_flat_patches_of_claimed_floor_are_dropped_after_the_merge() -> None:
     cfg = InstanceConfig()
     assert [flat_patch(c, claimed, means, cfg) for c in cands] == [True, False, True, False]
     assert not flat_patch(cands[0], claimed, means, InstanceConfig(patch_height=None))
+    # a floor patch that took along 3 % of a sofa's edge (0.3 m up) is still flat
+    edge = grid_box(np.array([2.3, 0.3, 0.3]), (0.1, 0.1, 0.1), 0.04)[: len(patch) * 3 // 100]
+    both = np.concatenate([means, edge])
+    taken = Candidate(np.concatenate([cands[0].indices, np.arange(len(means), len(both))]), 0.8, "adaptive", 1.0, 0.9)
+    assert flat_patch(taken, np.concatenate([claimed, np.ones(len(edge), bool)]), both, cfg)
     # the whole stage: the base merges with the shade above it (same embedding, stacked) and the lamp stays whole
     snap, _ = build_room([("bin", p) for p in parts])  # one embedding for all four (rows and unit from it)
     unit = normalized_embeddings(snap.semantics.embeddings)

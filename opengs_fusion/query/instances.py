@@ -76,10 +76,11 @@ class InstanceConfig:
             voxels).
         surface_min_removed: a candidate is cut only when at least this fraction of it is surface (assumption:
             0.1).
-        patch_height: metres; a candidate flatter than this and mostly claimed (``structure_part_claimed``) is a
-            patch of floor (step 2c; assumption: 0.06, a voxel and a bit: the floor pieces "floor lamp" and
-            "carpet" return are 0.00-0.05 m high and claimed 1.0, the rugs 0.01 m high and claimed 0.08-0.49; no
-            right object of the synthetic rooms' answers, a stool's top 0.03 m high among them, was dropped).
+        patch_height: metres; an object flatter than this (5th-95th height percentile) and mostly claimed
+            (``structure_part_claimed``) is a patch of floor (step 2c; assumption: 0.06, a voxel and a bit: the
+            floor pieces "floor lamp" and "carpet" return are 0.00-0.05 m high and claimed 1.0, the rugs 0.01 m
+            and claimed 0.08-0.49; no right object of the synthetic rooms' answers, a stool's top 0.03 m high
+            among them, was dropped).
             None disables step 2c.
         min_gaussians: assumption: 30. Smaller candidates are dropped (the wall patches behind a plant had 33-43
             Gaussians, a chair-leg cluster 18; the smallest whole object in the synthetic rooms, a vase, has 150+).
@@ -260,9 +261,10 @@ def surface_part(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarray,
 
 def flat_patch(cand: Candidate, claimed: np.ndarray, means: np.ndarray, config: InstanceConfig) -> bool:
     """Step 2c for one object: whether it is a patch of floor (or of another horizontal surface) and nothing
-    else: flat (gravity-box height under ``patch_height``) and claimed by a surface negative for at least
-    ``structure_part_claimed`` of its Gaussians. A rug is as flat but the floor claims little of it; a lamp that
-    the floor claims almost wholly (context mixing) is not flat.
+    else: flat (the 5th to 95th percentile of its heights spans less than ``patch_height``, so that the few
+    Gaussians of a sofa's edge that a floor patch took along do not make it tall) and claimed by a surface
+    negative for at least ``structure_part_claimed`` of its Gaussians. A rug is as flat but the floor claims
+    little of it; a lamp that the floor claims almost wholly (context mixing) is not flat.
 
     Args:
         cand: the candidate. claimed: bool [N] (as :func:`structure_split`). means: float [N, 3] world metres.
@@ -271,7 +273,8 @@ def flat_patch(cand: Candidate, claimed: np.ndarray, means: np.ndarray, config: 
     idx = cand.indices
     if config.patch_height is None or idx.size == 0:
         return False
-    flat = box_extents(means[idx])[2] < config.patch_height
+    z = np.percentile(means[idx, 2], (5.0, 95.0))
+    flat = float(z[1] - z[0]) < config.patch_height
     return bool(flat and claimed[idx].mean() >= config.structure_part_claimed)
 
 

@@ -414,8 +414,8 @@ class QueryEngine:
         icfg, a = self.config.instances, self.config.adaptive
         active = self._active_surfaces(text)
         surface = None
-        wanted = icfg.surface_colour is not None or icfg.exemplar_threshold is not None
-        if wanted and active.size and active.all():  # not a query about a surface
+        wanted = (icfg.surface_colour, icfg.patch_height, icfg.exemplar_threshold) != (None, None, None)
+        if wanted and active.size and active.all():  # not a query about a surface: steps 0b, 2c and 3
             g = snapshot.gaussians
             surface = (np.asarray(g.colors, np.float64), gaussian_normals(np.asarray(g.quats, np.float64),
                                                                           np.asarray(g.scales, np.float64)))

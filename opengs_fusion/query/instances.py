@@ -80,8 +80,7 @@ class InstanceConfig:
             (``structure_part_claimed``) is a patch of floor (step 2c; assumption: 0.06, a voxel and a bit: the
             floor pieces "floor lamp" and "carpet" return are 0.00-0.05 m high and claimed 1.0, the rugs 0.01 m
             and claimed 0.08-0.49; no right object of the synthetic rooms' answers, a stool's top 0.03 m high
-            among them, was dropped).
-            None disables step 2c.
+            among them, was dropped). None disables step 2c.
         min_gaussians: assumption: 30. Smaller candidates are dropped (the wall patches behind a plant had 33-43
             Gaussians, a chair-leg cluster 18; the smallest whole object in the synthetic rooms, a vase, has 150+).
         score_margin: assumption: 0.15. Candidates whose normalised score is more than this below the best
@@ -159,10 +158,15 @@ class Candidate:
     extra: bool = False
 
 
+def box_extents(points: np.ndarray) -> np.ndarray:
+    """float64 [3] metres: the gravity box of ``points`` (float [P, 3], world, z up) as (long side, short side,
+    height)."""
+    return np.asarray(fit_oriented_box(points).size, np.float64)
+
+
 def horizontal_extent(points: np.ndarray) -> float:
     """Metres: the larger horizontal side of the gravity box of ``points`` (float [P, 3], world, z up)."""
-    size = fit_oriented_box(points).size
-    return float(max(size[0], size[1]))
+    return float(box_extents(points)[:2].max())
 
 
 def structure_split(cand: Candidate, gaussian_sim: np.ndarray, claimed: np.ndarray, means: np.ndarray,
@@ -375,12 +379,6 @@ def merged(cands: list[Candidate], group: list[int], gaussian_sim: np.ndarray) -
                      max(agr) if agr else None, float(gaussian_sim[idx].mean()))
 
 
-def box_extents(points: np.ndarray) -> np.ndarray:
-    """float64 [3] metres: the gravity box of ``points`` (float [P, 3], world, z up) as (long side, short side,
-    height)."""
-    return np.asarray(fit_oriented_box(points).size, np.float64)
-
-
 def shaped_like(extents: np.ndarray, shapes: np.ndarray, tolerance: float) -> bool:
     """Whether ``extents`` (float [3] metres, :func:`box_extents`) match some row of ``shapes`` (float [K, 3]) on
     every extent within ``tolerance``, relative to the larger of the two."""
@@ -439,7 +437,7 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
               claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10),
               surface: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
     """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts,
-    add the instances shaped like a returned one.
+    drop fragments and flat patches, add the instances shaped like a returned one.
 
     Args:
         cands: adaptive candidates. means: float [N, 3] Gaussian centres (world metres).
@@ -450,7 +448,7 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
             step 0.
         dbscan: (radius in voxel edges, core size) of the re-split's DBSCAN (``AdaptiveConfig``'s).
         surface: (colours float [N, 3] RGB in [0, 1], unit normals float [N, 3]) for step 0b, or None to skip it
-            and step 3 (a query about a surface).
+            and steps 2c and 3 (a query about a surface).
     """
     if not config.enabled or not cands:
         return list(cands)
@@ -465,9 +463,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
     emb = [core_embedding(c.indices, rows, unit, query) for c in kept]
     out = [merged(kept, g, gaussian_sim) for g in stacked_groups(means, kept, emb, config, voxel_size)]
     out = [c for c, small in zip(out, fragments([c.indices.size for c in out], config)) if not small]
-    if claimed is not None and surface is not None:
+    if claimed is not None and surface is not None:  # not a query about a surface
         out = [c for c in out if not flat_patch(c, claimed, means, config)]
-    if claimed is not None and surface is not None:
         out += exemplars(out, gaussian_sim, claimed, means, config, eps, min_samples)
     return out
 
@@ -482,17 +479,17 @@ def confidence(score: float, agreement: float | None, weight: bool = False) -> f
 __all__ = [
     "Candidate",
     "InstanceConfig",
-    "confidence",
     "box_extents",
+    "confidence",
     "core_embedding",
     "exemplars",
-    "shaped_like",
-    "footprint_fraction",
     "flat_patch",
+    "footprint_fraction",
     "fragments",
     "horizontal_extent",
     "instances",
     "merged",
+    "shaped_like",
     "stacked_groups",
     "structure_split",
     "vertical_gap",

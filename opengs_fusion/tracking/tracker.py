@@ -547,11 +547,11 @@ class Tracker:
         """
         t0 = time.perf_counter()
         inp = self._prepare(frame)
-        model = inp.at_scale(1 if fine else self.config.model_scale)  # the model stage's resolution
         if float((inp.depth > 0).mean()) < self.config.min_valid_depth:
             return self._lost(NO_DEPTH, t0)
         if self._last is None:
             return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)
+        model = inp.at_scale(1 if fine else self.config.model_scale)  # the model stage's resolution
         best, reason, frame_pose = self._register_candidates(inp, model, raycast, self._candidates())
         if best is None and self.consecutive_lost + 1 >= self.config.relocalise_after:
             best, reloc_reason, _ = self._register_candidates(inp, model, raycast, self._keyframe_candidates(),

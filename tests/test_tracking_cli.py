@@ -73,6 +73,28 @@ def test_dataset_poses_still_mapped_as_given() -> None:
     assert mapper.trajectory[0][0] == pytest.approx(f.timestamp)
 
 
+@pytest.mark.parametrize("poses", ["dataset", "track"])
+def test_a_frame_without_depth_to_fuse_is_skipped_and_counted(poses: str) -> None:
+    """All-zero depth, or depth all beyond the TSDF's depth_max (wrong units), first or mid-sequence: the frame is
+    counted as lost with reason "no depth" and changes nothing; Open3D never sees it (it refuses such a frame)."""
+    room = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
+    mapper = Mapper(MapperConfig(iters_new=1, iters_window=0, poses=poses))  # type: ignore[arg-type]
+    frames = [room.frame(i) for i in range(4)]
+    far = dataclasses.replace(frames[0], depth=frames[0].depth * np.float32(10.0))  # 0.1 mm read as mm
+    empty = dataclasses.replace(frames[2], depth=np.zeros_like(frames[2].depth))
+    for f in (far, frames[1], empty, frames[3]):
+        before = mapper.map.stats()
+        info = mapper.step(f)
+        after = mapper.map.stats()
+        if f is far or f is empty:
+            assert info.lost and info.T_wc is None
+            assert after["frames"] == before["frames"] and after["tsdf_blocks"] == before["tsdf_blocks"]
+        else:
+            assert not info.lost
+    assert mapper.lost_frames == 2 and mapper.lost_reasons == {"no depth": 2}
+    assert len(mapper.trajectory) == 2 and mapper.map.stats()["frames"] == 2
+
+
 def _seven_without_poses(dst: Path, n: int) -> Path:
     dst.mkdir(parents=True)
     shutil.copy(SEVEN / "camera-intrinsics.txt", dst)

@@ -253,12 +253,13 @@ def map_frames(mapper: Mapper, source: FrameSource, progress: bool = True,
 
 
 def progress_fields(mapper: Mapper, info: StepInfo) -> dict[str, object]:
-    """Progress-bar fields: keyframes, Gaussians, semantic voxels, and when tracking the lost-frame count and the
-    last tracking state ("tracked", or the reason of a loss)."""
+    """Progress-bar fields: keyframes, Gaussians, semantic voxels, the lost-frame count when tracking or when a
+    frame was skipped, and when tracking the last tracking state ("tracked", or the reason of a loss)."""
     st = mapper.map.stats()
     fields: dict[str, object] = {"kf": st["keyframes"], "gaussians": st["gaussians"], "sem": st["semantic_voxels"]}
-    if mapper.tracker is not None:
+    if mapper.tracker is not None or mapper.lost_frames:
         fields["lost"] = mapper.lost_frames
+    if mapper.tracker is not None:
         fields["track"] = info.tracking.reason if info.tracking is not None else "-"
     return fields
 

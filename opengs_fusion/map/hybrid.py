@@ -82,6 +82,10 @@ class HybridMap:
 
     # ------------------------------------------------------------------------------------------------------------
     # Writes (the mapper and the edit module)
+    def fusable_pixels(self, depth: np.ndarray) -> int:
+        """Pixels of a depth frame (float32 [H, W] metres) the TSDF can fuse (see :meth:`TSDFVolume.fusable_pixels`)."""
+        return self.tsdf.fusable_pixels(depth)
+
     def integrate(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray, rgb: np.ndarray | None = None) -> None:
         """TSDF-fuse one frame (see :meth:`TSDFVolume.integrate`)."""
         with self.mutate():

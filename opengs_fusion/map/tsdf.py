@@ -96,6 +96,12 @@ class TSDFVolume:
         self._trunc_mult = c.truncation / c.voxel_size
 
     # ------------------------------------------------------------------------------------------------------------
+    def fusable_pixels(self, depth: np.ndarray) -> int:
+        """Pixels of ``depth`` (float32 [H, W] metres, 0 = invalid) that :meth:`integrate` can use: valid and
+        nearer than ``depth_max``. A frame with none touches no block (Open3D refuses it)."""
+        d = np.asarray(depth)
+        return int(np.count_nonzero((d > 0) & (d < self.config.depth_max)))
+
     def integrate(self, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray, rgb: np.ndarray | None = None) -> None:
         """Fuse one frame.
 
@@ -104,8 +110,13 @@ class TSDFVolume:
             K: [3, 3] intrinsics.
             T_wc: [4, 4] camera-to-world.
             rgb: optional uint8 [H, W, 3] (used when ``integrate_color``).
+        Raises:
+            ValueError: no pixel has valid depth nearer than ``depth_max`` (:meth:`fusable_pixels` is 0); the
+                mapper skips such frames before they get here.
         """
         c = self.config
+        if self.fusable_pixels(depth) == 0:
+            raise ValueError(f"no valid depth nearer than depth_max {c.depth_max:g} m: nothing to fuse")
         depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, dtype=np.float32))).to(self.device)
         intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
         extr = o3c.Tensor(np.linalg.inv(np.asarray(T_wc, dtype=np.float64)))  # Open3D wants world-to-camera

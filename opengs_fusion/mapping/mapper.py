@@ -39,7 +39,7 @@ from opengs_fusion.mapping.losses import mapping_loss
 from opengs_fusion.mapping.pose_log import PoseLog
 from opengs_fusion.render.api import Camera, RasterSettings
 from opengs_fusion.semantics.base import RegionExtractor, RegionSet
-from opengs_fusion.tracking.tracker import Tracker, TrackerConfig, TrackResult
+from opengs_fusion.tracking.tracker import NO_DEPTH, Tracker, TrackerConfig, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +198,8 @@ class StepInfo:
         semantic_points: points fused into semantic voxels. loss: last optimisation loss (nan if none).
         seconds: wall time of the step by phase (track, tsdf, semantics, densify, optimise, prune).
         tracking: the tracking result when the pose was estimated (None with dataset poses).
-        lost: the tracker lost the frame: nothing was integrated or added (``tracking.reason`` says why).
+        lost: nothing was integrated or added: the tracker lost the frame (``tracking.reason`` says why), or the
+            frame had no valid depth to fuse (counted as "no depth" in ``Mapper.lost_reasons``, with dataset poses too).
         T_wc: the camera-to-world pose the frame was mapped with (None when lost).
         hurried: the step was asked to hurry (a live source behind the camera): a keyframe skipped its window
             iterations.
@@ -290,12 +291,14 @@ class Mapper:
         tracking = self._track(frame) if self.tracks(frame) else None
         if tracking is not None:
             if not tracking.ok:
-                self.frames_seen += 1  # seen (a resumed run skips it), not mapped
-                self.lost_frames += 1
-                self.lost_reasons[tracking.reason] = self.lost_reasons.get(tracking.reason, 0) + 1
-                return frame, StepInfo(frame_index=frame.index, keyframe=False, seconds={"track": tracking.ms / 1e3},
-                                       tracking=tracking, lost=True, hurried=hurry)
+                return frame, self._lost(frame, tracking.reason, {"track": tracking.ms / 1e3}, tracking, hurry)
             frame = dataclasses.replace(frame, T_wc=tracking.T_wc)
+        if self.map.fusable_pixels(frame.depth) == 0:  # e.g. all-zero depth, or depth in the wrong units
+            valid = frame.depth[frame.depth > 0]
+            log.warning("frame %d: no valid depth nearer than %g m (%s): skipped, nothing fused", frame.index,
+                        self.map.tsdf.config.depth_max,
+                        f"median {float(np.median(valid)):.3g} m: check the depth units" if valid.size else "all zero")
+            return frame, self._lost(frame, NO_DEPTH, {"track": time.perf_counter() - t0}, tracking, hurry)
         t1 = time.perf_counter()
         self.map.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
         secs = {"track": t1 - t0, "tsdf": time.perf_counter() - t1}
@@ -303,6 +306,15 @@ class Mapper:
         self.trajectory.append((float(frame.timestamp), frame.T_wc.copy()))
         return frame, StepInfo(frame_index=frame.index, keyframe=False, seconds=secs, tracking=tracking,
                                T_wc=frame.T_wc.copy(), hurried=hurry)
+
+    def _lost(self, frame: Frame, reason: str, seconds: dict[str, float], tracking: TrackResult | None,
+              hurry: bool) -> StepInfo:
+        """Count a frame that changes nothing in the map (a tracking loss, or no depth to fuse) under ``reason``."""
+        self.frames_seen += 1  # seen (a resumed run skips it), not mapped
+        self.lost_frames += 1
+        self.lost_reasons[reason] = self.lost_reasons.get(reason, 0) + 1
+        return StepInfo(frame_index=frame.index, keyframe=False, seconds=seconds, tracking=tracking, lost=True,
+                        hurried=hurry)
 
     def trajectory_estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """The best pose of every mapped frame: (timestamps float64 [N] s, camera-to-world float64 [N, 4, 4]).

@@ -134,8 +134,9 @@ class TrackerConfig:
             is not a correspondence, metres (assumption: 0.07 = the TSDF truncation, Open3D's default too).
         depth_huber_delta: Huber threshold of the depth residual, metres (Open3D default 0.05).
         intensity_huber_delta: Huber threshold of the intensity residual (hybrid only; Open3D default 0.1).
-        min_valid_depth: a frame with fewer valid depth pixels (fraction) is lost with reason "no depth"
-            (assumption: 0.05; RGB-D frames of a room have 80-95 %, and below 5 % the pose is not constrained).
+        min_valid_depth: a frame with fewer valid depth pixels nearer than ``depth_max`` (fraction) is lost with
+            reason "no depth" (assumption: 0.05; RGB-D frames of a room have 80-95 %, and below 5 % the pose is
+            not constrained).
         min_model_fraction: the model view must cover this fraction of the image, else "empty model"
             (assumption: 0.05, as above).
         min_fitness: lost ("low fitness") when fewer than this fraction of the frame's valid pixels end within
@@ -547,7 +548,7 @@ class Tracker:
         """
         t0 = time.perf_counter()
         inp = self._prepare(frame)
-        if float((inp.depth > 0).mean()) < self.config.min_valid_depth:
+        if float(((inp.depth > 0) & (inp.depth < self.config.depth_max)).mean()) < self.config.min_valid_depth:
             return self._lost(NO_DEPTH, t0)
         if self._last is None:
             return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)

@@ -160,6 +160,19 @@ def test_unposed_folder_source_and_map(tmp_path: Path) -> None:
     assert len(read_tum(out / "trajectory.txt")) == summary["trajectory_frames"] >= 5
 
 
+def test_map_refuses_dataset_poses_without_poses_and_says_when_nothing_was_fused(tmp_path: Path, capsys,
+                                                                                 caplog) -> None:
+    _write_folder(tmp_path / "rec", 3)
+    args = ["map", "--data", str(tmp_path / "rec"), "--format", "folder", "--iters", "1", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "a"), "--poses", "dataset"]) == 2
+    assert "--poses dataset, but this folder source has no camera poses" in capsys.readouterr().err
+    for i in range(3):  # every depth 12 m: a plausible median, all of it beyond the TSDF's 8 m (wrong units)
+        Image.fromarray(np.full((120, 160), 12000, np.uint16)).save(tmp_path / "rec" / "depth" / f"{i:04d}.png")
+    assert main([*args, "--out", str(tmp_path / "b")]) == 2
+    assert "no frame was fused, all 3 lost (3 no depth)" in capsys.readouterr().err
+    assert "median 12 m: check the depth units" in caplog.text
+
+
 def test_map_with_dataset_poses_writes_the_trajectory(tmp_path: Path) -> None:
     from opengs_fusion.datasets.synthetic import write_synthetic
 
@@ -179,6 +192,23 @@ def test_eval_traj_reports_bad_files_in_one_line(tmp_path: Path, capsys) -> None
     assert main(["eval-traj", str(tmp_path / "a.txt"), str(tmp_path / "a.txt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "a.txt:1" in err
+
+
+def test_eval_traj_warns_when_most_poses_do_not_match(tmp_path: Path, capsys) -> None:
+    """A folder recording's trajectory starts at 0 s; ground truth written with the dataset's own clock matches only
+    where the two time lines overlap: the figures come with a warning naming the counts."""
+    room = SyntheticSource(SyntheticConfig(num_frames=300, width=96, height=72))
+    poses = [room.frame(i).T_wc for i in range(40)]
+    write_tum(tmp_path / "est.txt", Trajectory.from_lists([i / 30 for i in range(40)], poses))
+    write_tum(tmp_path / "gt.txt", Trajectory.from_lists([(i + 30) / 30 for i in range(40)], poses))
+    assert main(["eval-traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["matched"] == 10 and json.loads(out)["estimated"] == 40
+    assert "only 10 of the 40 estimated poses" in err
+    write_tum(tmp_path / "gt.txt", Trajectory.from_lists([i / 30 for i in range(40)], poses))
+    assert main(["eval-traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt")]) == 0
+    out, err = capsys.readouterr()
+    assert "(40 poses matched)" in out and err == ""
 
 
 def test_viewer_controller_reports_tracking_and_lost_frames() -> None:

@@ -2,13 +2,21 @@
 
 Both files are TUM trajectories (``timestamp tx ty tz qx qy qz qw``, camera-to-world), e.g. the ``trajectory.txt``
 that ``map`` writes and a dataset's ground truth. Poses are associated by timestamp (``--max-dt``). Prints one line
-(centimetres, degrees), and the figures as JSON with ``--json``.
+(centimetres, degrees), and the figures as JSON with ``--json``. When fewer than ``MIN_MATCHED`` of the estimate's
+poses find a reference pose, a warning on stderr says so: the files then do not share a time base (e.g. a folder
+recording's ``trajectory.txt`` starts at 0 s, a dataset's ground truth at its own clock) and the figures describe
+only the poses that matched by chance.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+
+MIN_MATCHED: float = 0.9
+"""Share of the estimated poses that must match a reference pose before the figures print without a warning
+(assumption: 0.9; a trajectory and its own ground truth match 100 %, lost frames are left out of the estimate)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -22,6 +30,10 @@ def run(args: argparse.Namespace) -> int:
     from opengs_fusion.tracking.trajectory import evaluate_files
 
     e = evaluate_files(args.estimate, args.reference, args.max_dt)  # TrajectoryError is a ValueError: one line
+    if e.matched_fraction < MIN_MATCHED:
+        print(f"warning: only {e.matched} of the {e.estimated} estimated poses match a reference pose within "
+              f"{args.max_dt:g} s: do both files use the same time base? The figures cover the matched poses only.",
+              file=sys.stderr)
     if args.json:
         print(json.dumps(e.as_dict()))
     else:
@@ -30,4 +42,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["MIN_MATCHED", "add_arguments", "run"]

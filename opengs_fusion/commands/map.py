@@ -131,26 +131,40 @@ def format_kwargs(args: argparse.Namespace) -> dict[str, object]:
 def resolve_poses(args: argparse.Namespace) -> str:
     """The pose mode: ``--poses``, else "track" for a source without poses (a ``folder`` recording, a live
     ``realsense`` camera, a bag without /tf or pose topic, an ``.r3d`` without poses, a 7-Scenes folder without
-    ``frame-*.pose.txt``, a TUM folder without ``groundtruth.txt``), else "dataset"."""
+    ``frame-*.pose.txt``, a TUM folder without ``groundtruth.txt``), else "dataset".
+
+    Raises:
+        ValueError: ``--poses dataset`` on a source that has no poses (it would be tracked all the same).
+    """
+    has_poses = source_has_poses(args)
+    present = Path(args.data).exists() or str(args.format).lower() == "realsense"  # else the loader names it
+    if getattr(args, "poses", None) == "dataset" and present and not has_poses:
+        raise ValueError(f"{args.data}: --poses dataset, but this {args.format} source has no camera poses: use "
+                         "--poses track (or leave --poses out) to estimate them")
     if getattr(args, "poses", None):
         return str(args.poses)
+    return "dataset" if has_poses else "track"
+
+
+def source_has_poses(args: argparse.Namespace) -> bool:
+    """Whether ``--data``/``--format`` carries camera poses (a cheap probe; the loaders check the files)."""
     root = Path(args.data)
     fmt = str(args.format).lower()
     if fmt in ("folder", "realsense"):
-        return "track"
+        return False
     if fmt == "rosbag" and root.exists():
         from opengs_fusion.datasets.rosbag import probe_poses
 
-        return "dataset" if probe_poses(root, **format_kwargs(args)) else "track"
+        return bool(probe_poses(root, **format_kwargs(args)))
     if fmt == "r3d" and root.is_file():
         from opengs_fusion.datasets.r3d import R3DSource
 
-        return "dataset" if R3DSource(root).has_poses else "track"
+        return bool(R3DSource(root).has_poses)
     if fmt == "7scenes" and root.is_dir() and not any(root.glob("frame-*.pose.txt")):
-        return "track"
+        return False
     if fmt == "tum" and root.is_dir() and not (root / "groundtruth.txt").is_file():
-        return "track"
-    return "dataset"
+        return False
+    return True
 
 
 class MappingInterrupted(Exception):
@@ -365,10 +379,14 @@ def run(args: argparse.Namespace) -> int:
                            f"{out / 'map.ckpt'} (fix the frame, then map again with --resume)")
     if mapped.frames + mapped.skipped == 0:
         raise DatasetError(f"{args.data}: no frame could be mapped (every frame was skipped, see the warnings above)")
+    if mapper.map.tsdf.frames_integrated == 0:
+        reasons = ", ".join(f"{n} {r}" for r, n in sorted(mapper.lost_reasons.items()))
+        raise DatasetError(f"{args.data}: no frame was fused, all {mapper.lost_frames} lost ({reasons}); \"no depth\" "
+                           "with depth present means its units are wrong (see the warnings above)")
     return 0
 
 
 __all__ = ["add_arguments", "run", "open_frames", "config_overrides", "build_mapper", "map_frames", "save_outputs",
            "summary_line", "MappingRun", "MappingInterrupted", "POSE_MODES", "add_poses_argument", "resolve_poses",
-           "progress_fields", "write_trajectory", "FORMAT_FLAGS", "add_format_arguments", "format_kwargs",
-           "parse_intrinsics"]
+           "source_has_poses", "progress_fields", "write_trajectory", "FORMAT_FLAGS", "add_format_arguments",
+           "format_kwargs", "parse_intrinsics"]

@@ -43,6 +43,9 @@ from opengs_fusion.tracking.tracker import NO_DEPTH, Tracker, TrackerConfig, Tra
 
 log = logging.getLogger(__name__)
 
+NO_DEPTH_WARNINGS: int = 3
+"""Frames without depth to fuse that are logged one by one; later ones are only counted (``Mapper.lost_reasons``)."""
+
 
 @dataclasses.dataclass
 class MapperConfig:
@@ -294,10 +297,6 @@ class Mapper:
                 return frame, self._lost(frame, tracking.reason, {"track": tracking.ms / 1e3}, tracking, hurry)
             frame = dataclasses.replace(frame, T_wc=tracking.T_wc)
         if self.map.fusable_pixels(frame.depth) == 0:  # e.g. all-zero depth, or depth in the wrong units
-            valid = frame.depth[frame.depth > 0]
-            log.warning("frame %d: no valid depth nearer than %g m (%s): skipped, nothing fused", frame.index,
-                        self.map.tsdf.config.depth_max,
-                        f"median {float(np.median(valid)):.3g} m: check the depth units" if valid.size else "all zero")
             return frame, self._lost(frame, NO_DEPTH, {"track": time.perf_counter() - t0}, tracking, hurry)
         t1 = time.perf_counter()
         self.map.integrate(frame.depth, frame.K, frame.T_wc, frame.rgb)
@@ -309,10 +308,18 @@ class Mapper:
 
     def _lost(self, frame: Frame, reason: str, seconds: dict[str, float], tracking: TrackResult | None,
               hurry: bool) -> StepInfo:
-        """Count a frame that changes nothing in the map (a tracking loss, or no depth to fuse) under ``reason``."""
+        """Count a frame that changes nothing in the map (a tracking loss, or no depth to fuse) under ``reason``;
+        the first few "no depth" frames are logged with their median depth (wrong units look like this)."""
         self.frames_seen += 1  # seen (a resumed run skips it), not mapped
         self.lost_frames += 1
         self.lost_reasons[reason] = self.lost_reasons.get(reason, 0) + 1
+        if reason == NO_DEPTH and self.lost_reasons[reason] <= NO_DEPTH_WARNINGS:
+            valid = frame.depth[frame.depth > 0]
+            log.warning("frame %d: no depth to fuse (%s; the TSDF fuses depth nearer than %g m): skipped%s",
+                        frame.index, f"median {float(np.median(valid)):.3g} m: check the depth units" if valid.size
+                        else "all zero", self.map.tsdf.config.depth_max,
+                        "; further such frames are counted, not logged" if self.lost_reasons[reason] ==
+                        NO_DEPTH_WARNINGS else "")
         return StepInfo(frame_index=frame.index, keyframe=False, seconds=seconds, tracking=tracking, lost=True,
                         hurried=hurry)
 

@@ -549,6 +549,8 @@ class Tracker:
         t0 = time.perf_counter()
         inp = self._prepare(frame)
         if float(((inp.depth > 0) & (inp.depth < self.config.depth_max)).mean()) < self.config.min_valid_depth:
+            if self._last is not None:
+                self._ref_gap += 1  # the camera moved on: predict the next frame one more frame ahead
             return self._lost(NO_DEPTH, t0)
         if self._last is None:
             return self._accept(self._initial_pose(), INIT, 1.0, 0.0, t0, inp)

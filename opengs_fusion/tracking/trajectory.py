@@ -105,12 +105,20 @@ class TrajectoryErrors:
         rpe_trans_m: RMS translational error of the relative motion between consecutive matched poses, metres.
         rpe_rot_deg: RMS rotational error of that relative motion, degrees.
         matched: poses associated by timestamp (and used).
+        estimated: poses in the estimate (0 = not known); far more than ``matched`` means the two files do not
+            share a time base, and the figures describe only the few poses that happened to match.
     """
 
     ate_rmse_m: float
     rpe_trans_m: float
     rpe_rot_deg: float
     matched: int
+    estimated: int = 0
+
+    @property
+    def matched_fraction(self) -> float:
+        """Share of the estimate's poses that were matched (1.0 when ``estimated`` is not known)."""
+        return self.matched / self.estimated if self.estimated else 1.0
 
     def as_dict(self) -> dict[str, float | int]:
         """Centimetre/degree figures for reports (rounded)."""
@@ -119,6 +127,7 @@ class TrajectoryErrors:
             "rpe_trans_cm": round(100 * self.rpe_trans_m, 2),
             "rpe_rot_deg": round(self.rpe_rot_deg, 3),
             "matched": self.matched,
+            "estimated": self.estimated,
         }
 
 
@@ -172,6 +181,7 @@ def evaluate(estimate: Trajectory, reference: Trajectory, max_dt: float = 0.01) 
         rpe_trans_m=float(rpe_t.get_statistic(rmse)),
         rpe_rot_deg=float(rpe_r.get_statistic(rmse)),
         matched=int(est.num_poses),
+        estimated=len(estimate.timestamps),
     )
 
 

@@ -173,6 +173,21 @@ def test_map_refuses_dataset_poses_without_poses_and_says_when_nothing_was_fused
     assert "median 12 m: check the depth units" in caplog.text
 
 
+def test_depth_scale_flag_reads_depth_in_other_units(tmp_path: Path) -> None:
+    room = _write_folder(tmp_path / "rec", 3)
+    for i in range(3):  # TUM's units: 5000 per metre
+        d = np.round(room.frame(i).depth * 5000).astype(np.uint16)
+        Image.fromarray(d).save(tmp_path / "rec" / "depth" / f"{i:04d}.png")
+    src = RGBDFolderSource(tmp_path / "rec", depth_scale=5000)
+    assert np.abs(next(iter(src)).depth - room.frame(0).depth).max() < 1e-3
+    out = tmp_path / "out"
+    assert main(["map", "--data", str(tmp_path / "rec"), "--format", "folder", "--depth-scale", "5000", "--out",
+                 str(out), "--iters", "1", "--no-progress"]) == 0
+    assert json.loads((out / "summary.json").read_text())["lost_frames"] == 0
+    assert main(["map", "--data", str(tmp_path / "rec"), "--format", "synthetic", "--depth-scale", "5000", "--out",
+                 str(out)]) == 2  # not a flag of that format
+
+
 def test_map_with_dataset_poses_writes_the_trajectory(tmp_path: Path) -> None:
     from opengs_fusion.datasets.synthetic import write_synthetic
 

@@ -71,6 +71,7 @@ FORMAT_FLAGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "fixed_frame": ("--fixed-frame", ("rosbag",)),
     "sync_tolerance": ("--sync-tolerance", ("rosbag",)),
     "intrinsics": ("--intrinsics", ("rosbag", "folder", "tum", "7scenes", "replica")),
+    "depth_scale": ("--depth-scale", ("folder", "tum", "7scenes", "replica", "scannet")),
     "match": ("--r3d-size", ("r3d",)),
     "min_confidence": ("--min-confidence", ("r3d",)),
 }
@@ -82,7 +83,8 @@ def add_format_arguments(p: argparse.ArgumentParser) -> None:
     from opengs_fusion.datasets.r3d import MIN_CONFIDENCE
     from opengs_fusion.datasets.rosbag import SYNC_TOLERANCE
 
-    g = p.add_argument_group("recording options (rosbag, r3d; --intrinsics also folder, tum, 7scenes, replica)")
+    g = p.add_argument_group("recording options (rosbag, r3d; --intrinsics and --depth-scale also folder, tum, "
+                             "7scenes, replica, scannet)")
     g.add_argument("--color-topic", default=None, help="rosbag: colour Image/CompressedImage topic (default: the "
                                                          "only one)")
     g.add_argument("--depth-topic", default=None, help="rosbag: depth Image topic, 16UC1 mm or 32FC1 m (default: "
@@ -95,6 +97,9 @@ def add_format_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sync-tolerance", type=float, default=None,
                    help=f"rosbag: max seconds between colour and depth stamps (default {SYNC_TOLERANCE:g})")
     g.add_argument("--intrinsics", default=None, help="FX,FY,CX,CY in pixels, instead of the recording's")
+    g.add_argument("--depth-scale", type=float, default=None,
+                   help="raw depth units per metre of the depth images (default: the format's; folder, 7scenes, "
+                        "scannet 1000 = millimetres; tum 5000; replica 6553.5)")
     g.add_argument("--r3d-size", choices=("depth", "color"), default=None,
                    help="r3d: map at the depth size (default; colour resized) or the colour size (depth resized)")
     g.add_argument("--min-confidence", type=int, choices=(0, 1, 2), default=None,

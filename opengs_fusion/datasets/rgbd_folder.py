@@ -109,7 +109,7 @@ class RGBDFolderSource:
         self.root = base.require_dir(Path(root), "RGB-D recording")
         self.options = options or SourceOptions()
         self.name = f"folder:{self.root.name}"
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = base.require_depth_scale(depth_scale, str(self.root))
         self.skipped = 0
         color_dir = self.root / "rgb" if (self.root / "rgb").is_dir() else self.root / "color"
         base.require_dir(color_dir, "colour (rgb/ or color/)")

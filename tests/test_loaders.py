@@ -252,7 +252,8 @@ def test_decodes_depth_pose_intrinsics_colour(fmt: str, tmp_path: Path) -> None:
 
 def test_7scenes_invalid_depth_default_intrinsics_and_jpg(tmp_path: Path) -> None:
     truth = write_7scenes(tmp_path / "seq", n=3, intrinsics_file=False, ext="jpg")
-    src = SevenScenesSource(tmp_path / "seq")
+    with pytest.warns(UserWarning, match="no camera-intrinsics.txt: using the 7-Scenes Kinect's fx=fy=585"):
+        src = SevenScenesSource(tmp_path / "seq")
     np.testing.assert_allclose(src.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     f0 = next(iter(src))
     assert f0.depth[0, 0] == 0.0 and f0.depth[0, 1] == 0.0  # 65535 and 0 both mean invalid
@@ -460,7 +461,8 @@ def test_non_rigid_pose_rejected(tmp_path: Path) -> None:
         ("scannet", "pose", r"pose: ScanNet pose folder not found"),
         ("scannet", "intrinsic/intrinsic_depth.txt", r"intrinsic_depth\.txt: ScanNet depth intrinsics file not found"),
         ("tum", "groundtruth.txt", r"groundtruth\.txt: TUM list file not found"),
-        ("7scenes", "frame-000003.pose.txt", r"frame-000003\.pose\.txt: file not found"),
+        ("7scenes", "frame-000003.pose.txt",
+         r"frame-000003\.pose\.txt: pose file not found \(1 of the 4 frames have none\): map with --poses track"),
     ],
 )
 def test_missing_layout_fails_fast(fmt: str, remove: str, message: str, tmp_path: Path) -> None:

@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--object only applies to --what splats")
     path, ckpt = load_map(args.map)
     hmap = ckpt.hmap
+    out.parent.mkdir(parents=True, exist_ok=True)  # as map --out creates its folder
     if args.what == "splats":
         g = hmap.snapshot(semantics=False, keyframes=False).gaussians
         if args.object is not None:

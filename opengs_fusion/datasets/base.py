@@ -398,7 +398,8 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """float64 [3, 3] pinhole K from focal lengths and principal point (pixels)."""
     vals = (fx, fy, cx, cy)
     if not all(np.isfinite(v) for v in vals) or fx <= 0 or fy <= 0:
-        raise DatasetError(f"intrinsics (fx, fy, cx, cy) must be finite with fx, fy > 0, got {vals}")
+        raise DatasetError(f"intrinsics (fx, fy, cx, cy) must be finite with fx, fy > 0, got "
+                           f"({', '.join(f'{float(v):g}' for v in vals)})")
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
 

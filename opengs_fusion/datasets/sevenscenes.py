@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -137,9 +138,19 @@ class SevenScenesSource:
                 found[idx] = p
         if not found:
             raise DatasetError(f"{self.root}: no frame-%06d.color.png|jpg files found (not a 7-Scenes sequence)")
+        if intrinsics is None and not k_path.is_file():
+            warnings.warn(f"{self.root}: no camera-intrinsics.txt: using the 7-Scenes Kinect's fx=fy=585, cx=320, "
+                          "cy=240 at 640x480 (give --intrinsics for another camera)", stacklevel=2)
         ordered = sorted(found)
+        selected = base.select_indices(len(ordered), self.options)
+        if self.options.poses:
+            missing = [ordered[i] for i in selected if not (self.root / f"frame-{ordered[i]:06d}.pose.txt").is_file()]
+            if missing:
+                first = self.root / f"frame-{missing[0]:06d}.pose.txt"
+                raise DatasetError(f"{first}: pose file not found ({len(missing)} of the {len(selected)} frames have "
+                                   "none): map with --poses track to estimate the poses")
         self._records: list[FrameRecord] = []
-        for i in base.select_indices(len(ordered), self.options):
+        for i in selected:
             idx = ordered[i]
             stem = self.root / f"frame-{idx:06d}"
             depth = base.require_file(Path(f"{stem}.depth.png"), "depth")

@@ -290,8 +290,10 @@ class TSDFVolume:
         """Marching-cubes mesh (legacy Open3D TriangleMesh, world frame, metres; vertex colours when fused)."""
         if self.num_blocks() == 0:
             return o3d.geometry.TriangleMesh()
-        mesh = self.grid.extract_triangle_mesh(weight_threshold=weight_threshold)
-        return mesh.to_legacy()
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+        if mesh.has_vertex_colors():  # interpolation leaves a few just outside [0, 1]; Open3D's PLY writer warns
+            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0))
+        return mesh
 
     def extract_points(self, weight_threshold: float = 1.0) -> np.ndarray:
         """Zero-crossing surface points float32 [P, 3]."""

@@ -129,6 +129,9 @@ class JitExtension:
         if not any(out.glob("*.so")):
             print(f"building the {self.label} (first use with this torch on this machine, about a minute) in {out}",
                   file=sys.stderr, flush=True)
+        elif (out / "lock").exists():  # torch's build lock: another process is (re)building it; torch waits silently
+            print(f"waiting for another process that is building the {self.label} in {out}", file=sys.stderr,
+                  flush=True)
         out.mkdir(parents=True, exist_ok=True)
         src = self._stage_sources(out / "src")
         return cpp_extension.load(

@@ -2,9 +2,10 @@
 
 Each extension is compiled at first use with ``torch.utils.cpp_extension.load`` into
 ``$XDG_CACHE_HOME/opengs_fusion/torch_extensions/<prefix><key>`` (default ``~/.cache/...``); the key hashes the
-sources, the compiler flags, the CPU flags of ``/proc/cpuinfo``, the torch/Python versions and torch's install folder,
-so a cached binary is never loaded on a CPU or a torch it was not built for, and two virtual environments do not
-rebuild over each other's build files (the generated build file names each torch's include folders). A first build
+sources, the compiler flags, the CPU flags of ``/proc/cpuinfo``, the torch/Python versions, torch's install folder
+and the ``ninja`` binary on ``PATH``, so a cached binary is never loaded on a CPU or a torch it was not built for,
+and two virtual environments (or two ninjas) do not rebuild over each other's build files (the generated build file
+names each torch's include folders). A first build
 (about a minute on 2 cores) is announced on stderr. A failed build is remembered for the process.
 """
 
@@ -15,6 +16,7 @@ import hashlib
 import logging
 import os
 import platform
+import shutil
 import sys
 import threading
 from collections.abc import Sequence
@@ -33,8 +35,20 @@ def cpu_flags() -> str:
     return platform.processor() or platform.machine()
 
 
+def ninja_binary() -> str:
+    """The ``ninja`` that torch's JIT build will run (the first on ``PATH``, resolved; "" when there is none)."""
+    found = shutil.which("ninja")
+    return str(Path(found).resolve()) if found else ""
+
+
 def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
-    """Hash of the sources + compiler flags + CPU flags + torch/Python versions + torch's folder (16 hex digits)."""
+    """Hash of the sources + compiler flags + CPU flags + torch/Python versions + torch's folder + the ninja binary
+    (16 hex digits).
+
+    The ninja binary is part of it because ninja versions record a command's hash differently in ``.ninja_log``
+    (1.11 and 1.13 on the same ``build.ninja``): processes that find different ninjas on ``PATH`` (an activated
+    virtual environment's pip ninja, the system's) would otherwise rebuild over each other's build, silently, for a
+    minute each time."""
     import torch
 
     h = hashlib.sha256()
@@ -45,6 +59,7 @@ def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
     h.update(torch.__version__.encode())
     h.update(str(Path(torch.__file__).resolve().parent).encode())
     h.update(sys.version.encode())
+    h.update(ninja_binary().encode())
     return h.hexdigest()[:16]
 
 

@@ -24,6 +24,11 @@ from opengs_fusion.query.relations import Relation, RelationConfig, parse_relati
     ("the chair on the", None),  # determiners only after it
     ("on the table", None),  # nothing before it
     ("coffee table", None),
+    ("the wooden table with a monitor on it", Relation("the wooden table", "on", "touching", "a monitor")),
+    ("a wall with pictures on it", Relation("a wall", "on", "touching", "pictures")),
+    ("the sofa with a lamp next to it", Relation("the sofa", "next to", "near", "a lamp")),
+    ("a cabinet with a lamp on top", Relation("a cabinet", "on", "touching", "a lamp")),
+    ("a table with the on it", None),  # determiners only between "with" and the relation
 ])
 def test_parse_relation(text: str, expected: Relation | None) -> None:
     assert parse_relation(text) == expected

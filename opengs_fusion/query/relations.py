@@ -71,19 +71,42 @@ class Relation:
 def parse_relation(text: str) -> Relation | None:
     """The first relation of ``text`` with words on both sides, or None ("something to sit on", "table").
 
-    The anchor must hold a word besides determiners ("the chair on the" is no relation); the target keeps its
-    words as typed.
+    The anchor must hold a word besides determiners and pronouns ("the chair on the" is no relation); the target
+    keeps its words as typed. "X with Y on it" (or "on top", "against it", "next to it") puts the pronoun's
+    referent first: the target is X, the anchor Y.
     """
     words = text.strip().split()
     lower = [w.lower() for w in words]
+    back = _with_pronoun(words, lower)
+    if back is not None:
+        return back
     for i in range(1, len(words) - 1):
         for key in sorted(RELATION_WORDS, key=len, reverse=True):
             if tuple(lower[i:i + len(key)]) != key:
                 continue
             anchor = words[i + len(key):]
-            if not [w for w in anchor if w.lower() not in DETERMINERS]:
-                continue
+            if not [w for w in anchor if w.lower() not in DETERMINERS and w.lower() not in PRONOUN_ENDS]:
+                continue  # nothing to find after it ("the chair on the", "a shelf with books on it")
             return Relation(" ".join(words[:i]), " ".join(words[i:i + len(key)]), RELATION_WORDS[key],
+                            " ".join(anchor))
+    return None
+
+
+PRONOUN_ENDS: tuple[str, ...] = ("it", "top", "them")
+"""Last words of "X with Y <relation> it / top / them": the relation points back at X."""
+
+
+def _with_pronoun(words: list[str], lower: list[str]) -> Relation | None:
+    """ "the table with a monitor on it" -> Relation("the table", "on", "touching", "a monitor"), else None."""
+    if len(words) < 5 or lower[-1] not in PRONOUN_ENDS or "with" not in lower[1:-3]:
+        return None
+    w = lower.index("with", 1)
+    for key in sorted(RELATION_WORDS, key=len, reverse=True):
+        if tuple(lower[len(words) - 1 - len(key):-1]) != key:
+            continue
+        anchor = words[w + 1:len(words) - 1 - len(key)]
+        if [x for x in anchor if x.lower() not in DETERMINERS]:
+            return Relation(" ".join(words[:w]), " ".join(words[len(words) - 1 - len(key):-1]), RELATION_WORDS[key],
                             " ".join(anchor))
     return None
 
@@ -102,4 +125,5 @@ def relation_holds(target: np.ndarray, anchor: cKDTree, kind: str, config: Relat
     return bool(np.isfinite(d).any())
 
 
-__all__ = ["RELATION_WORDS", "Relation", "RelationConfig", "parse_relation", "relation_holds", "relation_limit"]
+__all__ = ["PRONOUN_ENDS", "RELATION_WORDS", "Relation", "RelationConfig", "parse_relation", "relation_holds",
+           "relation_limit"]

@@ -114,6 +114,8 @@ def test_spec_errors_name_the_field(tmp_path: Path) -> None:
         ('[[scene]]\nname = "../up"\ndata = "x"\nformat = "tum"\n', "scene[0].name: must be 1-100 letters"),
         (base + 'resize = "12"\n', 'scene[0] "a".resize: must look like WIDTHxHEIGHT'),
         ("scene = 3\n", "at least one [[scene]] table"),
+        ("[defaults]\nstrid = 2\n" + base, "defaults.strid: unknown field"),
+        ('[scene]\nname = "a"\ndata = "x"\nformat = "synthetic"\n', "write each scene as [[scene]]"),
         ("[[scene\n", "not valid TOML"),
     ]
     for text, message in cases:

@@ -129,8 +129,8 @@ def curve_plot(rows: Sequence[dict[str, Any]]) -> str:
         ax.plot(c["thresholds"], [100 * v for v in c["miou"]], marker=".", label=name)
     ax.axvline(0.6, color="grey", linestyle="--", linewidth=1, label="fixed 0.6")
     ax.set_xlabel("threshold on the normalised similarity")
-    ax.set_ylabel("voxel mIoU %")
-    ax.set_title("similarity / threshold curves", fontsize=10)
+    ax.set_ylabel("semantic-voxel mIoU %")
+    ax.set_title("one global threshold on the semantic voxels (no objects)", fontsize=10)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return _svg(fig)
@@ -192,7 +192,10 @@ def report_html(out: Path, rows: Sequence[dict[str, Any]], title: str = "opengs-
 <h2>Scenes</h2>{table_html(rows)}
 {f'<h2>Failed scenes</h2><ul id="failed">{fail_html}</ul>' if failed else ''}
 <h2>Per-scene figures</h2><div class="plots" id="figures">{figure_plot(rows)}</div>
-<h2>Similarity / threshold curves</h2><div class="plots" id="curves">{curve_plot(rows)}</div>
+<h2>Similarity / threshold curves</h2><p class="note">Each class's similarity thresholded on the semantic voxels
+(one global threshold, before any object is formed), scored per voxel. The table's mIoU scores the Gaussians of the
+objects each method returns (clustering, relevance test and instance stage included), so at 0.6 the two differ,
+most on small or sparse maps.</p><div class="plots" id="curves">{curve_plot(rows)}</div>
 <h2>Meshes</h2><div id="thumbnails">{thumbnails_html(out, rows)}</div>
 </body></html>
 """

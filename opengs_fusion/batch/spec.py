@@ -208,9 +208,16 @@ def parse_spec(text: str, path: Path) -> BatchSpec:
     defaults = doc.get("defaults", {})
     if not isinstance(defaults, dict) or "name" in defaults:
         raise SpecError(f"{path}: defaults: must be a table of scene fields other than name")
+    unknown = sorted(set(defaults) - set(checks))
+    if unknown:
+        valid = ", ".join(k for k in checks if k != "name")
+        raise SpecError(f"{path}: defaults.{unknown[0]}: unknown field (valid: {valid})")
     if "run" in doc:
         defaults = {"run": doc["run"], **defaults}
     scenes = doc.get("scene")
+    if isinstance(scenes, dict):  # [scene] (one table) where [[scene]] (an array of tables) was meant
+        raise SpecError(f"{path}: scene: write each scene as [[scene]] (double brackets: a list of scenes), not "
+                        "[scene]")
     if not isinstance(scenes, list) or not scenes:
         raise SpecError(f"{path}: scene: at least one [[scene]] table is needed")
     parsed = [_scene(t, f"{path}: scene[{i}]", defaults, checks) for i, t in enumerate(scenes)]

@@ -50,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
     for r in res.failed:
         print(f"failed: {r['name']}: {r.get('reason', '')}", flush=True)
     ok = len(res.rows) - len(res.failed)
-    print(f"{ok} of {len(res.rows)} scenes done in {res.seconds:.1f} s ({args.engine}, {res.plan.jobs} jobs x "
+    skipped = sum(1 for r in res.rows if r.get("skipped"))
+    kept = f" ({skipped} already complete, skipped)" if skipped else ""
+    print(f"{ok} of {len(res.rows)} scenes done{kept} in {res.seconds:.1f} s ({args.engine}, {res.plan.jobs} jobs x "
           f"{res.plan.threads} threads) -> {Path(args.out) / 'report.html'}", flush=True)
     return 1 if res.failed else 0
 

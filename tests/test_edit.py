@@ -173,6 +173,8 @@ def test_registry_resolution_and_no_change_on_errors():
         ed.apply(parse_instruction("move the chair 1 m to the left"))
     with pytest.raises(EditError, match="no object matches 'the sofa'.*known objects: bin, chair, lamp"):
         ed.apply(parse_instruction("delete the sofa"))
+    with pytest.raises(EditError, match=r"no object matches 'object 42' \(object ids: 0 chair, 1 chair, "):
+        ed.apply(parse_instruction("delete object 42"))
     with pytest.raises(EditError, match="ambiguous"):  # second op fails: the first must not have been applied
         ed.apply(parse_instruction("move the lamp 1 m up and rotate the chair by 10 degrees"))
     assert_state_equal(s0, state(h))

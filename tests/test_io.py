@@ -255,6 +255,8 @@ def test_export_command(tmp_path, capsys):
     assert np.allclose(read_splats_ply(tmp_path / "o1.ply").means,
                        h.snapshot().gaussians.means[np.isin(h.snapshot().gaussians.ids, objs[1].gaussian_ids)])
     assert main(["export", str(p), "--what", "mesh", "--out", str(tmp_path / "new" / "m.ply")]) == 0  # folder made
+    assert main(["export", str(p), "--what", "mesh", "--out", str(tmp_path / "m.stl")]) == 0  # normals computed
+    assert (tmp_path / "m.stl").stat().st_size > 84  # header + count + triangles
     assert main(["export", str(p), "--what", "objects", "--out", str(tmp_path / "o.json")]) == 0
     assert [o["query"] for o in read_objects_json(tmp_path / "o.json")["objects"]] == ["chair", "chair", "lamp"]
     capsys.readouterr()

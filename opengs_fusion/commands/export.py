@@ -19,7 +19,7 @@ from opengs_fusion.io.ply import write_object_ply, write_splats_ply
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map", help="the folder written by `opengs-fusion map --out`, or its map.ckpt")
     parser.add_argument("--what", required=True, choices=("splats", "mesh", "objects"),
-                        help="splats: 3DGS PLY; mesh: TSDF mesh (PLY/OBJ/GLB by extension); objects: JSON boxes")
+                        help="splats: 3DGS PLY; mesh: TSDF mesh (PLY/OBJ/GLB/STL by extension); objects: JSON boxes")
     parser.add_argument("--out", required=True, help="output file")
     parser.add_argument("--object", type=int, default=None, metavar="ID",
                         help="splats only: export just this object's Gaussians (its id in the map's object list)")

@@ -152,6 +152,10 @@ class ObjectRegistry:
         """
         hits, plural = self.find(text)
         if not hits:
+            if _ID_RE.match(text.strip().lower()):  # "object 5": list the ids there are
+                known = ", ".join(f"{o.id} {o.query}" for o in sorted(self._objects.values(), key=lambda o: o.id))
+                known = known or "none; run a query first"
+                raise EditError(f"no object matches {text.strip()!r} (object ids: {known})")
             known = ", ".join(self.names()) or "none; run a query first"
             raise EditError(f"no object matches {text.strip()!r} (known objects: {known})")
         if len(hits) > 1 and not plural:

@@ -29,6 +29,9 @@ def export_mesh(path: str | os.PathLike, hmap: HybridMap, weight_threshold: floa
     nv, nt = len(mesh.vertices), len(mesh.triangles)
     if nt == 0:
         raise ValueError(f"{path}: the map has no TSDF surface to mesh (integrate frames first)")
+    if path.suffix.lower() == ".stl":  # Open3D's STL writer needs normals (it refuses the mesh without them)
+        mesh.compute_triangle_normals()
+        mesh.compute_vertex_normals()
     with atomic_path(path) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
             raise ValueError(f"{path}: Open3D could not write the mesh (unsupported extension?)")

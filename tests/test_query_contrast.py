@@ -11,6 +11,7 @@ from opengs_fusion.query.contrast import (
     active_negatives,
     claimed_gaussians,
     claimed_voxels,
+    level_masks,
     surface_split,
 )
 
@@ -31,6 +32,23 @@ def test_claimed_voxels_are_those_a_surface_explains_better() -> None:
     assert not claimed_voxels(raw, np.zeros((4, 0), np.float32), 0.0).any()
     rows = np.array([0, 1, -1, 2, 3], np.int64)
     assert claimed_gaussians(claimed_voxels(raw, neg, 0.0), rows).tolist() == [False, True, False, True, False]
+
+
+def test_the_floor_claims_only_near_the_floor_and_the_ceiling_only_near_the_ceiling() -> None:
+    """A chair's seat and back that carry the floor's embedding (context mixing) are not floor: only voxels within
+    ``level_band`` of the floor level can be claimed by "floor", and likewise for "ceiling"; walls anywhere (the
+    exemplar step's claims when ``level_band`` is set)."""
+    heights = np.concatenate([np.zeros(200), np.full(200, 2.6), [0.05, 0.45, 0.9, 2.45, 2.55]])
+    banded = ContrastConfig(level_band=0.10)
+    m = level_masks(("wall", "floor", "ceiling"), heights, banded)
+    assert m[:, 0].all()  # walls: no band
+    assert m[:200, 1].all() and not m[200:400, 1].any() and m[400:, 1].tolist() == [True, False, False, False, False]
+    assert m[200:400, 2].all() and not m[:200, 2].any() and m[400:, 2].tolist() == [False, False, False, False, True]
+    assert level_masks(("floor",), heights, ContrastConfig()).all()  # off by default
+    # wired into the claims: the engine masks each negative's similarity before comparing it with the query
+    raw = np.array([0.5, 0.5], np.float32)
+    neg = np.where(level_masks(("floor",), np.array([0.0, 0.5]), banded), np.array([[0.9], [0.9]]), -np.inf)
+    assert claimed_voxels(raw, neg, 0.0).tolist() == [True, False]
 
 
 def test_a_wall_with_two_pictures_splits_into_the_pictures_and_a_chair_stays_whole() -> None:

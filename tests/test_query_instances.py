@@ -28,6 +28,8 @@ def class_vec(name: str) -> np.ndarray:
     v = np.zeros(D, np.float32)
     if name == "odd chair":
         v[AXIS["chair"]], v[5] = 1.0, 1.126
+    elif name == "floor chair":  # a chair whose regions saw mostly the floor around it (context mixing)
+        v[AXIS["chair"]], v[AXIS["floor"]] = 1.0, 1.1
     else:
         v[AXIS[name]] = 1.0
     v[7] = 0.3
@@ -153,6 +155,37 @@ def test_atypical_chairs_no_seed_reaches_are_found_as_chairs_like_the_returned_o
     found = [int(np.bincount(inst[o.gaussian_index]).argmax()) for o in res.objects]
     assert sorted(found) == [1, 2, 3, 4]
     assert [o.threshold_source for o in res.objects][2:] == ["exemplar", "exemplar"] and set(found[2:]) == {2, 4}
+    for o, k in zip(res.objects, found):
+        assert np.mean(o.box.contains(snap.gaussians.means[inst == k], tol=VOXEL)) > 0.9
+
+
+def test_a_chair_that_reads_like_the_floor_is_not_floor_above_the_floor() -> None:
+    """Two chairs whose embedding the floor dominates: without the height band (the default) the floor negative
+    claims them over their whole height and the exemplar step cannot see them; with it the floor claims only near
+    the floor for that step, and all four chairs come back, each box containing its chair."""
+    from opengs_fusion.query.contrast import ContrastConfig
+
+    def solid_chair(center: np.ndarray) -> np.ndarray:
+        return np.concatenate([grid_box(center + np.array([0.0, 0.0, 0.3]), (0.45, 0.45, 0.6), 0.03),
+                               grid_box(center + np.array([0.0, 0.2, 0.85]), (0.45, 0.06, 0.5), 0.03)])
+
+    names = ["chair", "floor chair", "chair", "floor chair"]
+    snap, inst = build_room([(n, solid_chair(c)) for n, c in zip(names, CHAIRS)])
+    floorish = np.isin(inst, [2, 4])
+    eng_unbanded = engine()
+    banded = QueryEngine(RoomEncoder(), OfflineJudge(),
+                         dataclasses.replace(engine().config, contrast=ContrastConfig(level_band=0.10)))
+    q, _, gsim = eng_unbanded.similarity(snap, "chair")
+    _, _, raw = eng_unbanded._similarities(snap, q)
+    assert eng_unbanded._claimed(snap, "chair", raw, always=True)[floorish].mean() > 0.9  # the whole chair
+    assert 0.5 < np.median(gsim[floorish]) < 0.8
+    res = eng_unbanded.query(snap, "chair")
+    assert {int(np.bincount(inst[o.gaussian_index]).argmax()) for o in res.objects} == {1, 3}
+    claimed = banded._claimed(snap, "chair", raw, always=True, banded=True)  # the exemplar step's claims
+    assert claimed[floorish].mean() < 0.3  # left: the floor's band at their feet (and a few wall claims)
+    res = banded.query(snap, "chair")
+    found = [int(np.bincount(inst[o.gaussian_index]).argmax()) for o in res.objects]
+    assert sorted(found) == [1, 2, 3, 4]
     for o, k in zip(res.objects, found):
         assert np.mean(o.box.contains(snap.gaussians.means[inst == k], tol=VOXEL)) > 0.9
 

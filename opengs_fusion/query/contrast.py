@@ -49,6 +49,20 @@ class ContrastConfig:
             Gaussians are removed and the rest re-split (assumption: 0.8; on room 0 a wall with pictures is 0.9-0.98
             claimed, a floor patch 1.0, a bin 0.47-0.56 and a rug 0.6 (context mixing with the floor they stand on),
             a chair 0.2).
+        level_band: for the instance stage's exemplar step (which looks for instances among the Gaussians no
+            surface claims), a "floor" negative claims only voxels within this height above the map's floor level,
+            a "ceiling" one only within it below the ceiling level (metres, world z up; None = anywhere). Context
+            mixing gives a chair's seat and back the floor's embedding too (in the demo room the floor claimed a
+            third of one chair, from 0.02 to 0.92 m high, and the ceiling 14 % of it), so the chair's unclaimed
+            part was too small to be found. 0.10 m (two 5 cm voxels: the floor's own voxels, a rug, the floor patch
+            around a chair's feet) finds all four demo chairs; default None (off): on the 3 benchmark rooms it
+            also multiplied the chairs that come back for "stool" (object F1 0.717 -> 0.715, held-out 0.459 ->
+            0.454; applied to every claim, 0.712 and voxel mIoU 45.75 -> 45.54; docs/objects.md).
+        floor_names, ceiling_names: the negatives that are the floor / the ceiling (assumption: "floor",
+            "ceiling").
+        level_percentile: the floor level is this percentile of the semantic voxels' heights, the ceiling level
+            100 minus it (assumption: 1: robust to a few voxels below the floor; a map that never saw the ceiling
+            gets its highest surfaces, where the band is harmless).
     """
 
     enabled: bool = False
@@ -56,6 +70,10 @@ class ContrastConfig:
     margin: float = 0.0
     same_cosine: float = 0.93
     surface_fraction: float = 0.8
+    level_band: float | None = None
+    floor_names: tuple[str, ...] = ("floor",)
+    ceiling_names: tuple[str, ...] = ("ceiling",)
+    level_percentile: float = 1.0
 
 
 def active_negatives(head_embedding: np.ndarray, negative_embeddings: np.ndarray, config: ContrastConfig) -> np.ndarray:
@@ -79,6 +97,27 @@ def claimed_voxels(sim: np.ndarray, negatives_sim: np.ndarray, margin: float) ->
     if negatives_sim.shape[1] == 0:
         return np.zeros(sim.shape[0], dtype=bool)
     return negatives_sim.max(axis=1) > sim + margin
+
+
+def level_masks(names: tuple[str, ...], heights: np.ndarray, config: ContrastConfig) -> np.ndarray:
+    """bool [V, K]: where each negative may claim: everywhere, except the floor (ceiling) negatives, which only
+    within ``level_band`` of the floor (ceiling) level.
+
+    Args:
+        names: the K active negatives' names. heights: float [V] the semantic voxels' centre heights, metres
+            (world z up).
+    """
+    out = np.ones((heights.shape[0], len(names)), dtype=bool)
+    if config.level_band is None or heights.size == 0:
+        return out
+    floor = float(np.percentile(heights, config.level_percentile))
+    ceiling = float(np.percentile(heights, 100.0 - config.level_percentile))
+    for k, name in enumerate(names):
+        if name in config.floor_names:
+            out[:, k] = heights <= floor + config.level_band
+        elif name in config.ceiling_names:
+            out[:, k] = heights >= ceiling - config.level_band
+    return out
 
 
 def claimed_gaussians(claimed: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -111,4 +150,5 @@ def surface_split(indices: np.ndarray, claimed: np.ndarray, means: np.ndarray, e
     return [rest[p] for p in dbscan_clusters(means[rest], eps, min_samples)]
 
 
-__all__ = ["ContrastConfig", "active_negatives", "claimed_gaussians", "claimed_voxels", "surface_split"]
+__all__ = ["ContrastConfig", "active_negatives", "claimed_gaussians", "claimed_voxels", "level_masks",
+           "surface_split"]

@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from opengs_fusion.map.snapshot import MapSnapshot
+from opengs_fusion.map.voxels import voxel_centers
 from opengs_fusion.query.adaptive import (
     AdaptiveConfig,
     AdaptiveOutcome,
@@ -26,6 +27,7 @@ from opengs_fusion.query.contrast import (
     active_negatives,
     claimed_gaussians,
     claimed_voxels,
+    level_masks,
     surface_split,
 )
 from opengs_fusion.query.instances import (
@@ -191,11 +193,12 @@ class QueryEngine:
         return vsim, gaussian_similarity(vsim, rows), raw
 
     def _claimed(self, snapshot: MapSnapshot, text: str, raw: np.ndarray, always: bool = False,
-                 active: np.ndarray | None = None) -> np.ndarray:
+                 active: np.ndarray | None = None, banded: bool = False) -> np.ndarray:
         """bool [N]: Gaussians whose voxel an active surface negative explains better than the query
         (``query.contrast``; all False when the step is off, unless ``always`` (the instance stage's structure
         split uses the claims with the step off), or when every negative is what the query is about). ``active``:
-        :meth:`_active_surfaces` of ``text`` when the caller has it."""
+        :meth:`_active_surfaces` of ``text`` when the caller has it. ``banded``: the floor and ceiling claim only
+        within ``contrast.level_band`` of their levels (the exemplar step's claims)."""
         cfg = self.config.contrast
         unit, rows = self._prepared(snapshot)
         if not (cfg.enabled or always) or not cfg.negatives:
@@ -204,6 +207,10 @@ class QueryEngine:
         if not active.any():
             return np.zeros(rows.shape[0], dtype=bool)
         neg = np.stack([minmax(cosine_similarity(unit, n)) for n in self._surfaces[active]], axis=1)
+        names = tuple(n for n, a in zip(cfg.negatives, active, strict=True) if a)
+        if banded and cfg.level_band is not None:  # the floor claims only near the floor
+            heights = voxel_centers(snapshot.semantics.voxel_ids, snapshot.voxel_size)[:, 2]
+            neg = np.where(level_masks(names, heights, cfg), neg, -np.inf)
         return claimed_gaussians(claimed_voxels(minmax(raw), neg, cfg.margin), rows)
 
     def _active_surfaces(self, text: str) -> np.ndarray:
@@ -421,8 +428,11 @@ class QueryEngine:
                                                                           np.asarray(g.scales, np.float64)))
         need = surface is not None or wide_candidates(cands, means, icfg)
         claims = self._claimed(snapshot, text, raw, always=True, active=active) if need else None
+        ex_claims = None
+        if surface is not None and icfg.exemplar_threshold is not None and self.config.contrast.level_band is not None:
+            ex_claims = self._claimed(snapshot, text, raw, always=True, active=active, banded=True)
         cands = instances(cands, means, gsim, rows, unit, q, icfg, snapshot.voxel_size, claims,
-                          (a.dbscan_eps_voxels, a.dbscan_min_samples), surface)
+                          (a.dbscan_eps_voxels, a.dbscan_min_samples), surface, ex_claims)
         objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)
                 for c in cands]
         objs.sort(key=lambda o: -o.confidence)

@@ -435,7 +435,8 @@ def wide_candidates(cands: list[Candidate], means: np.ndarray, config: InstanceC
 def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarray, rows: np.ndarray,
               unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float,
               claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10),
-              surface: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
+              surface: tuple[np.ndarray, np.ndarray] | None = None,
+              exemplar_claimed: np.ndarray | None = None) -> list[Candidate]:
     """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts,
     drop fragments and flat patches, add the instances shaped like a returned one.
 
@@ -449,6 +450,7 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
         dbscan: (radius in voxel edges, core size) of the re-split's DBSCAN (``AdaptiveConfig``'s).
         surface: (colours float [N, 3] RGB in [0, 1], unit normals float [N, 3]) for step 0b, or None to skip it
             and steps 2c and 3 (a query about a surface).
+        exemplar_claimed: bool [N] the claims step 3 leaves out (None: ``claimed``).
     """
     if not config.enabled or not cands:
         return list(cands)
@@ -465,7 +467,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
     out = [c for c, small in zip(out, fragments([c.indices.size for c in out], config)) if not small]
     if claimed is not None and surface is not None:  # not a query about a surface
         out = [c for c in out if not flat_patch(c, claimed, means, config)]
-        out += exemplars(out, gaussian_sim, claimed, means, config, eps, min_samples)
+        ex_claimed = claimed if exemplar_claimed is None else exemplar_claimed
+        out += exemplars(out, gaussian_sim, ex_claimed, means, config, eps, min_samples)
     return out
 
 

@@ -173,6 +173,15 @@ def test_map_refuses_dataset_poses_without_poses_and_says_when_nothing_was_fused
     assert "median 12 m: check the depth units" in caplog.text
 
 
+def test_a_bad_first_frame_says_nothing_was_mapped(tmp_path: Path, capsys) -> None:
+    _write_folder(tmp_path / "rec", 3)
+    (tmp_path / "rec" / "rgb" / "0000.png").write_bytes(b"not a png")
+    assert main(["map", "--data", str(tmp_path / "rec"), "--format", "folder", "--out", str(tmp_path / "o"),
+                 "--iters", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "0000.png" in err and "at the first frame: nothing was mapped" in err and "--resume" not in err
+
+
 def test_depth_scale_flag_reads_depth_in_other_units(tmp_path: Path) -> None:
     room = _write_folder(tmp_path / "rec", 3)
     for i in range(3):  # TUM's units: 5000 per metre

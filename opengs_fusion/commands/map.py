@@ -379,6 +379,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{mapped.stopped}: the {mapped.skipped + mapped.frames} frames mapped are saved in "
               f"{out / 'map.ckpt'} (continue with --resume)", flush=True)
         return 130
+    if mapped.stopped is not None and mapped.skipped + mapped.frames == 0:
+        raise DatasetError(f"{mapped.stopped} (at the first frame: nothing was mapped)")
     if mapped.stopped is not None:
         raise DatasetError(f"{mapped.stopped}; the {mapped.skipped + mapped.frames} frames before it are saved in "
                            f"{out / 'map.ckpt'} (fix the frame, then map again with --resume)")

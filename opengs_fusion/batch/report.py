@@ -107,7 +107,9 @@ def figure_plot(rows: Sequence[dict[str, Any]]) -> str:
             ax.bar(xs, [_number(r.get(m)) or 0.0 for r in ok], width, label=label[m])
         ax.set_xticks(range(len(ok)), names, rotation=30, fontsize=8)
         ax.set_title("mIoU %: fixed vs adaptive", fontsize=10)
-        ax.legend(fontsize=7)
+        top = max((_number(r.get(m)) or 0.0 for r in ok for m in seg), default=0.0)
+        ax.set_ylim(0, 1.35 * top if top > 0 else 1.0)  # head room: the legend sits above the bars
+        ax.legend(fontsize=7, ncol=len(seg), loc="upper center")
     fig.tight_layout()
     return _svg(fig)
 

@@ -124,9 +124,10 @@ def test_a_run_in_which_every_frame_is_skipped_fails_saying_so(tmp_path: Path, c
         assert run.stderr.count(f"skipping frame {i}:") == 1, run.stderr
 
 
-def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, caplog) -> None:
+def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, caplog, capsys) -> None:
     """Every frame lost (all-zero depth, tracked poses): Open3D writes no file for an empty mesh, so ``mesh.ply`` is
-    left out with a warning naming it, and the checkpoint, trajectory and summary (with the lost frames) are saved."""
+    left out with a warning naming it, and the checkpoint, trajectory and summary (with the lost frames) are saved;
+    the command then fails saying that no frame was fused."""
     from PIL import Image
 
     room = tmp_path / "seq"
@@ -136,7 +137,8 @@ def test_a_map_with_no_surface_saves_everything_but_the_mesh(tmp_path: Path, cap
         Image.fromarray(np.zeros((120, 160), np.uint16)).save(room / f"frame-{i:06d}.depth.png")
     out = tmp_path / "run"
     assert main(["map", "--data", str(room), "--format", "7scenes", "--out", str(out), "--no-progress",
-                 "--poses", "track"]) == 0
+                 "--poses", "track"]) == 2
+    assert "no frame was fused, all 3 lost (3 no depth)" in capsys.readouterr().err
     assert f"{out / 'mesh.ply'}: not written: the map has no TSDF surface" in caplog.text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["lost_frames"] == 3 and summary["mesh_triangles"] == 0 and summary["lost_reasons"] == {"no depth": 3}

@@ -41,4 +41,5 @@ def test_without_a_camera_the_message_says_so() -> None:
 
 def test_a_live_camera_is_tracked() -> None:
     assert resolve_poses(argparse.Namespace(poses=None, data="any", format="realsense")) == "track"
-    assert resolve_poses(argparse.Namespace(poses="dataset", data="any", format="realsense")) == "dataset"
+    with pytest.raises(ValueError, match="--poses dataset, but this realsense source has no camera poses"):
+        resolve_poses(argparse.Namespace(poses="dataset", data="any", format="realsense"))

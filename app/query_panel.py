@@ -65,6 +65,15 @@ def make_judge(req: QueryRequest, mllm: MLLMSettings | None) -> Judge:
     return build_configured_judge(req.judge, mllm)
 
 
+def histogram_scales(counts: np.ndarray) -> dict[str, dict[str, object]]:
+    """uPlot scales of the similarity plot: x the similarity 0..1 (not uPlot's default time axis), y 0 to a tenth
+    above the tallest count. Both fixed: uPlot's automatic range takes the NaN of the threshold markers and then
+    draws nothing."""
+    top = float(np.max(counts)) if np.size(counts) else 0.0
+    return {"x": {"time": False, "auto": False, "range": (0.0, 1.0)},
+            "y": {"auto": False, "range": (0.0, 1.1 * top if top > 0 else 1.0)}}
+
+
 def similarity_histogram(sim: np.ndarray, thresholds: list[float], bins: int = HIST_BINS) -> tuple[np.ndarray, ...]:
     """(bin centres, counts, threshold markers) float64 arrays [bins] for the plot; markers are NaN except at the
     bins holding a chosen threshold, where they equal the tallest count."""
@@ -226,7 +235,7 @@ class QueryPanel:
                 (c, n, m),
                 ({"label": "similarity"}, {"label": "voxels", "stroke": "steelblue", "fill": "rgba(70,130,180,0.3)"},
                  {"label": "threshold", "stroke": "red", "width": 0, "points": {"show": True, "size": 8}}),
-                title="Similarity", aspect=1.6, visible=False,
+                title="Similarity", aspect=1.6, visible=False, scales=histogram_scales(n),  # type: ignore[arg-type]
             )
         self.judge.on_update(self._on_judge)
         self.run_btn.on_click(lambda _e: self.form.submit())
@@ -353,6 +362,7 @@ class QueryPanel:
                 precision="float32", visible=bool(self.heat_cb.value),
             )
         c, n, m = similarity_histogram(result.similarity, thr)
+        self.plot.scales = histogram_scales(n)  # type: ignore[assignment]
         self.plot.data = (c, n, m)
         self.plot.visible = True
         self.on_result(result)

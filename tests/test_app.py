@@ -18,7 +18,7 @@ from app.chunks import ChunkTracker, chunk_name, covariances, splat_data, split_
 from app.colormaps import apply_turbo, turbo_table
 from app.editing import pose_ops
 from app.mapping_thread import MappingController
-from app.query_panel import QueryRequest, similarity_histogram
+from app.query_panel import QueryRequest, histogram_scales, similarity_histogram
 from app.sources import SourceSpec, open_frames, source_factory
 from app.viewer import ViewerApp, ViewerConfig
 from opengs_fusion.map.snapshot import GaussianArrays
@@ -167,6 +167,12 @@ def test_turbo_and_histogram() -> None:
     assert c.dtype == np.uint8 and c.shape == (3, 3) and np.array_equal(c[2], c[0])
     centres, counts, marks = similarity_histogram(np.array([0.1, 0.1, 0.9]), [0.9])
     assert counts.sum() == 3 and np.nanmax(marks) == counts.max() and np.isfinite(marks).sum() == 1
+    # fixed scales: x is the similarity (not uPlot's time axis); y is not ranged over the markers' NaN (a real
+    # Chromium drew an empty plot with automatic scales)
+    scales = histogram_scales(counts)
+    assert scales["x"] == {"time": False, "auto": False, "range": (0.0, 1.0)}
+    assert scales["y"]["auto"] is False and scales["y"]["range"] == (0.0, 1.1 * counts.max())
+    assert histogram_scales(np.zeros(4))["y"]["range"] == (0.0, 1.0)
 
 
 def test_pose_ops_compose_to_the_gizmo_transform() -> None:

@@ -415,9 +415,12 @@ class ObjectsPanel:
         """A language instruction ("move the chair 1 m to the left", "delete the bins") through the edit
         module's grammar; directions are world axes, or the viewer's own when ``camera_T_wc`` (camera-to-world) is
         given. A phrase no shown object matches is found by a query (``find``); the status line says which objects
-        were chosen. Raises (nothing changed) when the query finds nothing: "no bins found in this map"."""
+        were chosen; "undo" and "redo" step through the history, as the buttons do. Raises (nothing changed) when the
+        query finds nothing: "no bins found in this map"."""
         if not (text or "").strip():
             raise ValueError("empty instruction")
+        if text.strip().lower() in ("undo", "redo"):  # as ``opengs-fusion edit MAP undo``
+            return self.undo() if text.strip().lower() == "undo" else self.redo()
         if self.find is None:
             return self._apply(lambda ed: ed.instruction(text, camera_T_wc), "applied: {entry.instruction}")
         ed = self._ed()

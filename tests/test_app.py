@@ -385,6 +385,10 @@ def test_edit_commit_moves_gaussians_exactly_and_undoes(mapped_app: ViewerApp) -
     app.objects.apply_instruction(f"move object {vo.id} 1 m to the left")
     inst = hm.snapshot(semantics=False, keyframes=False).gaussians
     np.testing.assert_allclose(inst.means[idx], before.means[sel] + np.array([-1.0, 0.0, 0.0]), atol=1e-4)
+    app.objects.apply_instruction("Undo")  # typed in the instruction box, as the CLI's "edit MAP undo"
+    np.testing.assert_allclose(hm.snapshot(semantics=False, keyframes=False).gaussians.means[idx],
+                               before.means[sel], atol=1e-4)
+    app.objects.apply_instruction("redo")
     app.objects.undo()
 
 

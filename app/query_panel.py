@@ -33,6 +33,7 @@ from opengs_fusion.query.engine import MODES
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.judges.factory import MLLMSettings, build_configured_judge, judge_choices, redact_text
 from opengs_fusion.query.judges.openai import OpenAIJudge
+from opengs_fusion.query.native import needs_build
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -295,8 +296,9 @@ class QueryPanel:
         # (error shown, form given back) instead of being overwritten by "running ..." after it finished
         self.cancel_btn.disabled = True if req.mode != "adaptive" else False
         self.run_btn.disabled = True
+        first = " (first query here: building the native similarity kernel, about a minute)" if needs_build() else ""
         self.status_md.content = (f"running **{escape_markdown(req.text, 200)}** ({escape_markdown(req.mode, 40)}, "
-                                  f"judge {escape_markdown(req.judge, 40)}) ...")
+                                  f"judge {escape_markdown(req.judge, 40)}) ...{first}")
         self.stage_md.content = ""
         for im in self.images:
             im.visible = False

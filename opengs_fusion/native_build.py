@@ -128,6 +128,18 @@ class JitExtension:
                 raise RuntimeError(self.error) from exc
             return self.module
 
+    def needs_build(self) -> bool:
+        """True when the next :meth:`load` will compile (nothing loaded or failed yet, no binary in the cache, not
+        disabled): a caller can say so before the minute it takes."""
+        if self.module is not None or self.error is not None:
+            return False
+        if self.disable_env is not None and os.environ.get(self.disable_env, "1") == "0":
+            return False
+        try:
+            return not any(self.build_dir().glob("*.so"))
+        except OSError:
+            return True
+
     def is_available(self) -> bool:
         """True when the extension builds (or is already built) on this machine."""
         try:

@@ -46,6 +46,11 @@ def load_extension() -> ModuleType:
     return EXTENSION.load()
 
 
+def needs_build() -> bool:
+    """True when the next query will first compile the similarity kernel (about a minute, once per machine)."""
+    return EXTENSION.needs_build()
+
+
 def is_available() -> bool:
     """True when the similarity kernel builds (or is already built) here and is not disabled."""
     return EXTENSION.is_available()

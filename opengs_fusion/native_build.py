@@ -41,6 +41,11 @@ def ninja_binary() -> str:
     return str(Path(found).resolve()) if found else ""
 
 
+def _has_binary(build_dir: Path) -> bool:
+    """Whether a build folder holds a compiled extension."""
+    return any(build_dir.glob("*.so"))
+
+
 def build_key(csrc: Path, sources: Sequence[str], flags: Sequence[str]) -> str:
     """Hash of the sources + compiler flags + CPU flags + torch/Python versions + torch's folder + the ninja binary
     (16 hex digits).
@@ -116,7 +121,7 @@ class JitExtension:
                 return self.module
             if self.error is not None:
                 raise RuntimeError(self.error)
-            if self.disable_env is not None and os.environ.get(self.disable_env, "1") == "0":
+            if self._disabled():
                 self.error = f"{self.label} disabled by {self.disable_env}=0"
                 raise RuntimeError(self.error)
             try:
@@ -131,14 +136,15 @@ class JitExtension:
     def needs_build(self) -> bool:
         """True when the next :meth:`load` will compile (nothing loaded or failed yet, no binary in the cache, not
         disabled): a caller can say so before the minute it takes."""
-        if self.module is not None or self.error is not None:
-            return False
-        if self.disable_env is not None and os.environ.get(self.disable_env, "1") == "0":
+        if self.module is not None or self.error is not None or self._disabled():
             return False
         try:
-            return not any(self.build_dir().glob("*.so"))
+            return not _has_binary(self.build_dir())
         except OSError:
             return True
+
+    def _disabled(self) -> bool:
+        return self.disable_env is not None and os.environ.get(self.disable_env, "1") == "0"
 
     def is_available(self) -> bool:
         """True when the extension builds (or is already built) on this machine."""
@@ -153,7 +159,7 @@ class JitExtension:
 
         key = self.key()
         out = self.build_dir()
-        if not any(out.glob("*.so")):
+        if not _has_binary(out):
             print(f"building the {self.label} (first use with this torch on this machine, about a minute) in {out}",
                   file=sys.stderr, flush=True)
         elif (out / "lock").exists():  # torch's build lock: another process is (re)building it; torch waits silently

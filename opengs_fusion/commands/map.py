@@ -141,13 +141,16 @@ def resolve_poses(args: argparse.Namespace) -> str:
     Raises:
         ValueError: ``--poses dataset`` on a source that has no poses (it would be tracked all the same).
     """
+    poses = getattr(args, "poses", None)
+    if poses == "track":
+        return "track"  # no probe (a bag's is a read of the bag)
     has_poses = source_has_poses(args)
-    present = Path(args.data).exists() or str(args.format).lower() == "realsense"  # else the loader names it
-    if getattr(args, "poses", None) == "dataset" and present and not has_poses:
-        raise ValueError(f"{args.data}: --poses dataset, but this {args.format} source has no camera poses: use "
-                         "--poses track (or leave --poses out) to estimate them")
-    if getattr(args, "poses", None):
-        return str(args.poses)
+    if poses == "dataset":
+        present = Path(args.data).exists() or str(args.format).lower() == "realsense"  # else the loader names it
+        if present and not has_poses:
+            raise ValueError(f"{args.data}: --poses dataset, but this {args.format} source has no camera poses: use "
+                             "--poses track (or leave --poses out) to estimate them")
+        return "dataset"
     return "dataset" if has_poses else "track"
 
 

@@ -356,6 +356,9 @@ class QueryPanel:
                                   f"{', '.join(f'{t:.2f}' for t in thr) or '-'}, "
                                   f"{result.timings.get('total_ms', 0.0) / 1e3:.1f} s, judge calls "
                                   f"{result.judge_calls} ({result.judge_fallbacks} fallbacks)")
+        reading = str(getattr(result, "reading", "") or "")
+        if reading:  # the encoder did not know the word: say what was queried instead (query.lexicon)
+            self.status_md.content += f"; read as its dictionary definition *{escape_markdown(reading, 200)}*"
         snap = self.worker.last_snapshot
         if snap is not None and len(result.similarity):
             pts = voxel_centers(snap.semantics.voxel_ids, snap.voxel_size).astype(np.float32)

@@ -5,7 +5,10 @@ Prints one JSON object on stdout::
 
     {"query": "chair", "mode": "adaptive", "objects": [{"id", "query", "center": [x, y, z], "size": [l, w, h],
      "rotation_rpy": [r, p, y], "num_gaussians", "threshold", "score", "confidence", "threshold_source"}],
-     "reason": "", "judge_calls": ...}
+     "reason": "", "reading": "", "judge_calls": ...}
+
+``reading`` is "" when the phrase was queried as typed, else the dictionary definition queried in its place (a word
+the text encoder does not relate to anything in the map, "settee", is read as WordNet's "small sofa"; stderr says so).
 
 When the query finds no object, ``objects`` is empty, ``reason`` says why (where the engine gives one) and stderr
 says "no <query> found in this map" -- no boxes for what is not there; the exit status is still 0.
@@ -167,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
     path, ckpt = load_map(args.map)
     result = query_map(ckpt, path, text, args)
     out = result_json(result)
+    if result.reading:
+        print(f"{text!r} read as its dictionary definition {result.reading!r} (WordNet)", file=sys.stderr)
     if not result.objects:
         print(not_found_message(text, result), file=sys.stderr)
     if args.save:

@@ -39,6 +39,7 @@ from opengs_fusion.query.instances import (
     wide_candidates,
 )
 from opengs_fusion.query.judges.base import Judge
+from opengs_fusion.query.lexicon import LexiconConfig, definitions
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
 from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds, relation_limit
@@ -82,6 +83,8 @@ class QueryConfig:
             split off (``query.contrast``).
         instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
         relations: spatial relations in the phrase ("pictures on the wall"; ``query.relations``), every mode.
+        lexicon: a phrase that fails the relevance test is read by its dictionary definitions ("settee": "small
+            sofa"; ``query.lexicon``), every mode.
     """
 
     fixed_threshold: float = 0.6
@@ -93,6 +96,7 @@ class QueryConfig:
     contrast: ContrastConfig = dataclasses.field(default_factory=ContrastConfig)
     instances: InstanceConfig = dataclasses.field(default_factory=InstanceConfig)
     relations: RelationConfig = dataclasses.field(default_factory=RelationConfig)
+    lexicon: LexiconConfig = dataclasses.field(default_factory=LexiconConfig)
 
 
 @dataclasses.dataclass
@@ -113,6 +117,8 @@ class QueryResult:
         snapshot_version: version of the snapshot queried.
         reason: "" when objects were found; else one line on why none was ("best raw similarity 0.62 is below
             the relevance floor 0.71", the judge rejected every candidate, ...), for "no <query> found: <reason>".
+        reading: "" when the phrase was queried as typed; else the dictionary definition that was queried in its
+            place ("small sofa" for "settee", ``query.lexicon``), for "read as <reading>".
     """
 
     query: str
@@ -125,6 +131,7 @@ class QueryResult:
     judge_fallbacks: int = 0
     snapshot_version: int = -1
     reason: str = ""
+    reading: str = ""
 
     def to_json(self) -> dict:
         return {
@@ -132,6 +139,7 @@ class QueryResult:
             "mode": self.mode,
             "objects": [o.to_json() for o in self.objects],
             "reason": self.reason,
+            "reading": self.reading,
             "timings": {k: float(v) for k, v in self.timings.items()},
             "judge_calls": int(self.judge_calls),
             "judge_fallbacks": int(self.judge_fallbacks),
@@ -314,6 +322,15 @@ class QueryEngine:
             vsim, gsim, raw = self._similarities(snapshot, q)
         with _stopwatch(timings, "relevance_ms"):
             reason = self._relevance(snapshot, raw)
+        reading = ""
+        if reason:
+            with _stopwatch(timings, "lexicon_ms"):
+                found = self._by_definition(snapshot, text)
+            if isinstance(found, tuple):
+                reading, q, vsim, gsim, raw = found
+                reason = ""
+            elif found:
+                reason += f" (and for its {found} dictionary definition{'s' if found > 1 else ''})"
         if is_cancelled(cancel):
             raise QueryCancelled("query cancelled")
         calls = fallbacks = 0
@@ -347,7 +364,24 @@ class QueryEngine:
             judge_fallbacks=fallbacks,
             snapshot_version=snapshot.version,
             reason="" if objects else (reason or REASON_NONE),
+            reading=reading,
         )
+
+    def _by_definition(self, snapshot: MapSnapshot, text: str
+                       ) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
+        """The phrase's best dictionary definition that passes the relevance test (``query.lexicon``), as
+        (definition, query embedding [D], voxel similarity [V], Gaussian similarity [N], raw cosine [V]); when
+        none passes, how many were tried (0: WordNet has no physical sense of it, or is absent). "Best": the
+        highest raw cosine on its best voxel."""
+        best: tuple[float, tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
+        found = definitions(encoder_phrase(text), self.config.lexicon)
+        for d in found:
+            q = self._encode(d.gloss)
+            vsim, gsim, raw = self._similarities(snapshot, q)
+            top = float(raw.max())
+            if (best is None or top > best[0]) and not self._relevance(snapshot, raw):
+                best = (top, (d.gloss, q, vsim, gsim, raw))
+        return len(found) if best is None else best[1]
 
     def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
                     k: int | None, on_progress: Callable[[QueryProgress], None] | None,
@@ -382,7 +416,7 @@ class QueryEngine:
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(text, mode, objects, target.similarity, target.gaussian_similarity, timings,
                            judge_calls=calls, judge_fallbacks=fallbacks, snapshot_version=snapshot.version,
-                           reason=reason if not objects else "")
+                           reason=reason if not objects else "", reading=target.reading)
 
     def _checked_text(self, snapshot: MapSnapshot, text: str, mode: str) -> str:
         """The stripped query text, after checking the text, the mode and that the map can be queried."""

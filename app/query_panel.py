@@ -358,7 +358,8 @@ class QueryPanel:
                                   f"{result.judge_calls} ({result.judge_fallbacks} fallbacks)")
         reading = str(getattr(result, "reading", "") or "")
         if reading:  # the encoder did not know the word: say what was queried instead (query.lexicon)
-            self.status_md.content += f"; read as its dictionary definition *{escape_markdown(reading, 200)}*"
+            source = "WordNet definition" if result.reading_source == "definition" else str(result.reading_source)
+            self.status_md.content += f"; read as *{escape_markdown(reading, 200)}* (its {escape_markdown(source, 40)})"
         snap = self.worker.last_snapshot
         if snap is not None and len(result.similarity):
             pts = voxel_centers(snap.semantics.voxel_ids, snap.voxel_size).astype(np.float32)

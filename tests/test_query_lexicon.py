@@ -11,7 +11,7 @@ from test_query_instances import RoomEncoder, build_room, sofa_parts
 
 from opengs_fusion.query import QueryConfig, QueryEngine
 from opengs_fusion.query.judges import OfflineJudge
-from opengs_fusion.query.lexicon import LexiconConfig, WordNetNouns, gloss_clause, wordnet_dir
+from opengs_fusion.query.lexicon import LexiconConfig, WordNetNouns, gloss_clause, head_reading, wordnet_dir
 from opengs_fusion.query.relevance import RelevanceConfig
 
 # wndb(5) records of a three-word dictionary: "settee" (an artefact: a small sofa), "piano" (an artefact whose
@@ -19,15 +19,23 @@ from opengs_fusion.query.relevance import RelevanceConfig
 LEXNAMES = "03\tnoun.Tops\t1\n06\tnoun.artifact\t1\n26\tnoun.state\t1\n"
 INDEX = [
     "  1 This is a test dictionary",
+    "bin n 1 0 1 0 00000400  ",
+    "lamp n 1 0 1 0 00000600  ",
     "misery n 1 0 1 0 00000300  ",
     "piano n 1 0 1 0 00000200  ",
+    "reading_lamp n 1 1 @ 1 0 00000700  ",
     "settee n 2 1 @ 2 0 00000100 00000300  ",
+    "trash_can n 1 1 @ 1 0 00000500  ",
 ]
 DATA = [
     "  1 This is a test dictionary",
     "00000100 06 n 01 settee 0 000 | a small sofa; \"the settee by the window\"  ",
     "00000200 06 n 02 piano 0 pianoforte 0 000 | (music) a keyboard instrument with hammers and strings  ",
     "00000300 26 n 01 misery 0 000 | a state of ill-being  ",
+    "00000400 06 n 01 bin 0 000 | a container; usually has a lid  ",
+    "00000500 06 n 02 trash_can 0 ashcan 0 001 @ 00000400 n 0000 | a bin that holds rubbish  ",
+    "00000600 06 n 01 lamp 0 000 | an artificial source of visible illumination  ",
+    "00000700 06 n 01 reading_lamp 0 001 @ 00000600 n 0000 | a lamp that provides light for reading  ",
 ]
 
 
@@ -66,6 +74,17 @@ def test_the_dictionary_gives_the_physical_senses_most_frequent_first(tmp_path: 
     assert len(wn.definitions("settee", lexnames=("noun.artifact", "noun.state"), max_senses=1)) == 1
 
 
+def test_a_modified_noun_may_be_read_as_its_head_when_it_is_a_kind_of_it(tmp_path: Path) -> None:
+    cfg = LexiconConfig(data_dir=str(tiny_wordnet(tmp_path)))
+    assert head_reading("reading lamp", cfg) == "lamp"  # WordNet: a reading lamp is a lamp
+    assert head_reading("trash can", cfg) == ""  # a trash can is a bin, not a can
+    assert head_reading("potted plant", cfg) == "plant"  # not in the dictionary: taken as a kind of plant
+    assert head_reading("lamp", cfg) == "" and head_reading("somewhere to sleep", cfg) == ""  # no modifier
+    assert head_reading("potted plant by the window", cfg) == "plant"
+    assert head_reading("potted plant", dataclasses.replace(cfg, enabled=False)) == ""
+    assert WordNetNouns(tmp_path).hypernym_lemmas("trash can") == {"bin"}
+
+
 def test_a_missing_dictionary_file_is_named(tmp_path: Path) -> None:
     folder = tiny_wordnet(tmp_path)
     (folder / "data.noun").unlink()
@@ -83,7 +102,7 @@ def test_the_defining_clause_drops_the_article_usage_note_and_examples() -> None
 def test_a_word_the_encoder_does_not_know_is_read_by_its_definition(tmp_path: Path) -> None:
     snap, inst = build_room(sofa_parts())
     res = engine(tiny_wordnet(tmp_path)).query(snap, "settee")
-    assert res.reading == "small sofa" and res.reason == ""
+    assert res.reading == "small sofa" and res.reading_source == "definition" and res.reason == ""
     assert len(res.objects) == 1 and res.objects[0].query == "settee"  # labelled as typed
     assert np.mean(inst[res.objects[0].gaussian_index] == 1) > 0.9  # on the sofa
     assert res.to_json()["reading"] == "small sofa"
@@ -94,7 +113,17 @@ def test_a_word_the_encoder_does_not_know_is_read_by_its_definition(tmp_path: Pa
     assert off.objects == [] and "below the relevance floor" in off.reason and off.reading == ""
     piano = engine(tmp_path).query(snap, "piano", mode="fixed")
     assert piano.objects == [] and piano.reading == ""
-    assert "below the relevance floor" in piano.reason and "its 1 dictionary definition" in piano.reason
+    assert "below the relevance floor" in piano.reason
+    assert piano.reason.endswith("; its WordNet definition did not pass either")
+
+
+def test_an_unknown_modifier_is_dropped_when_the_phrase_fails(tmp_path: Path) -> None:
+    snap, inst = build_room(sofa_parts())
+    res = engine(tiny_wordnet(tmp_path)).query(snap, "velvet sofa")
+    assert (res.reading, res.reading_source) == ("sofa", "head noun")
+    assert len(res.objects) == 1 and res.objects[0].query == "velvet sofa"
+    assert np.mean(inst[res.objects[0].gaussian_index] == 1) > 0.9
+    assert engine(tmp_path, enabled=False).query(snap, "velvet sofa").objects == []
 
 
 def test_a_definition_is_read_in_a_relation_and_a_plural_too(tmp_path: Path) -> None:
@@ -141,3 +170,27 @@ def test_real_minilm_and_wordnet_find_the_sofa_for_settee() -> None:
     assert np.mean(inst[np.concatenate([o.gaussian_index for o in res.objects])] == 1) > 0.9
     assert eng.query(snap, "piano", mode="fixed").objects == []
 
+
+
+def test_the_viewer_says_what_it_read_in_place_of_the_phrase(tmp_path: Path) -> None:
+    import viser
+
+    from app.query_panel import QueryPanel, QueryRequest
+
+    snap, _ = build_room(sofa_parts())
+
+    class Held:  # what the panel reads from the map: its snapshot
+        @staticmethod
+        def snapshot():  # noqa: ANN205
+            return snap
+
+    cfg = engine(tiny_wordnet(tmp_path)).config
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        panel = QueryPanel(server, lambda: Held(), DefinitionEncoder(), cfg, lambda r: None)
+        assert panel.submit(QueryRequest("settee", mode="fixed", threshold=0.6))
+        assert panel.worker.wait(60) and panel.worker.last_error == ""
+        assert panel.worker.last_result.objects and "object(s)" in panel.status_md.content
+        assert "read as *small sofa* (its WordNet definition)" in panel.status_md.content
+    finally:
+        server.stop()

@@ -7,8 +7,9 @@ Prints one JSON object on stdout::
      "rotation_rpy": [r, p, y], "num_gaussians", "threshold", "score", "confidence", "threshold_source"}],
      "reason": "", "reading": "", "judge_calls": ...}
 
-``reading`` is "" when the phrase was queried as typed, else the dictionary definition queried in its place (a word
-the text encoder does not relate to anything in the map, "settee", is read as WordNet's "small sofa"; stderr says so).
+``reading`` is "" when the phrase was queried as typed, else what was queried in its place when the text encoder does
+not relate the phrase to anything in the map (``reading_source``): its WordNet definition ("settee" is read as "small
+sofa") or its head noun ("potted plant" as "plant"); stderr says so.
 
 When the query finds no object, ``objects`` is empty, ``reason`` says why (where the engine gives one) and stderr
 says "no <query> found in this map" -- no boxes for what is not there; the exit status is still 0.
@@ -143,6 +144,11 @@ def result_reason(result: QueryResult) -> str:
     return str(getattr(result, "reason", "") or "")
 
 
+def reading_note(result: QueryResult) -> str:
+    """Where the text queried in place of the phrase came from ("its WordNet definition", "its head noun")."""
+    return "its WordNet definition" if result.reading_source == "definition" else f"its {result.reading_source}"
+
+
 def not_found_message(text: str, result: QueryResult) -> str:
     """The message for a result without objects: "no <text> found in this map", plus the engine's reason."""
     reason = result_reason(result)
@@ -171,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     result = query_map(ckpt, path, text, args)
     out = result_json(result)
     if result.reading:
-        print(f"{text!r} read as its dictionary definition {result.reading!r} (WordNet)", file=sys.stderr)
+        print(f"{text!r} read as {result.reading!r} ({reading_note(result)})", file=sys.stderr)
     if not result.objects:
         print(not_found_message(text, result), file=sys.stderr)
     if args.save:
@@ -187,4 +193,4 @@ def run(args: argparse.Namespace) -> int:
 
 
 __all__ = ["add_arguments", "add_query_options", "run", "query_map", "result_json", "result_reason",
-           "not_found_message", "semantics_record", "build_query_encoder", "judge_of"]
+           "not_found_message", "reading_note", "semantics_record", "build_query_encoder", "judge_of"]

@@ -39,7 +39,7 @@ from opengs_fusion.query.instances import (
     wide_candidates,
 )
 from opengs_fusion.query.judges.base import Judge
-from opengs_fusion.query.lexicon import LexiconConfig, definitions
+from opengs_fusion.query.lexicon import LexiconConfig, definitions, head_reading
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
 from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds, relation_limit
@@ -117,8 +117,9 @@ class QueryResult:
         snapshot_version: version of the snapshot queried.
         reason: "" when objects were found; else one line on why none was ("best raw similarity 0.62 is below
             the relevance floor 0.71", the judge rejected every candidate, ...), for "no <query> found: <reason>".
-        reading: "" when the phrase was queried as typed; else the dictionary definition that was queried in its
-            place ("small sofa" for "settee", ``query.lexicon``), for "read as <reading>".
+        reading: "" when the phrase was queried as typed; else what was queried in its place (``query.lexicon``):
+            its dictionary definition ("small sofa" for "settee") or its head noun ("plant" for "potted plant").
+        reading_source: "definition" or "head noun" ("" when read as typed).
     """
 
     query: str
@@ -132,6 +133,7 @@ class QueryResult:
     snapshot_version: int = -1
     reason: str = ""
     reading: str = ""
+    reading_source: str = ""
 
     def to_json(self) -> dict:
         return {
@@ -140,6 +142,7 @@ class QueryResult:
             "objects": [o.to_json() for o in self.objects],
             "reason": self.reason,
             "reading": self.reading,
+            "reading_source": self.reading_source,
             "timings": {k: float(v) for k, v in self.timings.items()},
             "judge_calls": int(self.judge_calls),
             "judge_fallbacks": int(self.judge_fallbacks),
@@ -322,15 +325,16 @@ class QueryEngine:
             vsim, gsim, raw = self._similarities(snapshot, q)
         with _stopwatch(timings, "relevance_ms"):
             reason = self._relevance(snapshot, raw)
-        reading = ""
+        reading = reading_source = ""
         if reason:
             with _stopwatch(timings, "lexicon_ms"):
                 found = self._by_definition(snapshot, text)
             if isinstance(found, tuple):
-                reading, q, vsim, gsim, raw = found
+                reading, reading_source, q, vsim, gsim, raw = found
                 reason = ""
             elif found:
-                reason += f" (and for its {found} dictionary definition{'s' if found > 1 else ''})"
+                what = "WordNet definition" if found == 1 else f"{found} WordNet definitions"
+                reason += f"; its {what} did not pass either"
         if is_cancelled(cancel):
             raise QueryCancelled("query cancelled")
         calls = fallbacks = 0
@@ -365,23 +369,30 @@ class QueryEngine:
             snapshot_version=snapshot.version,
             reason="" if objects else (reason or REASON_NONE),
             reading=reading,
+            reading_source=reading_source,
         )
 
     def _by_definition(self, snapshot: MapSnapshot, text: str
-                       ) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
-        """The phrase's best dictionary definition that passes the relevance test (``query.lexicon``), as
-        (definition, query embedding [D], voxel similarity [V], Gaussian similarity [N], raw cosine [V]); when
-        none passes, how many were tried (0: WordNet has no physical sense of it, or is absent). "Best": the
-        highest raw cosine on its best voxel."""
-        best: tuple[float, tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
-        found = definitions(encoder_phrase(text), self.config.lexicon)
-        for d in found:
-            q = self._encode(d.gloss)
-            vsim, gsim, raw = self._similarities(snapshot, q)
-            top = float(raw.max())
-            if (best is None or top > best[0]) and not self._relevance(snapshot, raw):
-                best = (top, (d.gloss, q, vsim, gsim, raw))
-        return len(found) if best is None else best[1]
+                       ) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
+        """What to query instead of a phrase that failed the relevance test (``query.lexicon``): its best WordNet
+        definition that passes the test, else its head noun when that passes ("potted plant" -> "plant"), as
+        (text, "definition" / "head noun", query embedding [D], voxel similarity [V], Gaussian similarity [N],
+        raw cosine [V]); when nothing passes, how many definitions were tried. "Best": the highest raw cosine on
+        its best voxel."""
+        phrase = encoder_phrase(text)
+        found = definitions(phrase, self.config.lexicon)
+        head = head_reading(phrase, self.config.lexicon)
+        for readings, source in (([d.gloss for d in found], "definition"), ([head] if head else [], "head noun")):
+            best: tuple[float, tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
+            for reading in readings:
+                q = self._encode(reading)
+                vsim, gsim, raw = self._similarities(snapshot, q)
+                top = float(raw.max())
+                if (best is None or top > best[0]) and not self._relevance(snapshot, raw):
+                    best = (top, (reading, source, q, vsim, gsim, raw))
+            if best is not None:  # a definition that passes comes before the head noun
+                return best[1]
+        return len(found)
 
     def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
                     k: int | None, on_progress: Callable[[QueryProgress], None] | None,
@@ -416,7 +427,8 @@ class QueryEngine:
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(text, mode, objects, target.similarity, target.gaussian_similarity, timings,
                            judge_calls=calls, judge_fallbacks=fallbacks, snapshot_version=snapshot.version,
-                           reason=reason if not objects else "", reading=target.reading)
+                           reason=reason if not objects else "", reading=target.reading,
+                           reading_source=target.reading_source)
 
     def _checked_text(self, snapshot: MapSnapshot, text: str, mode: str) -> str:
         """The stripped query text, after checking the text, the mode and that the map can be queried."""

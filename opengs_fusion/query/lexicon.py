@@ -22,6 +22,8 @@ import importlib.util
 import logging
 from pathlib import Path
 
+from opengs_fusion.query.phrase import PREPOSITIONS
+
 log = logging.getLogger(__name__)
 
 PHYSICAL_LEXNAMES = ("noun.artifact", "noun.plant", "noun.object", "noun.animal", "noun.food")
@@ -127,6 +129,35 @@ class WordNetNouns:
             self._data = {line[:8]: line for line in text.splitlines() if line[:1].isdigit()}
         return self._data[offset]
 
+    def _synset(self, offset: str) -> tuple[str, tuple[str, ...], list[str], str]:
+        """(lexname, lemmas, hypernym offsets, gloss) of one noun synset (wndb(5) data line)."""
+        head, _, gloss = self._synset_line(offset).partition("|")
+        p = head.split()
+        n_words = int(p[3], 16)
+        lemmas = tuple(p[4 + 2 * i].replace("_", " ") for i in range(n_words))
+        k = 4 + 2 * n_words
+        n_ptr = int(p[k])
+        ptrs = [p[k + 1 + 4 * i: k + 5 + 4 * i] for i in range(n_ptr)]
+        hypernyms = [o for sym, o, pos, _ in ptrs if sym in ("@", "@i") and pos == "n"]
+        return self._lexnames.get(int(p[1]), ""), lemmas, hypernyms, gloss
+
+    def known(self, phrase: str) -> bool:
+        """Whether WordNet has ``phrase`` (a word or a compound) as a noun."""
+        return "_".join(phrase.lower().split()) in self._index
+
+    def hypernym_lemmas(self, phrase: str, levels: int = 2) -> set[str]:
+        """Lemmas (lower case) of the hypernyms of every noun sense of ``phrase``, up to ``levels`` steps up."""
+        frontier = list(self._index.get("_".join(phrase.lower().split()), []))
+        out: set[str] = set()
+        for _ in range(levels):
+            nxt: list[str] = []
+            for off in frontier:
+                for h in self._synset(off)[2]:
+                    out.update(w.lower() for w in self._synset(h)[1])
+                    nxt.append(h)
+            frontier = nxt
+        return out
+
     def definitions(self, phrase: str, lexnames: tuple[str, ...] = PHYSICAL_LEXNAMES,
                     max_senses: int = 4) -> list[Definition]:
         """The senses of ``phrase`` (a word or a compound, "trash can") in ``lexnames``, most frequent first; []
@@ -134,13 +165,9 @@ class WordNetNouns:
         key = "_".join(phrase.lower().split())
         out: list[Definition] = []
         for offset in self._index.get(key, []):
-            head, _, gloss = self._synset_line(offset).partition("|")
-            p = head.split()
-            lexname = self._lexnames.get(int(p[1]), "")
+            lexname, lemmas, _, gloss = self._synset(offset)
             if lexname not in lexnames:
                 continue
-            n_words = int(p[3], 16)
-            lemmas = tuple(p[4 + 2 * i].replace("_", " ") for i in range(n_words))
             clause = gloss_clause(gloss)
             if clause:
                 out.append(Definition(lemmas, clause, lexname))
@@ -160,6 +187,28 @@ def load_wordnet(data_dir: str | None = None) -> WordNetNouns | None:
     return WordNetNouns(folder)
 
 
+def head_reading(phrase: str, config: LexiconConfig) -> str:
+    """The head noun that may stand for a modified noun ("potted plant" -> "plant", "garbage bin" -> "bin"), or "".
+
+    ``phrase`` is the encoder phrase (lower case, singular, no determiners). A phrase of one word before its first
+    preposition has no modifier to drop ("somewhere to sleep"). A compound WordNet knows must be a kind of its
+    head noun (the head is a lemma of a hypernym within two levels: "reading lamp" is a lamp, but a "trash can" is
+    not a can, nor a "washing machine" a machine); one it does not know ("potted plant") is taken to be one, as
+    English noun compounds mostly are. Off with the step, and without WordNet only unknown compounds qualify.
+    """
+    if not config.enabled:
+        return ""
+    words = phrase.lower().split()
+    cut = next((i for i, w in enumerate(words) if w in PREPOSITIONS), len(words))
+    if cut < 2:
+        return ""
+    compound, head = " ".join(words[:cut]), words[cut - 1]
+    wn = load_wordnet(config.data_dir)
+    if wn is not None and wn.known(compound) and head not in wn.hypernym_lemmas(compound):
+        return ""
+    return head
+
+
 def definitions(phrase: str, config: LexiconConfig) -> list[Definition]:
     """The definitions the engine may query for ``phrase`` ([] when the step is off or WordNet is absent)."""
     if not config.enabled:
@@ -171,4 +220,4 @@ def definitions(phrase: str, config: LexiconConfig) -> list[Definition]:
 
 
 __all__ = ["PHYSICAL_LEXNAMES", "Definition", "LexiconConfig", "WordNetNouns", "definitions", "gloss_clause",
-           "load_wordnet", "wordnet_dir"]
+           "head_reading", "load_wordnet", "wordnet_dir"]

@@ -397,9 +397,12 @@ class ViewerApp:
             self._notify_error("mapping stopped", st.error)
         if self.errors:
             err += f"  \n**last app error:** {escape_markdown(self.errors[-1], 500)}"
+        head = (f"**{escape_markdown(st.state)}**{' for frames' if st.state == 'waiting' else ''} "
+                f"frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n")
+        if not self.config.mapping_controls and st.state != "error":  # `view MAP`: nothing is mapped
+            head = "**saved map** (viewing, no mapping)  \n"
         self.stats_md.content = (
-            f"**{escape_markdown(st.state)}**{' for frames' if st.state == 'waiting' else ''} "
-            f"frame {st.frames_done}/{st.total} · {st.fps:.2f} FPS  \n"
+            f"{head}"
             f"keyframes {st.keyframes} · Gaussians {st.gaussians:,} · semantic voxels {st.semantic_voxels:,}  \n"
             f"{tracking_line(st)}{ingest_line(live, self.ingest_latency_ms)}"
             f"RSS {st.rss_mb:,.0f} MiB · chunks {len(self.streamer.tracker.sent)}{err}"

@@ -182,7 +182,8 @@ def test_view_shows_the_saved_map_without_mapping(live_run: dict, browser) -> No
         from opengs_fusion.io.checkpoint import read_manifest
 
         assert read_manifest(live_run["out"] / "map.ckpt")  # the map file view read is intact
-        wait_until(lambda: "Gaussians" in page_text(page) and "done" in page_text(page), 60, "the map's stats")
+        wait_until(lambda: "Gaussians" in page_text(page) and "saved map" in page_text(page), 60, "the map's stats")
+        assert "frame 0/0" not in page_text(page)  # nothing is mapped: no frame counter, no FPS
         assert "ingest:" not in page_text(page)
         page.close()
     finally:

@@ -92,6 +92,22 @@ def test_a_missing_dictionary_file_is_named(tmp_path: Path) -> None:
         WordNetNouns(folder)
 
 
+def test_a_damaged_dictionary_is_skipped_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from opengs_fusion.query.lexicon import load_wordnet
+
+    folder = tiny_wordnet(tmp_path / "bad")
+    (folder / "index.noun").write_text("settee n x\n")  # a malformed index line
+    assert load_wordnet(str(folder)) is None and "unreadable" in caplog.text
+    folder = tiny_wordnet(tmp_path / "short")
+    (folder / "data.noun").write_text(DATA[1] + "\n")  # only the settee synset: piano's sense is missing
+    wn = WordNetNouns(folder)
+    assert wn.definitions("piano") == [] and "no readable synset" in caplog.text
+    assert [d.gloss for d in wn.definitions("settee")] == ["small sofa"]
+    snap, _ = build_room(sofa_parts())
+    res = engine(tmp_path / "bad").query(snap, "settee")  # the query still answers, as without the step
+    assert res.objects == [] and "below the relevance floor" in res.reason
+
+
 def test_the_defining_clause_drops_the_article_usage_note_and_examples() -> None:
     assert gloss_clause("a small sofa") == "small sofa"
     assert gloss_clause('(botany) a living organism lacking the power of locomotion; "plants grow"') == (

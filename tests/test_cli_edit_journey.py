@@ -120,7 +120,7 @@ def test_export_and_query_take_the_folder_or_the_checkpoint(run_dir: Path,
 
 @pytest.mark.slow
 def test_words_the_encoder_does_not_know_are_read_by_their_definition_or_head(
-        mapped: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        mapped: Path, run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from opengs_fusion.query.lexicon import wordnet_dir
 
     if wordnet_dir() is None:
@@ -137,6 +137,9 @@ def test_words_the_encoder_does_not_know_are_read_by_their_definition_or_head(
     res = _query_json(out)
     assert res["objects"] == [] and res["reading"] == ""
     assert "no trash can found in this map" in err and "its WordNet definition did not pass either" in err
+    rc, out, err = _cli(capsys, "edit", str(run_dir), "delete the settee")  # an edit finds it the same way
+    assert rc == 0, err
+    assert "found 'the settee': query 'settee' (read as 'small sofa') found" in out
 
 
 @pytest.mark.parametrize("command", ["query", "edit", "export"])

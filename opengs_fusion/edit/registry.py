@@ -219,6 +219,8 @@ class Grounded:
         plural: whether the phrase means every match. found: how many objects the query returned.
         objects: the chosen objects, with their new registry ids (all for a plural phrase, the most confident
             one for a singular phrase).
+        reading: what the query read in place of a phrase the text encoder did not know ("small sofa" for
+            "settee", ``QueryResult.reading``; "" when it read the phrase as typed).
     """
 
     target: str
@@ -226,13 +228,15 @@ class Grounded:
     plural: bool
     found: int
     objects: list[QueryObject]
+    reading: str = ""
 
     def describe(self) -> str:
         """One line: which objects were chosen (ids, names, confidences, box centres in world metres)."""
         parts = [f"object {o.id} {o.query} {confidence_of(o):.2f} at "
                  f"({', '.join(f'{x:.2f}' for x in o.box.center)})" for o in self.objects]
         how = "all" if self.plural else f"the most confident of {self.found}"
-        return f"{self.target!r}: query {self.query!r} found {self.found}; using {how}: " + "; ".join(parts)
+        read = f" (read as {self.reading!r})" if self.reading else ""
+        return f"{self.target!r}: query {self.query!r}{read} found {self.found}; using {how}: " + "; ".join(parts)
 
 
 def ground_targets(
@@ -282,4 +286,4 @@ def _ground_one(registry: ObjectRegistry, target: str, spec: tuple[str, str, boo
     chosen = found if plural else found[:1]
     ids = registry.add_result(chosen, replace=False)
     return Grounded(target=target.strip(), query=query, plural=plural, found=len(found),
-                    objects=[registry.get(i) for i in ids])
+                    objects=[registry.get(i) for i in ids], reading=str(getattr(answer, "reading", "") or ""))

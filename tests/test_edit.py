@@ -123,6 +123,14 @@ GRAMMAR = [
     ("remove the chair", "delete", "the chair", None),
     ("get rid of all chairs", "delete", "all chairs", None),
     ("erase the plant", "delete", "the plant", None),
+    # an object's id is never a distance (it was: "object 2 up by 1 m" moved an object "object" 2 m, then 3 m)
+    ("move object 2 up by 1 m", "translate", "object 2", (0, 0, 1)),
+    ("move object 12 left by 30 cm", "translate", "object 12", (-0.3, 0, 0)),
+    ("lift object 2 by 1 m", "translate", "object 2", (0, 0, 1)),
+    ("raise obj 4 20 cm", "translate", "obj 4", (0, 0, 0.2)),
+    ("move #3 to the right by 2 m", "translate", "#3", (2, 0, 0)),
+    ("rotate object 2 by 90 degrees", "rotate", "object 2", 90.0),
+    ("scale object 2 by 1.5", "scale", "object 2", (1.5, 1.5, 1.5)),
 ]
 
 

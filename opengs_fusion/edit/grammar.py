@@ -106,10 +106,15 @@ def _target(text: str, clause: str) -> str:
     return t
 
 
+_OBJECT_REF = re.compile(r"\b(?:object|obj|id)\s*#?\s*\d+\b|#\s*\d+\b")
+"""An object named by its id ("object 2", "obj 2", "#2"; as ``registry`` resolves them): its number is never a
+distance."""
+
+
 def _translate(verb: str, rest: str, clause: str, frame: str) -> tuple[EditOp, str]:
     vec = [0.0, 0.0, 0.0]
     spans: list[int] = []
-    work = rest
+    work = _OBJECT_REF.sub(lambda m: " " * len(m.group(0)), rest)  # same length: spans index ``rest``
     found = False
     for pat, p in ((_PAIR_DIST_DIR, "a"), (_PAIR_DIR_DIST, "b")):
         for m in pat.finditer(work):

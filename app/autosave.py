@@ -1,15 +1,17 @@
-"""Nothing lost in ``serve``: the map as a checkpoint (atomic), every ``period_s`` seconds, on Ctrl-C / SIGTERM and
-from a Save button.
+"""Nothing lost in ``serve``: the map as a checkpoint (atomic), every ``period_s`` seconds, on Ctrl-C / SIGTERM and from
+a Save button.
 
 The checkpoint is the one ``opengs-fusion map`` writes (``query``, ``export``, ``edit`` and ``map --resume`` read
-it). Edits made in the browser are changes of the map's Gaussians and semantic voxels (through ``HybridMap``), so
-the checkpoint holds them. A save runs between two mapper frames (:meth:`MappingController.between_frames`), so
-the map and the mapper's frame count agree; saves are serialised (one at a time, a Save click during an autosave
-waits for it).
+it). Edits made in the browser are changes of the map's Gaussians and semantic voxels (through ``HybridMap``), so the
+checkpoint holds them; with an ``editor`` it also holds the objects shown and the edit history (undo / redo), which
+``view`` and ``serve --resume`` show again and ``opengs-fusion edit MAP undo`` can step back. A save runs between two
+mapper frames (:meth:`MappingController.between_frames`), so the map and the mapper's frame count agree; saves are
+serialised (one at a time, a Save click during an autosave waits for it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -24,8 +26,11 @@ from app.mapping_thread import MappingController
 from app.memory import release_free_memory
 from app.roles import Roles
 from opengs_fusion.commands.common import error_line
+from opengs_fusion.edit import ObjectRegistry
+from opengs_fusion.edit.history import EditHistory
 
 if TYPE_CHECKING:
+    from app.editing import SceneEditor
     from opengs_fusion.map.hybrid import HybridMap
 
 log = logging.getLogger(__name__)
@@ -58,9 +63,11 @@ class Autosaver:
         config: where and how often.
     """
 
-    def __init__(self, controller: MappingController, config: AutosaveConfig) -> None:
+    def __init__(self, controller: MappingController, config: AutosaveConfig,
+                 editor: Callable[[], SceneEditor | None] | None = None) -> None:
         self.controller = controller
         self.config = config
+        self.editor = editor  # the viewer's objects and edit history of the current map (ViewerApp.editor)
         self._lock = threading.Lock()
         self._saved_key: tuple[int, int] | None = None  # (id of the map, its version) of the last save
         self._last_t = time.monotonic()
@@ -69,14 +76,24 @@ class Autosaver:
         self._md: viser.GuiMarkdownHandle | None = None
 
     @staticmethod
-    def _key(hmap: HybridMap) -> tuple[int, int]:
-        """What identifies a map's content between saves: (id of the map, its version)."""
-        return id(hmap), hmap.stats()["version"]
+    def _key(hmap: HybridMap, objects: tuple | None = None) -> tuple:
+        """What identifies a map's content between saves: (id of the map, its version, ``objects_key`` of its
+        objects and edit history or None)."""
+        return id(hmap), hmap.stats()["version"], objects
 
-    def mark_saved(self, hmap: HybridMap) -> None:
-        """Count ``hmap`` as it is now as saved (a map loaded from a checkpoint): an exit without edits writes
-        nothing."""
-        self._saved_key = self._key(hmap)
+    def mark_saved(self, hmap: HybridMap, registry: ObjectRegistry | None = None,
+                   history: EditHistory | None = None) -> None:
+        """Count ``hmap`` as it is now as saved (a map loaded from a checkpoint, with the objects and history read
+        with it): an exit without edits writes nothing."""
+        from app.editing import objects_key
+
+        obj = objects_key(registry if registry is not None else ObjectRegistry(),
+                          history if history is not None else EditHistory())
+        self._saved_key = self._key(hmap, obj if self.editor is not None else None)
+
+    def _current_editor(self, hmap: HybridMap) -> SceneEditor | None:
+        ed = self.editor() if self.editor is not None else None
+        return ed if ed is not None and ed.map is hmap else None
 
     def save(self, reason: str = "manual", force: bool = False) -> Path | None:
         """Write the checkpoint now (unless the map is unchanged since the last save and not ``force``); returns
@@ -88,12 +105,16 @@ class Autosaver:
             with self.controller.between_frames() as mapper:
                 if mapper is None:
                     return None
-                key = self._key(mapper.map)
-                if key == self._saved_key and not force:
-                    return None
-                t0 = time.perf_counter()
-                save_checkpoint(self.config.path, mapper.map, mapper_config=mapper.config,
-                                mapper_state=mapper.state(), extra=dict(self.config.extra))
+                ed = self._current_editor(mapper.map)
+                with ed.locked() if ed is not None else contextlib.nullcontext():
+                    key = self._key(mapper.map, ed.state_key() if ed is not None else None)
+                    if key == self._saved_key and not force:
+                        return None
+                    t0 = time.perf_counter()
+                    save_checkpoint(self.config.path, mapper.map, mapper_config=mapper.config,
+                                    mapper_state=mapper.state(), extra=dict(self.config.extra),
+                                    objects=None if ed is None else ed.registry,
+                                    history=None if ed is None else ed.history)
             release_free_memory()  # the serialised checkpoint's buffers: freed pages back (app.memory)
             self._saved_key = key
             self.saves += 1

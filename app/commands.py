@@ -31,7 +31,10 @@ from opengs_fusion.semantics.factory import SEMANTICS
 
 if TYPE_CHECKING:
     from app.auth import AccessConfig
+    from opengs_fusion.edit import ObjectRegistry
+    from opengs_fusion.edit.history import EditHistory
     from opengs_fusion.ingest.server import IngestServer
+    from opengs_fusion.io.checkpoint import Checkpoint
     from opengs_fusion.map.hybrid import HybridMap
     from opengs_fusion.mapping.mapper import Mapper
     from opengs_fusion.query.judges.factory import MLLMSettings
@@ -165,6 +168,7 @@ class _Session:
     ingest: IngestServer | None = None
     token_generated: bool = False
     text_encoder: TextEncoder | None = None
+    saved_objects: tuple | None = None  # (ObjectRegistry, EditHistory) saved with the map it starts from
 
 
 def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=None) -> int:  # type: ignore[no-untyped-def]
@@ -184,24 +188,26 @@ def _run(args: argparse.Namespace, spec, semantics: str, clip_dir=None, sam_dir=
         source = open_frames(spec)  # bad input fails here, before a server starts
         fmt, make_source, generated = (spec.fmt if spec.data is not None else "synthetic"), source_factory(spec), False
     extractor = build_semantics(semantics, class_names_of(source), clip_dir=clip_dir, sam_dir=sam_dir)
-    make_mapper, skip = _mapper_factory(args, fmt, extractor)
+    make_mapper, skip, saved = _mapper_factory(args, fmt, extractor)
     extra = {"semantics": {"kind": semantics, "clip_dir": clip_dir, "sam_dir": sam_dir}, "format": fmt,
              "data": spec.data}
     session = _Session(source, make_source, make_mapper, extractor, extra, skip, ingest, generated,
-                       None if extractor is None else extractor.text_encoder)
+                       None if extractor is None else extractor.text_encoder,
+                       saved_objects=saved)
     return _serve(args, session, security)
 
 
 def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtractor | None
-                    ) -> tuple[Callable[[], Mapper], int]:
-    """(mapper factory, frames of the source to skip): a new mapper per the flags, or (``--resume``) the saved
-    map's mapper, reloaded on every restart (the first call uses the checkpoint read here to check it)."""
+                    ) -> tuple[Callable[[], Mapper], int, tuple[ObjectRegistry, EditHistory] | None]:
+    """(mapper factory, frames of the source to skip, objects and edit history saved with the map or None): a new
+    mapper per the flags, or (``--resume``) the saved map's mapper, reloaded on every restart (the first call uses
+    the checkpoint read here to check it)."""
     from opengs_fusion.mapping.mapper import Mapper, MapperConfig
 
     poses = getattr(args, "resolved_poses", "dataset")
     if not getattr(args, "resume", None):
         mcfg = MapperConfig.for_format(fmt, **_mapper_overrides(args), poses=poses)
-        return (lambda: Mapper(mcfg, extractor)), 0
+        return (lambda: Mapper(mcfg, extractor)), 0, None
     from opengs_fusion.commands.common import load_map
 
     path, first = load_map(args.resume)
@@ -219,7 +225,17 @@ def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtract
 
     seen = int((first.mapper_state or {}).get("frames_seen", 0))
     print(f"resuming {path} after {seen} frames", file=sys.stderr, flush=True)
-    return make, (0 if getattr(args, "ingest", False) else seen)
+    return make, (0 if getattr(args, "ingest", False) else seen), saved_objects(first)
+
+
+def saved_objects(ck: Checkpoint) -> tuple[ObjectRegistry, EditHistory] | None:
+    """The objects and edit history saved with a checkpoint, or None when it has neither."""
+    from opengs_fusion.commands.export import registry_of
+    from opengs_fusion.edit.history import EditHistory
+
+    registry = registry_of(ck)
+    history = ck.history if isinstance(ck.history, EditHistory) else EditHistory()
+    return (registry, history) if len(registry) or history.entries else None
 
 
 def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessConfig, MLLMSettings | None], *,
@@ -243,10 +259,13 @@ def _serve(args: argparse.Namespace, session: _Session, security: tuple[AccessCo
                         mapping_controls=mapping)
     app = ViewerApp(controller, session.text_encoder, vcfg)
     saver = make_autosaver(args, controller, session.extra)
+    saver.editor = app.editor  # the objects shown and the edit history are saved with the map
+    if session.saved_objects is not None:
+        app.load_objects(*session.saved_objects)
     summary_path = saver.config.path.parent / "summary.json"
     saver.config.after_save = lambda _p: write_session_summary(app, summary_path, keep_existing=not mapping)
     if loaded is not None:
-        saver.mark_saved(loaded)
+        saver.mark_saved(loaded, *(session.saved_objects or ()))
     saver.add_gui(app.server, app.roles)
     app.start()
     if session.ingest is not None:
@@ -371,7 +390,8 @@ def run_view(args: argparse.Namespace) -> int:
     stats = ck.hmap.stats()
     print(f"{path}: {stats['gaussians']:,} Gaussians, {stats['semantic_voxels']:,} semantic voxels, "
           f"{stats['keyframes']} keyframes{'' if encoder else ' (no semantics: queries disabled)'}", flush=True)
-    session = _Session(_NoFrames(), _NoFrames, lambda: mapper, None, extra, text_encoder=encoder)
+    session = _Session(_NoFrames(), _NoFrames, lambda: mapper, None, extra, text_encoder=encoder,
+                       saved_objects=saved_objects(ck))
     return _serve(args, session, security, mapping=False, loaded=ck.hmap)
 
 

@@ -12,16 +12,18 @@ run it); a plural phrase edits every object found, a singular one the most confi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.query_panel import QueryRequest, make_judge
 from opengs_fusion.edit import EditOp, Editor, HistoryEntry, ObjectRegistry, parse_instruction
+from opengs_fusion.edit.history import EditHistory
 from opengs_fusion.edit.registry import Finder, Grounded, ground_targets, target_query
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query.engine import QueryConfig, QueryEngine, QueryResult
@@ -70,18 +72,45 @@ def query_finder(
     return find
 
 
+def objects_key(registry: ObjectRegistry, history: EditHistory) -> tuple:
+    """What identifies the objects and the edit history between two saves (ids, names, boxes, Gaussian counts;
+    history length and cursor), so that a new query result is saved although the map itself did not change."""
+    objs = tuple((int(o.id), o.query, len(o.gaussian_ids),
+                  *(np.asarray(a, np.float64).round(6).tobytes() for a in (o.box.center, o.box.size, o.box.rotation)))
+                 for o in registry)
+    return objs, len(history.entries), history.cursor
+
+
 class SceneEditor:
     """The objects of one map and their edit history (thread-safe).
 
     Args:
         hybrid_map: the map to edit.
+        registry, history: the objects and edit history to start from (a map loaded from a checkpoint: what was
+            saved with it); None = none.
     """
 
-    def __init__(self, hybrid_map: HybridMap) -> None:
+    def __init__(self, hybrid_map: HybridMap, registry: ObjectRegistry | None = None,
+                 history: EditHistory | None = None) -> None:
         self.map = hybrid_map
-        self.registry = ObjectRegistry()
-        self.editor = Editor(hybrid_map, self.registry)
+        self.registry = registry if registry is not None else ObjectRegistry()
+        self.editor = Editor(hybrid_map, self.registry, history)
         self._lock = threading.RLock()
+
+    @property
+    def history(self) -> EditHistory:
+        return self.editor.history
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[SceneEditor]:
+        """Hold off every edit, query result and undo while the block runs (a checkpoint save)."""
+        with self._lock:
+            yield self
+
+    def state_key(self) -> tuple:
+        """:func:`objects_key` of the current objects and history."""
+        with self._lock:
+            return objects_key(self.registry, self.history)
 
     def objects(self) -> list[QueryObject]:
         with self._lock:

@@ -31,6 +31,8 @@ from app.query_panel import QueryPanel
 from app.roles import Roles
 from app.scene_stream import SceneStreamer
 from opengs_fusion.commands.common import error_line
+from opengs_fusion.edit import ObjectRegistry
+from opengs_fusion.edit.history import EditHistory
 from opengs_fusion.map.hybrid import HybridMap
 from opengs_fusion.query import QueryConfig, QueryResult
 from opengs_fusion.query.judges.factory import MLLMSettings
@@ -119,6 +121,7 @@ class ViewerApp:
         self._shown_map: HybridMap | None = None  # the map the scene shows (a restart replaces it)
         self._map_version = -1
         self._editor: SceneEditor | None = None
+        self._saved_objects: tuple[ObjectRegistry, EditHistory] | None = None
         self._mesh_t = 0.0
         self._mesh_version = -1
         self.tick_count = 0
@@ -179,12 +182,21 @@ class ViewerApp:
         return self.controller.hybrid_map
 
     def editor(self) -> SceneEditor | None:
-        """The objects and edit history of the current map (a new map gets a new editor)."""
+        """The objects and edit history of the current map (a new map gets a new editor; the first map's starts
+        from :meth:`load_objects`)."""
         with self.lock:
             if self._editor is None or not self.controller.is_current(self._editor.map):
                 hm = self.current_map()
-                self._editor = None if hm is None else SceneEditor(hm)
+                saved, self._saved_objects = self._saved_objects, None
+                self._editor = None if hm is None else SceneEditor(hm, *(saved or ()))
             return self._editor
+
+    def load_objects(self, registry: ObjectRegistry, history: EditHistory) -> None:
+        """Objects and edit history saved with the map this session starts from (``view MAP``, ``serve --resume``):
+        the first map's editor starts from them and the scene shows them (a restart drops them, as it drops every
+        object). Call before :meth:`start`."""
+        with self.lock:
+            self._saved_objects = (registry, history) if self._editor is None else None
 
     def wait_shown(self, timeout_s: float = 30.0) -> bool:
         """Wait until the scene shows the current map at its current version (the update thread has run a tick
@@ -368,6 +380,8 @@ class ViewerApp:
                 self.objects.clear()
                 self.query.clear()
             self.streamer.clear()
+            if not restarted and self.current_map() is not None:
+                self.objects.sync()  # the objects saved with a loaded map (load_objects)
         hm = self.current_map()
         if hm is not None:
             version = hm.stats()["version"]

@@ -277,6 +277,17 @@ def test_offline_judge_agreement_and_map_reference() -> None:
     assert dec2.fallback and dec2.agreement == 0.0
     near = dataclasses.replace(ctx, query_reference=0.65)  # within the 0.12 reference margin
     assert OfflineJudge().pick("x", [], near).agreement == pytest.approx(1.0)
+    # 0.15 below the map's best: outside the reference margin, inside the weak margin (0.2). The view's own best
+    # match lies on the cluster but weakly: no evidence either way (it neither confirms nor rejects the cluster)
+    weak = dataclasses.replace(ctx, query_reference=0.75)
+    dec3 = OfflineJudge().pick("x", [], weak)
+    assert dec3.fallback and dec3.agreement is None
+    strict = OfflineJudge(OfflineJudgeConfig(weak_margin=None)).pick("x", [], weak)
+    assert strict.fallback and strict.agreement == 0.0
+    # the same view where another region, off the footprint, is the view's best match: evidence against
+    emb2 = np.array([[0.6, 0.8, 0, 0], [0.7, 0, 0.71414, 0]], np.float16)
+    other = dataclasses.replace(weak, keyframe=_kf(labels, emb2, h, w))
+    assert OfflineJudge().pick("x", [], other).agreement == 0.0
 
 
 # ---------------------------------------------------------------- oracle judge

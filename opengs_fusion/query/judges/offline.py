@@ -20,7 +20,10 @@ Criterion ("agreement with the keyframe's own 2D segmentation"):
    lower threshold; see :func:`pick_best`).
 4. Agreement (``JudgeDecision.agreement``): the chosen candidate's precision |M & T| / |M|; 0 when the view has
    regions but none relevant to the query overlaps the footprint (the cluster is probably not the queried object),
-   None when the keyframe stores no regions (no evidence either way).
+   None when the keyframe stores no regions (no evidence either way), and None when the region on the footprint is
+   the view's own best match for the query and misses the map-wide reference by less than ``weak_margin`` (this
+   view sees the candidate weakly, the extractor's per-frame noise, which is no evidence against it; a view whose
+   best match is far below the map's, a floor for "chair", still counts against the cluster).
 
 Fallback (``fallback=True``): when the keyframe has no regions, or no relevant region overlaps the footprint, the
 score is coverage x solidity, coverage = |M_q & S| / |S| (how much of the confident seed footprint the candidate
@@ -62,6 +65,11 @@ class OfflineJudgeConfig:
         in the score (:func:`~opengs_fusion.query.judges.base.tolerant_iou`; 0 = plain IoU). Best of the values
         tried on the segmentation benchmark (docs/decisions.md "Query"); with plain IoU the judge kept choosing
         the tightest candidate because it overhangs the 2D region least.
+    weak_margin: a view whose region on the cluster's footprint is that view's best match for the query, fails
+        the reference test but lies within this cosine of the map's best, reports no agreement (None) instead of
+        0: it neither confirms nor rejects the cluster (assumption: 0.2; None = such views count against it, as
+        before). Measured in docs/objects.md: the vase of room 0 was rejected by two of its three views, where its
+        region reached 0.74-0.79 against the map's best 0.92.
     """
 
     margin: float = 0.05
@@ -69,6 +77,7 @@ class OfflineJudgeConfig:
     reference_margin: float = 0.12
     tie_tolerance: float = 0.02
     boundary_voxels: float = 1.2
+    weak_margin: float | None = 0.2
 
 
 def _bbox_solidity(mask: np.ndarray) -> float:
@@ -90,9 +99,15 @@ class OfflineJudge:
 
     def target_mask(self, context: JudgeContext, footprint: np.ndarray) -> np.ndarray | None:
         """Union of the relevant regions overlapping ``footprint`` (bool, mask resolution), or None."""
+        return self._target(context, footprint)[0]
+
+    def _target(self, context: JudgeContext, footprint: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """(:meth:`target_mask`, whether the view is *weak*: a region overlapping the footprint (overlap coefficient
+        >= ``min_overlap``) is the view's best match for the query, below the map-wide reference test but within
+        ``weak_margin`` of the reference)."""
         kf = context.keyframe
         if kf.region_labels is None or kf.region_embeddings is None or len(kf.region_embeddings) == 0:
-            return None
+            return None, False
         labels = resample_nearest(np.asarray(kf.region_labels), footprint.shape)
         emb = np.asarray(kf.region_embeddings, dtype=np.float32)
         emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
@@ -103,12 +118,15 @@ class OfflineJudge:
         cos = emb @ q
         present = np.unique(labels[labels > 0]) - 1
         if present.size == 0:
-            return None
+            return None, False
         best_cos = float(cos[present].max())
         ref = context.query_reference
         floor = -np.inf if ref is None else float(ref) - self.config.reference_margin
+        wm = self.config.weak_margin
+        weak_floor = np.inf if ref is None or wm is None else float(ref) - wm
         fp_area = max(1, int(np.count_nonzero(footprint)))
         target = np.zeros_like(footprint)
+        weak = False
         fallback_region, fallback_score = -1, 0.0
         for r in present:
             region = labels == (r + 1)
@@ -117,16 +135,17 @@ class OfflineJudge:
                 continue
             coeff = inter / min(int(np.count_nonzero(region)), fp_area)
             if cos[r] < floor:
+                weak = weak or (cos[r] >= best_cos and coeff >= self.config.min_overlap and weak_floor <= cos[r])
                 continue
             if cos[r] >= best_cos - self.config.margin and coeff >= self.config.min_overlap:
                 target |= region
             elif coeff * float(cos[r]) > fallback_score:
                 fallback_region, fallback_score = int(r), coeff * float(cos[r])
         if target.any():
-            return target
+            return target, weak
         if fallback_region >= 0:
-            return labels == (fallback_region + 1)
-        return None
+            return labels == (fallback_region + 1), weak
+        return None, weak
 
     def pick(self, query: str, images: list[np.ndarray], context: JudgeContext) -> JudgeDecision:
         masks = [np.asarray(m, dtype=bool) for m in context.masks]
@@ -135,7 +154,7 @@ class OfflineJudge:
         footprint = context.seed_mask if context.seed_mask is not None and context.seed_mask.any() else None
         if footprint is None:
             footprint = np.logical_or.reduce(masks)
-        target = self.target_mask(context, footprint) if footprint.any() else None
+        target, weak = self._target(context, footprint) if footprint.any() else (None, False)
         tol = self.config.tie_tolerance
         if target is not None:
             r = boundary_radius_px(context, self.config.boundary_voxels)
@@ -151,5 +170,6 @@ class OfflineJudge:
         i = pick_best(scores, tol)
         return JudgeDecision(
             index=i, fallback=True, raw=f"no matching regions; coverage*solidity {np.round(scores, 3).tolist()}",
-            agreement=0.0 if has_regions else None, abstain=all_tied(scores, tol),
+            agreement=0.0 if has_regions and not weak else None,
+            abstain=all_tied(scores, tol),
         )

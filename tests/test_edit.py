@@ -131,7 +131,29 @@ GRAMMAR = [
     ("move #3 to the right by 2 m", "translate", "#3", (2, 0, 0)),
     ("rotate object 2 by 90 degrees", "rotate", "object 2", 90.0),
     ("scale object 2 by 1.5", "scale", "object 2", (1.5, 1.5, 1.5)),
+    ("scale object 2 2x", "scale", "object 2", (2, 2, 2)),
+    ("scale the table 2x", "scale", "the table", (2, 2, 2)),
+    ("shrink the table 2 times", "scale", "the table", (0.5, 0.5, 0.5)),
 ]
+
+
+@pytest.mark.parametrize("text,kind,ids", [
+    ("delete objects 1 and 2", "delete", [1, 2]),
+    ("delete object 1, object 2 and object 3", "delete", [1, 2, 3]),
+    ("move objects 1 and 2 up by 1 m", "translate", [1, 2]),
+    ("rotate objects 4, 5 and 6 by 45 degrees", "rotate", [4, 5, 6]),
+    ("scale objects 1 and 2 by 2", "scale", [1, 2]),
+])
+def test_several_objects_by_id_are_one_op_each(text, kind, ids):
+    ops = parse_instruction(text)
+    assert [(op.kind, op.target) for op in ops] == [(kind, f"object {i}") for i in ids]
+    op = ops[0]
+    if kind == "translate":
+        assert op.vector == pytest.approx((0, 0, 1))
+    elif kind == "rotate":
+        assert op.angle_deg == pytest.approx(45.0)
+    elif kind == "scale":
+        assert op.factors == pytest.approx((2, 2, 2))
 
 
 @pytest.mark.parametrize("text,kind,target,value", GRAMMAR)

@@ -32,6 +32,7 @@ parsing, and every pattern here runs in time linear in the text (the trailing pu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -106,7 +107,7 @@ def _target(text: str, clause: str) -> str:
     return t
 
 
-_OBJECT_REF = re.compile(r"\b(?:object|obj|id)\s*#?\s*\d+\b|#\s*\d+\b")
+_OBJECT_REF = re.compile(r"(?:\b(?:objects?|obj|id)\s*#?\s*|#\s*)\d+(?:\s*(?:,\s*and|,|and)\s*(?:object\s+)?#?\d+)*\b")
 """An object named by its id ("object 2", "obj 2", "#2"; as ``registry`` resolves them): its number is never a
 distance."""
 
@@ -150,7 +151,7 @@ def _rotate(rest: str, clause: str, frame: str) -> tuple[EditOp, str]:
     if m_axis:
         axis = _AXES[m_axis.group(1)]
         work = work[: m_axis.start()] + " " * (m_axis.end() - m_axis.start()) + work[m_axis.end() :]
-    m_id = re.match(r"^(?:object|obj|id|#)\s*#?\s*\d+", work)  # "object 3": its number is no angle
+    m_id = _OBJECT_REF.match(work)  # "object 3", "objects 1 and 2": their numbers are no angle
     skip = m_id.end() if m_id else 0
     stops = [m.start() for m in (_ANGLE.search(work, skip), _ROT_WORDS.search(work, skip)) if m is not None]
     if m_axis:
@@ -266,6 +267,14 @@ def _scale_by(verb: str, rest: str, axis: int | None, clause: str) -> tuple[Edit
         rest = rest[m_ud.end() :]
     m = _BY_FACTOR.search(rest)
     if m is None:
+        times = _TIMES_AFTER.search(_OBJECT_REF.sub(lambda r: " " * len(r.group(0)), rest))  # "scale the table 2x"
+        if times is not None:
+            target = _target(rest[: times.start()], clause)
+            k = float(times.group("k"))
+            f = 1.0 / k if direction < 0 and k > 1 else k
+            if f <= 0:
+                raise EditError(f"scale factor must be positive in {clause!r}")
+            return EditOp("scale", target, factors=_factors(axis, f)), target
         if direction:
             target = _target(rest, clause)
             return EditOp("scale", target, factors=_factors(axis, 1.0 + direction * DEFAULT_STEP)), target
@@ -283,6 +292,21 @@ def _scale_by(verb: str, rest: str, axis: int | None, clause: str) -> tuple[Edit
     if f <= 0:
         raise EditError(f"scale factor must be positive in {clause!r}")
     return EditOp("scale", target, factors=_factors(axis, f)), target
+
+
+_TIMES_AFTER = re.compile(rf"(?<![a-z0-9.])(?P<k>{_NUM_RE})\s*times\s*$")
+"""A bare factor after the object: "scale the table 2 times" (what "2x" reads as)."""
+
+_ID_LIST = re.compile(r"^objects?\s+#?\d+(?:\s*(?:,\s*and|,|and)\s*(?:object\s+)?#?\d+)+$")
+"""Several objects by id in one target: "objects 1 and 2", "object 1, object 2 and object 3"."""
+
+
+def _expand_ids(op: EditOp) -> list[EditOp]:
+    """One op per object of an id-list target ("delete objects 1 and 2" -> object 1, object 2); else [op]."""
+    if not _ID_LIST.match(op.target):
+        return [op]
+    ids = list(dict.fromkeys(re.findall(r"\d+", op.target)))
+    return [dataclasses.replace(op, target=f"object {i}") for i in ids]
 
 
 def _scale(verb: str, rest: str, clause: str) -> tuple[EditOp, str]:
@@ -341,7 +365,7 @@ def parse_instruction(text: str, frame: str = "world") -> list[EditOp]:
             op, target = _translate(verb, rest, clause, frame)
         if op.kind == "scale":
             op = EditOp("scale", op.target, factors=op.factors, frame=frame)
-        ops.append(op)
+        ops += _expand_ids(op)
         previous = target
     if not ops:
         raise EditError("empty instruction")

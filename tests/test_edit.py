@@ -231,6 +231,32 @@ def test_target_query_strips_articles_and_plurals(phrase, expect):
     assert target_query(phrase) == expect
 
 
+def _sized(o: QueryObject, scale: float, lift: float = 0.0) -> QueryObject:
+    box = dataclasses.replace(o.box, size=np.asarray(o.box.size) * scale,
+                              center=np.asarray(o.box.center) + [0, 0, lift])
+    return dataclasses.replace(o, box=box)
+
+
+def test_a_superlative_picks_one_of_the_matching_objects():
+    _, reg = build_scene()
+    for o, (k, lift) in zip([o for o in reg if o.query == "chair"], ((1.0, 0.0), (0.7, 0.3), (1.3, 0.1), (1.1, 0.0))):
+        reg.put(_sized(o, k, lift))
+    assert [o.id for o in reg.resolve("the smallest chair")] == [1]
+    assert [o.id for o in reg.resolve("the biggest chair")] == [2] == [o.id for o in reg.resolve("largest chair")]
+    assert [o.id for o in reg.resolve("the highest chair")] == [1]
+    assert [o.id for o in reg.resolve("the tallest chair")] == [2]
+    assert target_query("the smallest chair") == ("smallest chair", "chair", False)  # not part of the query
+    assert target_query("the biggest bins") == ("biggest bins", "bin", False)
+    # an object the registry does not hold: the query's objects, then the superlative picks one
+    _, empty, found = _scene_and_catalogue()
+    found = [_sized(o, k) for o, k in zip(found, (1.0, 0.8, 1.2, 0.5, 1.0, 1.0))]
+    ops, grounded = ground_targets(empty, parse_instruction("delete the smallest chair"), lambda q: [
+        o for o in found if o.query == q])
+    (chosen,) = grounded[0].objects
+    assert np.allclose(chosen.box.size, found[3].box.size) and ops[0].target == f"object {chosen.id}"
+    assert "query 'chair' found 4; using the smallest of 4" in grounded[0].describe()
+
+
 def _scene_and_catalogue() -> tuple[HybridMap, ObjectRegistry, list[QueryObject]]:
     """The scene with only the lamp stored; the chairs (confidence 0.6, 0.9, 0.7, 0.5) and bins as what a query
     by name returns."""

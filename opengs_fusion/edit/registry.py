@@ -19,6 +19,10 @@ chose:
 - singular phrase ("the chair") -> the one with the highest confidence (``QueryObject.confidence``, or ``score``
   where a result carries none), not an "ambiguous" error: the user named one object and the query ranked them;
 - nothing returned -> :class:`EditError` "no <phrase> found in this map", and the registry is unchanged.
+
+A superlative picks one object of those a phrase matches, stored or found: "the smallest chair" / "the biggest
+(largest) box" by box volume, "the tallest / shortest lamp" by vertical extent, "the highest / lowest picture" by
+the box centre's height (world z, metres); the superlative is not part of the name or of the query text.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
+
+import numpy as np
 
 from opengs_fusion.edit.operations import EditError, EditOp
 from opengs_fusion.query.engine import QueryResult
@@ -37,6 +43,29 @@ from opengs_fusion.query.relations import parse_relation
 Finder = Callable[[str], "QueryResult | Sequence[QueryObject]"]
 
 _ARTICLES = {"the", "a", "an", "this", "that", "my", "our"}
+_SUPERLATIVES = {"smallest": ("volume", -1), "biggest": ("volume", 1), "largest": ("volume", 1),
+                 "tallest": ("height", 1), "shortest": ("height", -1), "highest": ("z", 1), "lowest": ("z", -1)}
+
+
+def _superlative(words: list[str]) -> tuple[str | None, list[str]]:
+    """(the superlative among ``words`` or None, the words without it)."""
+    sup = next((w for w in words if w in _SUPERLATIVES), None)
+    return sup, [w for w in words if w != sup]
+
+
+def _extreme(objects: Sequence[QueryObject], superlative: str) -> QueryObject:
+    """The object a superlative picks (box volume, vertical extent or centre height; ties: lowest id)."""
+    key, sign = _SUPERLATIVES[superlative]
+
+    def value(o: QueryObject) -> float:
+        size = np.asarray(o.box.size, np.float64)
+        if key == "volume":
+            return float(np.prod(size))
+        if key == "height":  # the box's extent along world z, whatever its rotation
+            return float(np.abs(np.asarray(o.box.rotation, np.float64)[2]) @ size)
+        return float(o.box.center[2])
+
+    return max(objects, key=lambda o: (sign * value(o), -int(o.id)))
 _PLURAL_QUANT = {"all", "every", "each", "both", "these", "those"}
 _ID_RE = re.compile(r"^(?:object|obj|id|#)\s*#?\s*(\d+)$")
 
@@ -127,7 +156,7 @@ class ObjectRegistry:
         if m:
             oid = int(m.group(1))
             return ([self._objects[oid]] if oid in self._objects else []), False
-        words = _words(t)
+        sup, words = _superlative(_words(t))
         plural = any(w in _PLURAL_QUANT for w in words)
         content = [w for w in words if w not in _ARTICLES and w not in _PLURAL_QUANT]
         if not content:
@@ -142,6 +171,8 @@ class ObjectRegistry:
             name = normalize_name(o.query)
             if name[-len(target):] == target and len(name) >= len(target):
                 hits.append(o)
+        if sup is not None and hits:  # "the smallest chair": one of them
+            return [_extreme(hits, sup)], False
         return sorted(hits, key=lambda o: o.id), plural
 
     def resolve(self, text: str) -> list[QueryObject]:
@@ -195,19 +226,19 @@ def target_query(text: str) -> tuple[str, str, bool] | None:
     t = text.strip().lower()
     if _ID_RE.match(t):
         return None
-    words = _words(t)
+    sup, words = _superlative(_words(t))
     content = [w for w in words if w not in _ARTICLES and w not in _PLURAL_QUANT]
     if not content:
         return None
     said = " ".join(content)
     rel = parse_relation(said)
     head = _words(rel.target) if rel is not None else content
-    plural = any(w in _PLURAL_QUANT for w in words) or singular(head[-1]) != head[-1]
+    plural = sup is None and (any(w in _PLURAL_QUANT for w in words) or singular(head[-1]) != head[-1])
     if rel is not None:
         query = f"{' '.join(normalize_name(rel.target))} {rel.word} {' '.join(normalize_name(rel.anchor))}"
     else:
         query = " ".join(normalize_name(said))
-    return said, query, plural
+    return (said if sup is None else f"{sup} {said}"), query, plural
 
 
 @dataclasses.dataclass
@@ -234,7 +265,8 @@ class Grounded:
         """One line: which objects were chosen (ids, names, confidences, box centres in world metres)."""
         parts = [f"object {o.id} {o.query} {confidence_of(o):.2f} at "
                  f"({', '.join(f'{x:.2f}' for x in o.box.center)})" for o in self.objects]
-        how = "all" if self.plural else f"the most confident of {self.found}"
+        sup, _ = _superlative(_words(self.target.lower()))
+        how = "all" if self.plural else f"the {sup} of {self.found}" if sup else f"the most confident of {self.found}"
         read = f" (read as {self.reading!r})" if self.reading else ""
         return f"{self.target!r}: query {self.query!r}{read} found {self.found}; using {how}: " + "; ".join(parts)
 
@@ -283,7 +315,8 @@ def _ground_one(registry: ObjectRegistry, target: str, spec: tuple[str, str, boo
     if not found:
         reason = str(getattr(answer, "reason", "") or "")
         raise EditError(f"no {said} found in this map" + (f" ({reason})" if reason else ""))
-    chosen = found if plural else found[:1]
+    sup, _ = _superlative(_words(said))
+    chosen = found if plural else [_extreme(found, sup)] if sup is not None else found[:1]
     ids = registry.add_result(chosen, replace=False)
     return Grounded(target=target.strip(), query=query, plural=plural, found=len(found),
                     objects=[registry.get(i) for i in ids], reading=str(getattr(answer, "reading", "") or ""))

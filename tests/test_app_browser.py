@@ -151,9 +151,6 @@ def test_two_pages_agree(viewer: ViewerApp, browser, page) -> None:
         page2.close()
 
 
-@pytest.mark.xfail(reason="issue 14, open: since the instance and relevance stages, the lookup query finds no bins "
-                   "on this light browser room ('no bins found in this map'); the CLI journey test, on a denser room, "
-                   "passes", strict=False)
 def test_instruction_box_finds_the_bins_itself_and_a_new_query_finds_none(viewer: ViewerApp, page) -> None:
     # the shown objects are the chair query's: "the bins" is found by a query from the instruction box
     assert "bin" not in {vo.query for vo in viewer.objects.live()}

@@ -17,8 +17,9 @@ passes grows into a room-sized blob of structure with the objects on it. This st
    wall next to the candidate in plane and colour (a picture's seed grows into the wall around it when context
    mixing made the wall as picture-like as the picture; the two differ in colour, not in embedding); the rest is
    split into DBSCAN components. Off when the query is about a surface;
-1. drops candidates with fewer than ``min_gaussians`` Gaussians or whose normalised score (mean similarity of their
-   Gaussians) is more than ``score_margin`` below the query's best candidate (:func:`weak_candidates`);
+1. drops candidates with fewer than ``min_gaussians`` Gaussians (except the answer's largest: in a sparse map a
+   whole bin has 10-30) or whose normalised score (mean similarity of their Gaussians) is more than
+   ``score_margin`` below the query's best candidate (:func:`weak_candidates`);
 2. merges the survivors that are parts of one instance (:func:`stacked_groups`): their core embeddings agree
    (cosine >= ``merge_cosine``; the core = the object's voxels at or above its median raw cosine with the query),
    they are stacked (vertical gap between their boxes <= ``merge_vertical_gap`` metres) and one lies over the
@@ -287,8 +288,9 @@ def weak_candidates(cands: list[Candidate], config: InstanceConfig) -> list[bool
     if not cands:
         return []
     best = max(c.score for c in cands)
-    return [c.indices.size < config.min_gaussians or (not c.extra and c.score < best - config.score_margin)
-            for c in cands]
+    largest = max(c.indices.size for c in cands)  # never too small: a sparse map's only bin has 10-30 Gaussians
+    return [(c.indices.size < config.min_gaussians and c.indices.size < largest)
+            or (not c.extra and c.score < best - config.score_margin) for c in cands]
 
 
 def fragments(sizes: list[int], config: InstanceConfig, largest: int | None = None) -> list[bool]:

@@ -113,6 +113,7 @@ def test_the_defining_clause_drops_the_article_usage_note_and_examples() -> None
     assert gloss_clause('(botany) a living organism lacking the power of locomotion; "plants grow"') == (
         "living organism lacking the power of locomotion")
     assert gloss_clause("an open recess in a wall") == "open recess in a wall"
+    assert gloss_clause("a rugged box (usually made of wood); used for shipping") == "rugged box"
 
 
 def test_a_word_the_encoder_does_not_know_is_read_by_its_definition(tmp_path: Path) -> None:
@@ -146,6 +147,9 @@ def test_a_definition_is_read_in_a_relation_and_a_plural_too(tmp_path: Path) -> 
     snap, _ = build_room(sofa_parts())
     eng = engine(tiny_wordnet(tmp_path))
     assert eng.query(snap, "the settees", mode="fixed").reading == "small sofa"
+    assert eng.query(snap, "a Settee?", mode="fixed").reading == "small sofa"  # case and punctuation
+    res = eng.query(snap, "velvet settee", mode="fixed")  # head noun unknown to the encoder: its definition
+    assert (res.reading, res.reading_source) == ("small sofa", "head noun's definition") and res.objects
     rel = eng.query(snap, "settee on the floor", mode="fixed")
     assert rel.reading == "small sofa" and rel.objects and rel.objects[0].query == "settee on the floor"
 

@@ -119,7 +119,7 @@ class QueryResult:
             the relevance floor 0.71", the judge rejected every candidate, ...), for "no <query> found: <reason>".
         reading: "" when the phrase was queried as typed; else what was queried in its place (``query.lexicon``):
             its dictionary definition ("small sofa" for "settee") or its head noun ("plant" for "potted plant").
-        reading_source: "definition" or "head noun" ("" when read as typed).
+        reading_source: "definition", "head noun" or "head noun's definition" ("" when read as typed).
     """
 
     query: str
@@ -375,14 +375,17 @@ class QueryEngine:
     def _by_definition(self, snapshot: MapSnapshot, text: str
                        ) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
         """What to query instead of a phrase that failed the relevance test (``query.lexicon``): its best WordNet
-        definition that passes the test, else its head noun when that passes ("potted plant" -> "plant"), as
-        (text, "definition" / "head noun", query embedding [D], voxel similarity [V], Gaussian similarity [N],
-        raw cosine [V]); when nothing passes, how many definitions were tried. "Best": the highest raw cosine on
-        its best voxel."""
+        definition that passes the test, else its head noun when that passes ("potted plant" -> "plant"), else the
+        head noun's best definition ("wooden crate" -> "rugged box"), as (text, "definition" / "head noun" /
+        "head noun's definition", query embedding [D], voxel similarity [V], Gaussian similarity [N], raw cosine
+        [V]); when nothing passes, how many of the phrase's definitions were tried. "Best": the highest raw cosine
+        on its best voxel."""
         phrase = encoder_phrase(text)
         found = definitions(phrase, self.config.lexicon)
         head = head_reading(phrase, self.config.lexicon)
-        for readings, source in (([d.gloss for d in found], "definition"), ([head] if head else [], "head noun")):
+        head_defs = [d.gloss for d in definitions(head, self.config.lexicon)] if head else []
+        for readings, source in (([d.gloss for d in found], "definition"), ([head] if head else [], "head noun"),
+                                 (head_defs, "head noun's definition")):
             best: tuple[float, tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
             for reading in readings:
                 q = self._encode(reading)

@@ -69,7 +69,7 @@ class Autosaver:
         self.config = config
         self.editor = editor  # the viewer's objects and edit history of the current map (ViewerApp.editor)
         self._lock = threading.Lock()
-        self._saved_key: tuple[int, int] | None = None  # (id of the map, its version) of the last save
+        self._saved_key: tuple | None = None  # _key of the last save: (id of the map, its version, objects key)
         self._last_t = time.monotonic()
         self.saves = 0
         self.last_error = ""

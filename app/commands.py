@@ -230,11 +230,9 @@ def _mapper_factory(args: argparse.Namespace, fmt: str, extractor: RegionExtract
 
 def saved_objects(ck: Checkpoint) -> tuple[ObjectRegistry, EditHistory] | None:
     """The objects and edit history saved with a checkpoint, or None when it has neither."""
-    from opengs_fusion.commands.export import registry_of
-    from opengs_fusion.edit.history import EditHistory
+    from opengs_fusion.commands.export import history_of, registry_of
 
-    registry = registry_of(ck)
-    history = ck.history if isinstance(ck.history, EditHistory) else EditHistory()
+    registry, history = registry_of(ck), history_of(ck)
     return (registry, history) if len(registry) or history.entries else None
 
 

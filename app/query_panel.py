@@ -33,6 +33,7 @@ from opengs_fusion.query.engine import MODES
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.judges.factory import MLLMSettings, build_configured_judge, judge_choices, redact_text
 from opengs_fusion.query.judges.openai import OpenAIJudge
+from opengs_fusion.query.lexicon import reading_label
 from opengs_fusion.query.native import needs_build
 from opengs_fusion.semantics.base import TextEncoder
 
@@ -358,8 +359,8 @@ class QueryPanel:
                                   f"{result.judge_calls} ({result.judge_fallbacks} fallbacks)")
         reading = str(getattr(result, "reading", "") or "")
         if reading:  # the encoder did not know the word: say what was queried instead (query.lexicon)
-            source = "WordNet definition" if result.reading_source == "definition" else str(result.reading_source)
-            self.status_md.content += f"; read as *{escape_markdown(reading, 200)}* (its {escape_markdown(source, 40)})"
+            source = escape_markdown(reading_label(result.reading_source), 40)
+            self.status_md.content += f"; read as *{escape_markdown(reading, 200)}* (its {source})"
         snap = self.worker.last_snapshot
         if snap is not None and len(result.similarity):
             pts = voxel_centers(snap.semantics.voxel_ids, snap.voxel_size).astype(np.float32)

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from opengs_fusion.commands.common import load_map
-from opengs_fusion.commands.export import registry_of
+from opengs_fusion.commands.export import history_of, registry_of
 from opengs_fusion.commands.query import add_query_options, query_map
 from opengs_fusion.edit.grammar import parse_instruction
-from opengs_fusion.edit.history import EditHistory, Editor, HistoryEntry
+from opengs_fusion.edit.history import Editor, HistoryEntry
 from opengs_fusion.edit.llm import LLMEditConfig, LLMEditor
 from opengs_fusion.edit.operations import EditOp
 from opengs_fusion.edit.registry import ObjectRegistry, ground_targets
@@ -93,7 +93,7 @@ def apply_instruction(args: argparse.Namespace, path: Path, ckpt: Checkpoint, ed
 def run(args: argparse.Namespace) -> int:
     path, ckpt = load_map(args.map)
     registry = registry_of(ckpt)
-    history = ckpt.history if isinstance(ckpt.history, EditHistory) else EditHistory()
+    history = history_of(ckpt)
     editor = Editor(ckpt.hmap, registry, history)
     text = args.instruction.strip()
     if text.lower() in ("undo", "redo"):

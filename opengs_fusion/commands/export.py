@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from opengs_fusion.commands.common import load_map
+from opengs_fusion.edit.history import EditHistory
 from opengs_fusion.edit.registry import ObjectRegistry
 from opengs_fusion.io.checkpoint import Checkpoint
 from opengs_fusion.io.mesh import export_mesh
@@ -33,6 +34,11 @@ def registry_of(ckpt: Checkpoint) -> ObjectRegistry:
     if isinstance(objs, ObjectRegistry):
         return objs
     return ObjectRegistry(objs or [])
+
+
+def history_of(ckpt: Checkpoint) -> EditHistory:
+    """The checkpoint's edit history (empty when none was saved)."""
+    return ckpt.history if isinstance(ckpt.history, EditHistory) else EditHistory()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -39,6 +39,7 @@ from opengs_fusion.query.engine import MODES, QueryResult
 from opengs_fusion.query.judges.base import Judge
 from opengs_fusion.query.judges.factory import JUDGES, build_judge
 from opengs_fusion.query.judges.openai import OpenAIJudgeConfig
+from opengs_fusion.query.lexicon import reading_label
 from opengs_fusion.semantics.base import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -146,7 +147,7 @@ def result_reason(result: QueryResult) -> str:
 
 def reading_note(result: QueryResult) -> str:
     """Where the text queried in place of the phrase came from ("its WordNet definition", "its head noun")."""
-    return "its WordNet definition" if result.reading_source == "definition" else f"its {result.reading_source}"
+    return f"its {reading_label(result.reading_source)}"
 
 
 def not_found_message(text: str, result: QueryResult) -> str:

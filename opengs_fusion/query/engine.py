@@ -84,7 +84,7 @@ class QueryConfig:
         instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
         relations: spatial relations in the phrase ("pictures on the wall"; ``query.relations``), every mode.
         lexicon: a phrase that fails the relevance test is read by its dictionary definitions ("settee": "small
-            sofa"; ``query.lexicon``), every mode.
+            sofa") or its head noun ("garbage bin": "bin"; ``query.lexicon``), every mode.
     """
 
     fixed_threshold: float = 0.6
@@ -171,6 +171,7 @@ class QueryEngine:
         self._lock = threading.Lock()
         self._cache: tuple[object, object, object, np.ndarray, np.ndarray] | None = None
         self._negatives: np.ndarray | None = None
+        self._negatives_raw: tuple[np.ndarray, np.ndarray] | None = None  # (unit embeddings, their [V, K] cosines)
         self._surfaces: np.ndarray | None = None
 
     def _prepared(self, snapshot: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
@@ -257,7 +258,14 @@ class QueryEngine:
             if self._negatives is None:
                 self._negatives = np.stack([self._encode(t) for t in cfg.negatives])
             unit, _ = self._prepared(snapshot)
-            neg = np.stack([cosine_similarity(unit, n) for n in self._negatives], axis=1)
+            with self._lock:
+                cached = self._negatives_raw
+            if cached is not None and cached[0] is unit:
+                neg = cached[1]
+            else:  # the same for every query of this map: computed once per snapshot
+                neg = np.stack([cosine_similarity(unit, n) for n in self._negatives], axis=1)
+                with self._lock:
+                    self._negatives_raw = (unit, neg)
         return relevance_reason(raw, neg, cfg, floor_for(cfg, self.text_encoder))
 
     def _encode(self, text: str) -> np.ndarray:

@@ -65,6 +65,12 @@ class Definition:
     lexname: str
 
 
+def reading_label(source: str) -> str:
+    """How to name a reading's source (``QueryResult.reading_source``) to a person: "WordNet definition",
+    "head noun", "head noun's definition"."""
+    return "WordNet definition" if source == "definition" else source
+
+
 def wordnet_key(phrase: str) -> str:
     """A phrase as WordNet's index spells it: lower case, words joined by '_', punctuation dropped
     ("a Settee?" -> "a_settee")."""
@@ -237,4 +243,4 @@ def definitions(phrase: str, config: LexiconConfig) -> list[Definition]:
 
 
 __all__ = ["PHYSICAL_LEXNAMES", "Definition", "LexiconConfig", "WordNetNouns", "definitions", "gloss_clause",
-           "head_reading", "load_wordnet", "wordnet_dir", "wordnet_key"]
+           "head_reading", "load_wordnet", "reading_label", "wordnet_dir", "wordnet_key"]

@@ -360,7 +360,7 @@ class QueryPanel:
         reading = str(getattr(result, "reading", "") or "")
         if reading:  # the encoder did not know the word: say what was queried instead (query.lexicon)
             source = escape_markdown(reading_label(result.reading_source), 40)
-            self.status_md.content += f"; read as *{escape_markdown(reading, 200)}* (its {source})"
+            self.status_md.content += f"; read as *{escape_markdown(reading, 200)}* ({source})"
         snap = self.worker.last_snapshot
         if snap is not None and len(result.similarity):
             pts = voxel_centers(snap.semantics.voxel_ids, snap.voxel_size).astype(np.float32)

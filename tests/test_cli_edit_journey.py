@@ -119,7 +119,7 @@ def test_export_and_query_take_the_folder_or_the_checkpoint(run_dir: Path,
 
 
 @pytest.mark.slow
-def test_words_the_encoder_does_not_know_are_read_by_their_definition_or_head(
+def test_words_the_encoder_does_not_know_are_read_through_the_dictionary(
         mapped: Path, run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from opengs_fusion.query.lexicon import wordnet_dir
 
@@ -133,10 +133,18 @@ def test_words_the_encoder_does_not_know_are_read_by_their_definition_or_head(
     rc, out, err = _cli(capsys, "query", str(mapped), "garbage bin")  # not in WordNet: a kind of bin
     res = _query_json(out)
     assert rc == 0 and res["objects"] and (res["reading"], res["reading_source"]) == ("bin", "head noun")
-    rc, out, err = _cli(capsys, "query", str(mapped), "trash can")  # its definition is too far in MiniLM's space
+    rc, out, err = _cli(capsys, "query", str(mapped), "trash can")  # its definition is too far: its genus, "bin"
+    res = _query_json(out)
+    assert rc == 0 and res["objects"] and (res["reading"], res["reading_source"]) == ("bin", "genus")
+    assert "'trash can' read as 'bin' (its WordNet hypernym)" in err
+    rc, out, err = _cli(capsys, "query", str(mapped), "somewhere to sleep")  # no noun: the noun it describes
+    res = _query_json(out)
+    assert rc == 0 and res["objects"] and (res["reading"], res["reading_source"]) == ("bed", "described noun")
+    assert "'somewhere to sleep' read as 'bed' (the WordNet noun it describes)" in err
+    rc, out, err = _cli(capsys, "query", str(mapped), "wastebasket")  # its genus, "container", says too little
     res = _query_json(out)
     assert res["objects"] == [] and res["reading"] == ""
-    assert "no trash can found in this map" in err and "its WordNet definition did not pass either" in err
+    assert "no wastebasket found in this map" in err and "its WordNet definition did not pass either" in err
     rc, out, err = _cli(capsys, "edit", str(run_dir), "delete the settee")  # an edit finds it the same way
     assert rc == 0, err
     assert "found 'the settee': query 'settee' (read as 'small sofa') found" in out

@@ -147,7 +147,7 @@ def result_reason(result: QueryResult) -> str:
 
 def reading_note(result: QueryResult) -> str:
     """Where the text queried in place of the phrase came from ("its WordNet definition", "its head noun")."""
-    return f"its {reading_label(result.reading_source)}"
+    return reading_label(result.reading_source)
 
 
 def not_found_message(text: str, result: QueryResult) -> str:

@@ -39,7 +39,7 @@ from opengs_fusion.query.instances import (
     wide_candidates,
 )
 from opengs_fusion.query.judges.base import Judge
-from opengs_fusion.query.lexicon import LexiconConfig, definitions, head_reading
+from opengs_fusion.query.lexicon import LexiconConfig, definitions, described_nouns, genera, head_reading
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
 from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds, relation_limit
@@ -84,7 +84,8 @@ class QueryConfig:
         instances: the instance stage after the adaptive loop (adaptive mode only; ``query.instances``).
         relations: spatial relations in the phrase ("pictures on the wall"; ``query.relations``), every mode.
         lexicon: a phrase that fails the relevance test is read by its dictionary definitions ("settee": "small
-            sofa") or its head noun ("garbage bin": "bin"; ``query.lexicon``), every mode.
+            sofa"), its specific hypernym ("trash can": "bin"), its head noun ("garbage bin": "bin") or the noun
+            whose definition a description matches ("somewhere to sleep": "bed"; ``query.lexicon``), every mode.
     """
 
     fixed_threshold: float = 0.6
@@ -118,8 +119,11 @@ class QueryResult:
         reason: "" when objects were found; else one line on why none was ("best raw similarity 0.62 is below
             the relevance floor 0.71", the judge rejected every candidate, ...), for "no <query> found: <reason>".
         reading: "" when the phrase was queried as typed; else what was queried in its place (``query.lexicon``):
-            its dictionary definition ("small sofa" for "settee") or its head noun ("plant" for "potted plant").
-        reading_source: "definition", "head noun" or "head noun's definition" ("" when read as typed).
+            its dictionary definition ("small sofa" for "settee"), its specific hypernym ("bin" for "trash can"),
+            its head noun ("plant" for "potted plant") or the noun a description names ("bed" for "somewhere to
+            sleep").
+        reading_source: "definition", "genus", "head noun", "head noun's definition" or "described noun" (""
+            when read as typed; ``lexicon.reading_label`` names it to a person).
     """
 
     query: str
@@ -382,20 +386,25 @@ class QueryEngine:
 
     def _by_definition(self, snapshot: MapSnapshot, text: str
                        ) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
-        """What to query instead of a phrase that failed the relevance test (``query.lexicon``): its best WordNet
-        definition that passes the test, else its head noun when that passes ("potted plant" -> "plant"), else the
-        head noun's best definition ("wooden crate" -> "rugged box"), as (text, "definition" / "head noun" /
-        "head noun's definition", query embedding [D], voxel similarity [V], Gaussian similarity [N], raw cosine
-        [V]); when nothing passes, how many of the phrase's definitions were tried. "Best": the highest raw cosine
-        on its best voxel."""
+        """What to query instead of a phrase that failed the relevance test (``query.lexicon``), the first stage
+        with a reading that passes the test: its best WordNet definition, its best specific genus ("trash can" ->
+        "bin"), its head noun ("potted plant" -> "plant"), the head noun's best definition ("wooden crate" ->
+        "rugged box"), the best noun whose definition the phrase describes ("somewhere to sleep" -> "bed"). As
+        (text, source (``QueryResult.reading_source``), query embedding [D], voxel similarity [V], Gaussian
+        similarity [N], raw cosine [V]); when nothing passes, how many of the phrase's definitions were tried.
+        "Best": the highest raw cosine on its best voxel."""
         phrase = encoder_phrase(text)
         found = definitions(phrase, self.config.lexicon)
         head = head_reading(phrase, self.config.lexicon)
         head_defs = [d.gloss for d in definitions(head, self.config.lexicon)] if head else []
-        for readings, source in (([d.gloss for d in found], "definition"), ([head] if head else [], "head noun"),
-                                 (head_defs, "head noun's definition")):
+        stages: list[tuple[Callable[[], list[str]], str]] = [
+            (lambda: [d.gloss for d in found], "definition"), (lambda: genera(phrase, self.config.lexicon), "genus"),
+            (lambda: [head] if head else [], "head noun"),
+            (lambda: head_defs, "head noun's definition"),
+            (lambda: self._described(snapshot, phrase), "described noun")]
+        for readings_of, source in stages:
             best: tuple[float, tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
-            for reading in readings:
+            for reading in readings_of():
                 q = self._encode(reading)
                 vsim, gsim, raw = self._similarities(snapshot, q)
                 top = float(raw.max())
@@ -404,6 +413,21 @@ class QueryEngine:
             if best is not None:  # a definition that passes comes before the head noun
                 return best[1]
         return len(found)
+
+    def _described(self, snapshot: MapSnapshot, phrase: str) -> list[str]:
+        """The nouns a description may name ("somewhere to sleep" -> "bed"; ``lexicon.described_nouns``): those of
+        the ``described_top`` WordNet definitions closest to the phrase in the encoder's space whose definition
+        passes the relevance test on this map too (the noun alone may pass for a word it shares with what is there:
+        "operating table", defined "table on which the patient lies", for "somewhere to lie down")."""
+        found = described_nouns(phrase, self.config.lexicon)
+        if not found:
+            return []
+        glosses = np.asarray(self.text_encoder.encode_text([d.gloss for d in found]), dtype=np.float32)
+        glosses /= np.maximum(np.linalg.norm(glosses, axis=1, keepdims=True), 1e-12)
+        order = np.argsort(-(glosses @ self._encode(phrase)), kind="stable")[: self.config.lexicon.described_top]
+        unit, _ = self._prepared(snapshot)
+        return list(dict.fromkeys(found[i].lemmas[0] for i in order
+                                  if not self._relevance(snapshot, cosine_similarity(unit, glosses[i]))))
 
     def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
                     k: int | None, on_progress: Callable[[QueryProgress], None] | None,

@@ -199,6 +199,7 @@ def test_a_description_is_read_as_the_noun_whose_definition_it_matches(tmp_path:
     snap, _ = build_room([("bin", grid_box(np.array([1.0, 1.0, 0.3]), (0.3, 0.3, 0.6), 0.04))])
     doze = engine(tmp_path).query(snap, "somewhere to doze", mode="fixed")
     assert doze.objects == [] and doze.reading == "" and "below the relevance floor" in doze.reason
+    assert doze.reason.endswith("; no WordNet noun it may describe passed either (1 looked at)")
     assert described_nouns("sofa", LexiconConfig(data_dir=str(tmp_path))) == []  # a noun is read by its definition
 
 

@@ -345,8 +345,7 @@ class QueryEngine:
                 reading, reading_source, q, vsim, gsim, raw = found
                 reason = ""
             elif found:
-                what = "WordNet definition" if found == 1 else f"{found} WordNet definitions"
-                reason += f"; its {what} did not pass either"
+                reason += f"; {found}"
         if is_cancelled(cancel):
             raise QueryCancelled("query cancelled")
         calls = fallbacks = 0
@@ -385,23 +384,30 @@ class QueryEngine:
         )
 
     def _by_definition(self, snapshot: MapSnapshot, text: str
-                       ) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | int:
+                       ) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | str:
         """What to query instead of a phrase that failed the relevance test (``query.lexicon``), the first stage
         with a reading that passes the test: its best WordNet definition, its best specific genus ("trash can" ->
         "bin"), its head noun ("potted plant" -> "plant"), the head noun's best definition ("wooden crate" ->
         "rugged box"), the best noun whose definition the phrase describes ("somewhere to sleep" -> "bed"). As
         (text, source (``QueryResult.reading_source``), query embedding [D], voxel similarity [V], Gaussian
-        similarity [N], raw cosine [V]); when nothing passes, how many of the phrase's definitions were tried.
+        similarity [N], raw cosine [V]); when nothing passes, what was tried, for the reason ("its 2 WordNet
+        definitions did not pass either", "" when the dictionary had nothing).
         "Best": the highest raw cosine on its best voxel."""
         phrase = encoder_phrase(text)
         found = definitions(phrase, self.config.lexicon)
         head = head_reading(phrase, self.config.lexicon)
         head_defs = [d.gloss for d in definitions(head, self.config.lexicon)] if head else []
+        considered = [0]  # how many nouns the description matched (the last stage sets it)
+
+        def described() -> list[str]:
+            lemmas, considered[0] = self._described(snapshot, phrase)
+            return lemmas
+
         stages: list[tuple[Callable[[], list[str]], str]] = [
             (lambda: [d.gloss for d in found], "definition"), (lambda: genera(phrase, self.config.lexicon), "genus"),
             (lambda: [head] if head else [], "head noun"),
             (lambda: head_defs, "head noun's definition"),
-            (lambda: self._described(snapshot, phrase), "described noun")]
+            (described, "described noun")]
         for readings_of, source in stages:
             best: tuple[float, tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
             for reading in readings_of():
@@ -412,22 +418,26 @@ class QueryEngine:
                     best = (top, (reading, source, q, vsim, gsim, raw))
             if best is not None:  # a definition that passes comes before the head noun
                 return best[1]
-        return len(found)
+        if found:
+            what = "WordNet definition" if len(found) == 1 else f"{len(found)} WordNet definitions"
+            return f"its {what} did not pass either"
+        return f"no WordNet noun it may describe passed either ({considered[0]} looked at)" if considered[0] else ""
 
-    def _described(self, snapshot: MapSnapshot, phrase: str) -> list[str]:
+    def _described(self, snapshot: MapSnapshot, phrase: str) -> tuple[list[str], int]:
         """The nouns a description may name ("somewhere to sleep" -> "bed"; ``lexicon.described_nouns``): those of
         the ``described_top`` WordNet definitions closest to the phrase in the encoder's space whose definition
         passes the relevance test on this map too (the noun alone may pass for a word it shares with what is there:
-        "operating table", defined "table on which the patient lies", for "somewhere to lie down")."""
+        "operating table", defined "table on which the patient lies", for "somewhere to lie down"); and how many
+        nouns' definitions shared a word with the description."""
         found = described_nouns(phrase, self.config.lexicon)
         if not found:
-            return []
+            return [], 0
         glosses = np.asarray(self.text_encoder.encode_text([d.gloss for d in found]), dtype=np.float32)
         glosses /= np.maximum(np.linalg.norm(glosses, axis=1, keepdims=True), 1e-12)
         order = np.argsort(-(glosses @ self._encode(phrase)), kind="stable")[: self.config.lexicon.described_top]
         unit, _ = self._prepared(snapshot)
         return list(dict.fromkeys(found[i].lemmas[0] for i in order
-                                  if not self._relevance(snapshot, cosine_similarity(unit, glosses[i]))))
+                                  if not self._relevance(snapshot, cosine_similarity(unit, glosses[i])))), len(found)
 
     def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
                     k: int | None, on_progress: Callable[[QueryProgress], None] | None,

@@ -44,7 +44,8 @@ def test_the_floor_claims_only_near_the_floor_and_the_ceiling_only_near_the_ceil
     assert m[:, 0].all()  # walls: no band
     assert m[:200, 1].all() and not m[200:400, 1].any() and m[400:, 1].tolist() == [True, False, False, False, False]
     assert m[200:400, 2].all() and not m[:200, 2].any() and m[400:, 2].tolist() == [False, False, False, False, True]
-    assert level_masks(("floor",), heights, ContrastConfig()).all()  # off by default
+    assert level_masks(("floor",), heights, ContrastConfig(level_band=None)).all()  # off: anywhere
+    assert ContrastConfig().level_band == 0.10  # on by default (for the exemplar step)
     # wired into the claims: the engine masks each negative's similarity before comparing it with the query
     raw = np.array([0.5, 0.5], np.float32)
     neg = np.where(level_masks(("floor",), np.array([0.0, 0.5]), banded), np.array([[0.9], [0.9]]), -np.inf)

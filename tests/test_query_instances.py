@@ -160,9 +160,9 @@ def test_atypical_chairs_no_seed_reaches_are_found_as_chairs_like_the_returned_o
 
 
 def test_a_chair_that_reads_like_the_floor_is_not_floor_above_the_floor() -> None:
-    """Two chairs whose embedding the floor dominates: without the height band (the default) the floor negative
-    claims them over their whole height and the exemplar step cannot see them; with it the floor claims only near
-    the floor for that step, and all four chairs come back, each box containing its chair."""
+    """Two chairs whose embedding the floor dominates: without the height band the floor negative claims them
+    over their whole height and the exemplar step cannot see them; with it (the default) the floor claims only
+    near the floor for that step, and all four chairs come back, each box containing its chair."""
     from opengs_fusion.query.contrast import ContrastConfig
 
     def solid_chair(center: np.ndarray) -> np.ndarray:
@@ -172,9 +172,10 @@ def test_a_chair_that_reads_like_the_floor_is_not_floor_above_the_floor() -> Non
     names = ["chair", "floor chair", "chair", "floor chair"]
     snap, inst = build_room([(n, solid_chair(c)) for n, c in zip(names, CHAIRS)])
     floorish = np.isin(inst, [2, 4])
-    eng_unbanded = engine()
-    banded = QueryEngine(RoomEncoder(), OfflineJudge(),
-                         dataclasses.replace(engine().config, contrast=ContrastConfig(level_band=0.10)))
+    eng_unbanded = QueryEngine(RoomEncoder(), OfflineJudge(),
+                               dataclasses.replace(engine().config, contrast=ContrastConfig(level_band=None)))
+    banded = engine()
+    assert banded.config.contrast.level_band == 0.10
     q, _, gsim = eng_unbanded.similarity(snap, "chair")
     _, _, raw = eng_unbanded._similarities(snap, q)
     assert eng_unbanded._claimed(snap, "chair", raw, always=True)[floorish].mean() > 0.9  # the whole chair
@@ -337,6 +338,10 @@ def test_exemplars_add_the_weaker_instances_shaped_like_a_returned_one() -> None
     assert [set(inst[c.indices].tolist()) for c in out] == [{0}, {1}]
     assert len(instances([returned], means, gsim, rows, unit, class_vec("chair"), InstanceConfig(), VOXEL,
                          claimed, (2.0, 10))) == 1
+    # a returned candidate the veto refuses as an exemplar (the engine: a sibling kind's home) brings none along
+    vetoed = instances([returned], means, gsim, rows, unit, class_vec("chair"), InstanceConfig(), VOXEL, claimed,
+                       (2.0, 10), surface, exemplar_veto=lambda cs: [])
+    assert [set(inst[c.indices].tolist()) for c in vetoed] == [{0}]
 
 
 def test_fragments_are_small_next_to_the_answer_and_small_in_themselves() -> None:

@@ -54,10 +54,10 @@ class ContrastConfig:
             a "ceiling" one only within it below the ceiling level (metres, world z up; None = anywhere). Context
             mixing gives a chair's seat and back the floor's embedding too (in the demo room the floor claimed a
             third of one chair, from 0.02 to 0.92 m high, and the ceiling 14 % of it), so the chair's unclaimed
-            part was too small to be found. 0.10 m (two 5 cm voxels: the floor's own voxels, a rug, the floor patch
-            around a chair's feet) finds all four demo chairs; default None (off): on the 3 benchmark rooms it
-            also multiplied the chairs that come back for "stool" (object F1 0.717 -> 0.715, held-out 0.459 ->
-            0.454; applied to every claim, 0.712 and voxel mIoU 45.75 -> 45.54; docs/objects.md).
+            part was too small to be found. Default 0.10 m (two 5 cm voxels: the floor's own voxels, a rug, the
+            floor patch around a chair's feet): it finds all four demo chairs. Before the sibling test
+            (``LexiconConfig.sibling_margin``) kept a chair returned for "stool" from being an exemplar, it also
+            multiplied those chairs, so it was off; docs/objects.md.
         floor_names, ceiling_names: the negatives that are the floor / the ceiling (assumption: "floor",
             "ceiling").
         level_percentile: the floor level is this percentile of the semantic voxels' heights, the ceiling level
@@ -70,7 +70,7 @@ class ContrastConfig:
     margin: float = 0.0
     same_cosine: float = 0.93
     surface_fraction: float = 0.8
-    level_band: float | None = None
+    level_band: float | None = 0.10
     floor_names: tuple[str, ...] = ("floor",)
     ceiling_names: tuple[str, ...] = ("ceiling",)
     level_percentile: float = 1.0

@@ -39,7 +39,14 @@ from opengs_fusion.query.instances import (
     wide_candidates,
 )
 from opengs_fusion.query.judges.base import Judge
-from opengs_fusion.query.lexicon import LexiconConfig, definitions, described_nouns, genera, head_reading
+from opengs_fusion.query.lexicon import (
+    LexiconConfig,
+    definitions,
+    described_nouns,
+    genera,
+    head_reading,
+    sibling_kinds,
+)
 from opengs_fusion.query.objects import QueryObject, fit_oriented_box
 from opengs_fusion.query.phrase import encoder_phrase, head_noun, strip_determiners
 from opengs_fusion.query.relations import Relation, RelationConfig, parse_relation, relation_holds, relation_limit
@@ -176,6 +183,7 @@ class QueryEngine:
         self._cache: tuple[object, object, object, np.ndarray, np.ndarray] | None = None
         self._negatives: np.ndarray | None = None
         self._negatives_raw: tuple[np.ndarray, np.ndarray] | None = None  # (unit embeddings, their [V, K] cosines)
+        self._siblings: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # noun -> _sibling_embeddings
         self._surfaces: np.ndarray | None = None
 
     def _prepared(self, snapshot: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
@@ -354,12 +362,14 @@ class QueryEngine:
             timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
             return QueryResult(text, mode, objects, vsim, gsim, timings, snapshot_version=snapshot.version,
                                reason=reason)
+        noun = encoder_phrase(text) if not reading else (
+            reading if reading_source in ("genus", "head noun", "described noun") else "")
         if mode == "adaptive":
             out = run_adaptive(snapshot, gsim, text, q, self.judge, self.config.adaptive, on_progress, cancel)
             timings.update(out.timings)
             calls, fallbacks = out.judge_calls, out.judge_fallbacks
             with _stopwatch(timings, "instances_ms"):
-                objects = self._adaptive_objects(snapshot, text, gsim, out, q, raw)
+                objects = self._adaptive_objects(snapshot, text, gsim, out, q, raw, noun)
             if not objects and any(r.rejected for r in out.clusters):
                 reason = REASON_JUDGE
         else:
@@ -367,6 +377,10 @@ class QueryEngine:
             with _stopwatch(timings, "clustering_ms"):
                 objects = self._split_objects(snapshot, text, gsim, sel, thr, source,
                                               self._claimed(snapshot, text, raw))
+        with _stopwatch(timings, "siblings_ms"):
+            objects, others = self._without_siblings(snapshot, noun, objects, q)
+        if not objects and others:
+            reason = f"every object found is better explained as {' or '.join(others)}"
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         return QueryResult(
             query=text,
@@ -493,7 +507,7 @@ class QueryEngine:
 
     def _adaptive_objects(
         self, snapshot: MapSnapshot, text: str, gsim: np.ndarray, outcome: AdaptiveOutcome, q: np.ndarray,
-        raw: np.ndarray,
+        raw: np.ndarray, noun: str = "",
     ) -> list[QueryObject]:
         """The adaptive clusters that were kept and have at least ``min_object_gaussians`` Gaussians, through the
         structure contrast (``query.contrast``, when on) and the instance stage (``query.instances``: structure
@@ -501,6 +515,7 @@ class QueryEngine:
 
         Args:
             raw: float32 [V] raw cosine of the query per voxel (for the surface claims).
+            noun: the noun queried (its sibling kinds' homes are no exemplars for step 3; "" = none).
         """
         n_min = self.config.min_object_gaussians
         cands = [Candidate(r.indices, r.threshold, r.source, r.agreement, float(gsim[r.indices].mean()), r.extra)
@@ -522,14 +537,78 @@ class QueryEngine:
         ex_claims = None
         if surface is not None and icfg.exemplar_threshold is not None and self.config.contrast.level_band is not None:
             ex_claims = self._claimed(snapshot, text, raw, always=True, active=active, banded=True)
+        def not_siblings(cs: list[Candidate]) -> list[Candidate]:
+            homes = self._sibling_homes(snapshot, noun, [c.indices for c in cs], q)
+            return [c for c, h in zip(cs, homes, strict=True) if not h]
+
         cands = instances(cands, means, gsim, rows, unit, q, icfg, snapshot.voxel_size, claims,
-                          (a.dbscan_eps_voxels, a.dbscan_min_samples), surface, ex_claims)
+                          (a.dbscan_eps_voxels, a.dbscan_min_samples), surface, ex_claims, not_siblings)
         objs = [self._make_object(0, text, snapshot, c.indices, gsim, c.threshold, c.source, c.agreement)
                 for c in cands]
         objs.sort(key=lambda o: -o.confidence)
         for i, o in enumerate(objs):
             o.id = i
         return objs
+
+    def _without_siblings(self, snapshot: MapSnapshot, noun: str, objects: list[QueryObject], q: np.ndarray
+                          ) -> tuple[list[QueryObject], list[str]]:
+        """``objects`` without those that are the home of a sibling kind of ``noun`` (:meth:`_sibling_homes`).
+        Returns (kept objects renumbered, the siblings that explained the dropped ones)."""
+        homes = self._sibling_homes(snapshot, noun, [o.gaussian_index for o in objects], q)
+        kept = [o for o, h in zip(objects, homes, strict=True) if not h]
+        for i, o in enumerate(kept):
+            o.id = i
+        return kept, list(dict.fromkeys(h for h in homes if h))
+
+    def _sibling_homes(self, snapshot: MapSnapshot, noun: str, parts: list[np.ndarray], q: np.ndarray) -> list[str]:
+        """For each part (int64 Gaussian rows), the sibling kind of ``noun`` whose home it is, or "": a co-hyponym
+        (``lexicon.sibling_kinds``; "sofa" for "chair") that matches the part's mean voxel embedding better than
+        the query embedding ``q`` [D] and their common parent ("seat") do, within ``LexiconConfig.sibling_margin``
+        of that sibling's best voxel in the map."""
+        pairs = sibling_kinds(noun, self.config.lexicon) if noun and parts else []
+        if not pairs:
+            return [""] * len(parts)
+        sibs = [w for w, _ in pairs]
+        emb, parent_emb, parent_of = self._sibling_embeddings(noun, pairs)
+        unit, rows = self._prepared(snapshot)
+        best: dict[int, float] = {}  # sibling -> its best voxel's cosine, computed when first needed
+        margin = float(self.config.lexicon.sibling_margin or 0.0)
+        out: list[str] = []
+        for idx in parts:
+            vr = rows[idx]
+            vr = vr[vr >= 0]
+            mean = (unit.rows[vr].astype(np.float32) * unit.inv_norm[vr, None]).mean(axis=0)
+            mean /= max(float(np.linalg.norm(mean)), 1e-12)
+            theirs = emb @ mean
+            above = theirs > np.maximum(float(mean @ q), (parent_emb @ mean)[parent_of])
+            home = ""
+            for j in (int(i) for i in np.nonzero(above)[0][np.argsort(-theirs[above])]):
+                if j not in best:
+                    best[j] = float(cosine_similarity(unit, emb[j]).max())
+                if theirs[j] >= best[j] - margin:
+                    home = sibs[j]
+                    break
+            out.append(home)
+        return out
+
+    def _sibling_embeddings(self, noun: str, pairs: list[tuple[str, str]]
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(unit sibling embeddings [M, D], unit parent embeddings [P, D], int [M] parent of each sibling), encoded
+        once per noun."""
+        with self._lock:
+            hit = self._siblings.get(noun)
+        if hit is not None:
+            return hit
+        sibs = [w for w, _ in pairs]
+        parents = sorted({p for _, p in pairs})
+        emb = np.asarray(self.text_encoder.encode_text(sibs + parents), dtype=np.float32)
+        emb /= np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+        out = (emb[: len(sibs)], emb[len(sibs):], np.array([parents.index(p) for _, p in pairs], dtype=np.int64))
+        with self._lock:
+            if len(self._siblings) >= 64:
+                self._siblings.clear()
+            self._siblings[noun] = out
+        return out
 
     def _selection(
         self, mode: str, gsim: np.ndarray, threshold: float | None, k: int | None

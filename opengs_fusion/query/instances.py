@@ -42,6 +42,7 @@ passes grows into a room-sized blob of structure with the objects on it. This st
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -438,7 +439,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
               unit: UnitEmbeddings, query: np.ndarray, config: InstanceConfig, voxel_size: float,
               claimed: np.ndarray | None = None, dbscan: tuple[float, int] = (2.0, 10),
               surface: tuple[np.ndarray, np.ndarray] | None = None,
-              exemplar_claimed: np.ndarray | None = None) -> list[Candidate]:
+              exemplar_claimed: np.ndarray | None = None,
+              exemplar_veto: Callable[[list[Candidate]], list[Candidate]] | None = None) -> list[Candidate]:
     """The instance stage (module docstring): split structure blobs, drop weak candidates, merge stacked parts,
     drop fragments and flat patches, add the instances shaped like a returned one.
 
@@ -453,6 +455,9 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
         surface: (colours float [N, 3] RGB in [0, 1], unit normals float [N, 3]) for step 0b, or None to skip it
             and steps 2c and 3 (a query about a surface).
         exemplar_claimed: bool [N] the claims step 3 leaves out (None: ``claimed``).
+        exemplar_veto: the candidates step 3 may take as exemplars, of those kept so far (None: all; the engine
+            leaves out the homes of the query's sibling kinds, so that a chair returned for "stool" does not bring
+            the other chairs along).
     """
     if not config.enabled or not cands:
         return list(cands)
@@ -470,7 +475,8 @@ def instances(cands: list[Candidate], means: np.ndarray, gaussian_sim: np.ndarra
     if claimed is not None and surface is not None:  # not a query about a surface
         out = [c for c in out if not flat_patch(c, claimed, means, config)]
         ex_claimed = claimed if exemplar_claimed is None else exemplar_claimed
-        out += exemplars(out, gaussian_sim, ex_claimed, means, config, eps, min_samples)
+        shown = out if exemplar_veto is None else exemplar_veto(out)
+        out += exemplars(shown, gaussian_sim, ex_claimed, means, config, eps, min_samples)
     return out
 
 

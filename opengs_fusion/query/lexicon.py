@@ -54,6 +54,13 @@ class LexiconConfig:
             this many kinds below it, all levels (assumption: 30; "bin" has 9, "stool" 7, while "room" (195),
             "furniture" (198) and "container" (748) would answer "toilet", "wardrobe" and "wastebasket" with
             whatever room, furniture or container the map has).
+        sibling_margin: an object the query returns is dropped when it is the home of a sibling kind: a
+            co-hyponym of the queried noun ("sofa" for "chair", both kinds of "seat") matches the object's mean
+            embedding better than the query and their common parent do, and within this cosine of the sibling's
+            best voxel in the map (assumption: 0.05; None = off). An object nearer the parent is a kind of it as
+            the query is ("table" for the table "coffee table" returns, whose sibling "stand" is nearer too).
+            Siblings that share the query's head word ("round table" for "coffee table") are not competitors:
+            they are kinds of the same thing to the encoder.
         described_lexnames: lexicographer files searched for the noun a description names ("somewhere to
             sleep", :func:`described_nouns`; assumption: a purpose phrase describes an artefact).
         described_excluded: nouns whose kinds are not searched (first senses; assumption: "structure", i.e.
@@ -68,6 +75,7 @@ class LexiconConfig:
     max_senses: int = 4
     data_dir: str | None = None
     genus_max_kinds: int = 30
+    sibling_margin: float | None = 0.05
     described_lexnames: tuple[str, ...] = ("noun.artifact",)
     described_excluded: tuple[str, ...] = ("structure",)
     described_candidates: int = 256
@@ -312,6 +320,32 @@ class WordNetNouns:
                 break
         return list(dict.fromkeys(out))
 
+    def siblings(self, phrase: str, lexnames: tuple[str, ...] = PHYSICAL_LEXNAMES, max_senses: int = 4
+                 ) -> list[tuple[str, str]]:
+        """(lemma, parent) of the co-hyponyms of the senses of ``phrase`` in ``lexnames`` (the other kinds of its
+        direct hypernyms: "chair" -> ("sofa", "seat"), ("stool", "seat"), ...; lower case, the parent's first
+        lemma), without the phrase's own lemmas; a lemma under two parents keeps the first."""
+        own: set[str] = set()
+        out: list[tuple[str, str]] = []
+        senses = 0
+        for offset in self._index.get(wordnet_key(phrase), []):
+            try:
+                lexname, lemmas, hypernyms, _ = self._synset(offset)
+                if lexname not in lexnames:
+                    continue
+                senses += 1
+                own.update(w.lower() for w in lemmas)
+                out += [(w.lower(), self._synset(h)[1][0].lower()) for h in hypernyms for c in self._hyponyms(h)
+                        if c != offset for w in self._synset(c)[1]]
+            except (KeyError, ValueError, IndexError):  # a damaged copy: the sense is skipped
+                log.warning("WordNet: no readable synset %s for %r in %s", offset, phrase, self.folder)
+            if senses >= max_senses:
+                break
+        first: dict[str, str] = {}
+        for w, parent in out:
+            first.setdefault(w, parent)
+        return [(w, parent) for w, parent in first.items() if w not in own]
+
     def known(self, phrase: str) -> bool:
         """Whether WordNet has ``phrase`` (a word or a compound) as a noun."""
         return wordnet_key(phrase) in self._index
@@ -410,6 +444,20 @@ def genera(phrase: str, config: LexiconConfig) -> list[str]:
     return wn.genera(phrase, config.lexnames, config.max_senses, config.genus_max_kinds)
 
 
+def sibling_kinds(phrase: str, config: LexiconConfig) -> list[tuple[str, str]]:
+    """The sibling kinds an object returned for ``phrase`` may be instead, with their parent kind
+    (:meth:`WordNetNouns.siblings`, without those that share the phrase's head word); [] when the step or the
+    sibling test is off, or WordNet is absent."""
+    if not config.enabled or config.sibling_margin is None:
+        return []
+    wn = load_wordnet(config.data_dir)
+    if wn is None:
+        return []
+    head = wordnet_key(phrase).split("_")[-1]
+    return [w for w in wn.siblings(phrase, config.lexnames, config.max_senses)
+            if head not in re.findall(r"[a-z0-9']+", w[0])]
+
+
 def described_nouns(phrase: str, config: LexiconConfig) -> list[Definition]:
     """Nouns whose definition has the words of a description that is not itself a WordNet noun ("somewhere to
     sleep": bed, "piece of furniture that provides a place to sleep"), for the engine to rank by meaning; [] when
@@ -424,4 +472,4 @@ def described_nouns(phrase: str, config: LexiconConfig) -> list[Definition]:
 
 __all__ = ["LIGHT_WORDS", "PHYSICAL_LEXNAMES", "Definition", "LexiconConfig", "WordNetNouns", "content_words",
            "definitions", "described_nouns", "genera", "gloss_clause", "head_reading", "load_wordnet", "reading_label",
-           "word_forms", "wordnet_dir", "wordnet_key"]
+           "sibling_kinds", "word_forms", "wordnet_dir", "wordnet_key"]

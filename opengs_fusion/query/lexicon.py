@@ -324,7 +324,9 @@ class WordNetNouns:
                  ) -> list[tuple[str, str]]:
         """(lemma, parent) of the co-hyponyms of the senses of ``phrase`` in ``lexnames`` (the other kinds of its
         direct hypernyms: "chair" -> ("sofa", "seat"), ("stool", "seat"), ...; lower case, the parent's first
-        lemma), without the phrase's own lemmas; a lemma under two parents keeps the first."""
+        lemma), without the phrase's own lemmas; a lemma under two parents keeps the first. Only lemmas whose most
+        frequent sense is that kind count: an encoder reads the word, and "view" (a sibling of "painting" under
+        "graphic art") mostly means a way of regarding things, "box" (a box seat) a container."""
         own: set[str] = set()
         out: list[tuple[str, str]] = []
         senses = 0
@@ -336,7 +338,7 @@ class WordNetNouns:
                 senses += 1
                 own.update(w.lower() for w in lemmas)
                 out += [(w.lower(), self._synset(h)[1][0].lower()) for h in hypernyms for c in self._hyponyms(h)
-                        if c != offset for w in self._synset(c)[1]]
+                        if c != offset for w in self._synset(c)[1] if self._first_sense(w) == c]
             except (KeyError, ValueError, IndexError):  # a damaged copy: the sense is skipped
                 log.warning("WordNet: no readable synset %s for %r in %s", offset, phrase, self.folder)
             if senses >= max_senses:
@@ -345,6 +347,11 @@ class WordNetNouns:
         for w, parent in out:
             first.setdefault(w, parent)
         return [(w, parent) for w, parent in first.items() if w not in own]
+
+    def _first_sense(self, lemma: str) -> str:
+        """The offset of a lemma's most frequent noun sense ("" when WordNet does not have it)."""
+        senses = self._index.get(wordnet_key(lemma))
+        return senses[0] if senses else ""
 
     def known(self, phrase: str) -> bool:
         """Whether WordNet has ``phrase`` (a word or a compound) as a noun."""

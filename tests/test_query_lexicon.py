@@ -16,6 +16,7 @@ from opengs_fusion.query.lexicon import (
     WordNetNouns,
     content_words,
     described_nouns,
+    genera,
     gloss_clause,
     head_reading,
     reading_label,
@@ -120,6 +121,11 @@ def test_a_damaged_dictionary_is_skipped_with_a_warning(tmp_path: Path, caplog: 
     wn = WordNetNouns(folder)
     assert wn.definitions("piano") == [] and "no readable synset" in caplog.text
     assert [d.gloss for d in wn.definitions("settee")] == ["small sofa"]
+    folder = tiny_wordnet(tmp_path / "nobin")  # the trash can's genus, the bin, is missing from the data file
+    (folder / "data.noun").write_text("\n".join(d for d in DATA if not d.startswith("00000400")) + "\n")
+    cfg = LexiconConfig(data_dir=str(folder))
+    assert genera("trash can", cfg) == [] and sibling_kinds("trash can", cfg) == []
+    assert "WordNet lookup failed" in caplog.text
     snap, _ = build_room(sofa_parts())
     res = engine(tmp_path / "bad").query(snap, "settee")  # the query still answers, as without the step
     assert res.objects == [] and "below the relevance floor" in res.reason

@@ -27,11 +27,14 @@ import functools
 import importlib.util
 import logging
 import re
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 from opengs_fusion.query.phrase import DETERMINERS, PREPOSITIONS
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 PHYSICAL_LEXNAMES = ("noun.artifact", "noun.plant", "noun.object", "noun.animal", "noun.food")
 """WordNet lexicographer files of nouns that name things a map can hold (not people, acts or abstractions)."""
@@ -300,24 +303,30 @@ class WordNetNouns:
         ptrs = [head[k + 1 + 4 * i: k + 5 + 4 * i] for i in range(int(head[k]))]
         return [o for sym, o, pos, _ in ptrs if sym in ("~", "~i") and pos == "n"]
 
+    def _senses(self, phrase: str, lexnames: tuple[str, ...], max_senses: int
+                ) -> Iterator[tuple[str, tuple[str, ...], list[str]]]:
+        """(offset, lemmas, hypernym offsets) of the first ``max_senses`` senses of ``phrase`` in ``lexnames``, most
+        frequent first; a sense a damaged copy cannot read is skipped with a warning."""
+        senses = 0
+        for offset in self._index.get(wordnet_key(phrase), []):
+            try:
+                lexname, lemmas, hypernyms, _ = self._synset(offset)
+            except (KeyError, ValueError, IndexError):
+                log.warning("WordNet: no readable synset %s for %r in %s", offset, phrase, self.folder)
+                continue
+            if lexname in lexnames:
+                yield offset, lemmas, hypernyms
+                senses += 1
+                if senses >= max_senses:
+                    return
+
     def genera(self, phrase: str, lexnames: tuple[str, ...] = PHYSICAL_LEXNAMES, max_senses: int = 4,
                max_kinds: int = 30) -> list[str]:
         """The first lemma of each direct hypernym of the senses of ``phrase`` in ``lexnames`` that has at most
         ``max_kinds`` kinds below it ("trash can" -> ["bin"], "footstool" -> ["stool"]), most frequent sense
         first."""
-        out: list[str] = []
-        senses = 0
-        for offset in self._index.get(wordnet_key(phrase), []):
-            try:
-                lexname, _, hypernyms, _ = self._synset(offset)
-                if lexname not in lexnames:
-                    continue
-                senses += 1
-                out += [self._synset(h)[1][0] for h in hypernyms if self.kinds(h) <= max_kinds]
-            except (KeyError, ValueError, IndexError):  # a damaged copy: the sense is skipped
-                log.warning("WordNet: no readable synset %s for %r in %s", offset, phrase, self.folder)
-            if senses >= max_senses:
-                break
+        out = [self._synset(h)[1][0] for _, _, hypernyms in self._senses(phrase, lexnames, max_senses)
+               for h in hypernyms if self.kinds(h) <= max_kinds]
         return list(dict.fromkeys(out))
 
     def siblings(self, phrase: str, lexnames: tuple[str, ...] = PHYSICAL_LEXNAMES, max_senses: int = 4
@@ -329,20 +338,10 @@ class WordNetNouns:
         "graphic art") mostly means a way of regarding things, "box" (a box seat) a container."""
         own: set[str] = set()
         out: list[tuple[str, str]] = []
-        senses = 0
-        for offset in self._index.get(wordnet_key(phrase), []):
-            try:
-                lexname, lemmas, hypernyms, _ = self._synset(offset)
-                if lexname not in lexnames:
-                    continue
-                senses += 1
-                own.update(w.lower() for w in lemmas)
-                out += [(w.lower(), self._synset(h)[1][0].lower()) for h in hypernyms for c in self._hyponyms(h)
-                        if c != offset for w in self._synset(c)[1] if self._first_sense(w) == c]
-            except (KeyError, ValueError, IndexError):  # a damaged copy: the sense is skipped
-                log.warning("WordNet: no readable synset %s for %r in %s", offset, phrase, self.folder)
-            if senses >= max_senses:
-                break
+        for offset, lemmas, hypernyms in self._senses(phrase, lexnames, max_senses):
+            own.update(w.lower() for w in lemmas)
+            out += [(w.lower(), self._synset(h)[1][0].lower()) for h in hypernyms for c in self._hyponyms(h)
+                    if c != offset for w in self._synset(c)[1] if self._first_sense(w) == c]
         first: dict[str, str] = {}
         for w, parent in out:
             first.setdefault(w, parent)
@@ -424,44 +423,43 @@ def head_reading(phrase: str, config: LexiconConfig) -> str:
     if cut < 2:
         return ""
     compound, head = " ".join(words[:cut]), words[cut - 1]
-    wn = load_wordnet(config.data_dir)
-    if wn is not None and wn.known(compound) and head not in wn.hypernym_lemmas(compound):
-        return ""
-    return head
+    not_a_kind = _lookup(config, lambda wn: wn.known(compound) and head not in wn.hypernym_lemmas(compound), False)
+    return "" if not_a_kind else head
+
+
+def _lookup(config: LexiconConfig, read: Callable[[WordNetNouns], T], default: T) -> T:
+    """``read(wordnet)``, or ``default`` when the step is off, WordNet is absent, or a damaged database fails the
+    lookup (logged: the query goes on as without the step)."""
+    wn = load_wordnet(config.data_dir) if config.enabled else None
+    if wn is None:
+        return default
+    try:
+        return read(wn)
+    except (KeyError, ValueError, IndexError) as e:
+        log.warning("WordNet lookup failed in %s (%s: %s): a damaged database?", wn.folder, type(e).__name__, e)
+        return default
 
 
 def definitions(phrase: str, config: LexiconConfig) -> list[Definition]:
     """The definitions the engine may query for ``phrase`` ([] when the step is off or WordNet is absent)."""
-    if not config.enabled:
-        return []
-    wn = load_wordnet(config.data_dir)
-    if wn is None:
-        return []
-    return wn.definitions(phrase, config.lexnames, config.max_senses)
+    return _lookup(config, lambda wn: wn.definitions(phrase, config.lexnames, config.max_senses), [])
 
 
 def genera(phrase: str, config: LexiconConfig) -> list[str]:
     """The specific genera the engine may query for ``phrase`` (:meth:`WordNetNouns.genera`; [] when the step is
     off or WordNet is absent)."""
-    if not config.enabled:
-        return []
-    wn = load_wordnet(config.data_dir)
-    if wn is None:
-        return []
-    return wn.genera(phrase, config.lexnames, config.max_senses, config.genus_max_kinds)
+    return _lookup(config, lambda wn: wn.genera(phrase, config.lexnames, config.max_senses, config.genus_max_kinds),
+                   [])
 
 
 def sibling_kinds(phrase: str, config: LexiconConfig) -> list[tuple[str, str]]:
     """The sibling kinds an object returned for ``phrase`` may be instead, with their parent kind
     (:meth:`WordNetNouns.siblings`, without those that share the phrase's head word); [] when the step or the
     sibling test is off, or WordNet is absent."""
-    if not config.enabled or config.sibling_margin is None:
-        return []
-    wn = load_wordnet(config.data_dir)
-    if wn is None:
+    if config.sibling_margin is None:
         return []
     head = wordnet_key(phrase).split("_")[-1]
-    return [w for w in wn.siblings(phrase, config.lexnames, config.max_senses)
+    return [w for w in _lookup(config, lambda wn: wn.siblings(phrase, config.lexnames, config.max_senses), [])
             if head not in re.findall(r"[a-z0-9']+", w[0])]
 
 
@@ -469,12 +467,8 @@ def described_nouns(phrase: str, config: LexiconConfig) -> list[Definition]:
     """Nouns whose definition has the words of a description that is not itself a WordNet noun ("somewhere to
     sleep": bed, "piece of furniture that provides a place to sleep"), for the engine to rank by meaning; [] when
     the step is off, WordNet is absent or the phrase is a noun (its own definitions are read instead)."""
-    if not config.enabled:
-        return []
-    wn = load_wordnet(config.data_dir)
-    if wn is None or wn.known(phrase):
-        return []
-    return wn.described(phrase, config.described_lexnames, config.described_excluded, config.described_candidates)
+    return _lookup(config, lambda wn: [] if wn.known(phrase) else wn.described(
+        phrase, config.described_lexnames, config.described_excluded, config.described_candidates), [])
 
 
 __all__ = ["LIGHT_WORDS", "PHYSICAL_LEXNAMES", "Definition", "LexiconConfig", "WordNetNouns", "content_words",

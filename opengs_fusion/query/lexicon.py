@@ -335,13 +335,18 @@ class WordNetNouns:
         direct hypernyms: "chair" -> ("sofa", "seat"), ("stool", "seat"), ...; lower case, the parent's first
         lemma), without the phrase's own lemmas; a lemma under two parents keeps the first. Only lemmas whose most
         frequent sense is that kind count: an encoder reads the word, and "view" (a sibling of "painting" under
-        "graphic art") mostly means a way of regarding things, "box" (a box seat) a container."""
+        "graphic art") mostly means a way of regarding things, "box" (a box seat) a container. Nor do lemmas named
+        as a kind of the parent ("recycling bin" under "bin", "side chair" under "chair"): the encoder hears the
+        parent in them."""
         own: set[str] = set()
         out: list[tuple[str, str]] = []
         for offset, lemmas, hypernyms in self._senses(phrase, lexnames, max_senses):
             own.update(w.lower() for w in lemmas)
-            out += [(w.lower(), self._synset(h)[1][0].lower()) for h in hypernyms for c in self._hyponyms(h)
-                    if c != offset for w in self._synset(c)[1] if self._first_sense(w) == c]
+            for h in hypernyms:
+                parent = [w.lower() for w in self._synset(h)[1]]
+                heads = {w.split()[-1] for w in parent}
+                out += [(w.lower(), parent[0]) for c in self._hyponyms(h) if c != offset for w in self._synset(c)[1]
+                        if self._first_sense(w) == c and w.lower().split()[-1] not in heads]
         first: dict[str, str] = {}
         for w, parent in out:
             first.setdefault(w, parent)

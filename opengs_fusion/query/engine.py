@@ -408,50 +408,54 @@ class QueryEngine:
         definitions did not pass either", "" when the dictionary had nothing).
         "Best": the highest raw cosine on its best voxel."""
         phrase = encoder_phrase(text)
-        found = definitions(phrase, self.config.lexicon)
-        head = head_reading(phrase, self.config.lexicon)
-        head_defs = [d.gloss for d in definitions(head, self.config.lexicon)] if head else []
-        considered = [0]  # how many nouns the description matched (the last stage sets it)
-
-        def described() -> list[str]:
-            lemmas, considered[0] = self._described(snapshot, phrase)
-            return lemmas
-
-        stages: list[tuple[Callable[[], list[str]], str]] = [
-            (lambda: [d.gloss for d in found], "definition"), (lambda: genera(phrase, self.config.lexicon), "genus"),
-            (lambda: [head] if head else [], "head noun"),
-            (lambda: head_defs, "head noun's definition"),
-            (described, "described noun")]
-        for readings_of, source in stages:
-            best: tuple[float, tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
-            for reading in readings_of():
-                q = self._encode(reading)
-                vsim, gsim, raw = self._similarities(snapshot, q)
-                top = float(raw.max())
-                if (best is None or top > best[0]) and not self._relevance(snapshot, raw):
-                    best = (top, (reading, source, q, vsim, gsim, raw))
-            if best is not None:  # a definition that passes comes before the head noun
-                return best[1]
+        cfg = self.config.lexicon
+        found = definitions(phrase, cfg)
+        head = head_reading(phrase, cfg)
+        stages: list[tuple[str, Callable[[], list[str]]]] = [  # tried in this order; later ones only if needed
+            ("definition", lambda: [d.gloss for d in found]),
+            ("genus", lambda: genera(phrase, cfg)),
+            ("head noun", lambda: [head] if head else []),
+            ("head noun's definition", lambda: [d.gloss for d in definitions(head, cfg)] if head else []),
+            ("described noun", lambda: self._described(snapshot, phrase)),
+        ]
+        for source, readings_of in stages:
+            best = self._best_reading(snapshot, readings_of())
+            if best is not None:
+                return best[0], source, *best[1:]
         if found:
             what = "WordNet definition" if len(found) == 1 else f"{len(found)} WordNet definitions"
             return f"its {what} did not pass either"
-        return f"no WordNet noun it may describe passed either ({considered[0]} looked at)" if considered[0] else ""
+        looked_at = len(described_nouns(phrase, cfg))
+        return f"no WordNet noun it may describe passed either ({looked_at} looked at)" if looked_at else ""
 
-    def _described(self, snapshot: MapSnapshot, phrase: str) -> tuple[list[str], int]:
+    def _best_reading(self, snapshot: MapSnapshot, readings: list[str]
+                      ) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Of ``readings``, the one that passes the relevance test with the highest raw cosine on its best voxel, as
+        (text, query embedding [D], voxel similarity [V], Gaussian similarity [N], raw cosine [V]); None if none
+        passes."""
+        best: tuple[float, tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
+        for reading in readings:
+            q = self._encode(reading)
+            vsim, gsim, raw = self._similarities(snapshot, q)
+            top = float(raw.max())
+            if (best is None or top > best[0]) and not self._relevance(snapshot, raw):
+                best = (top, (reading, q, vsim, gsim, raw))
+        return None if best is None else best[1]
+
+    def _described(self, snapshot: MapSnapshot, phrase: str) -> list[str]:
         """The nouns a description may name ("somewhere to sleep" -> "bed"; ``lexicon.described_nouns``): those of
         the ``described_top`` WordNet definitions closest to the phrase in the encoder's space whose definition
         passes the relevance test on this map too (the noun alone may pass for a word it shares with what is there:
-        "operating table", defined "table on which the patient lies", for "somewhere to lie down"); and how many
-        nouns' definitions shared a word with the description."""
+        "operating table", defined "table on which the patient lies", for "somewhere to lie down")."""
         found = described_nouns(phrase, self.config.lexicon)
         if not found:
-            return [], 0
+            return []
         glosses = np.asarray(self.text_encoder.encode_text([d.gloss for d in found]), dtype=np.float32)
         glosses /= np.maximum(np.linalg.norm(glosses, axis=1, keepdims=True), 1e-12)
         order = np.argsort(-(glosses @ self._encode(phrase)), kind="stable")[: self.config.lexicon.described_top]
         unit, _ = self._prepared(snapshot)
         return list(dict.fromkeys(found[i].lemmas[0] for i in order
-                                  if not self._relevance(snapshot, cosine_similarity(unit, glosses[i])))), len(found)
+                                  if not self._relevance(snapshot, cosine_similarity(unit, glosses[i]))))
 
     def _relational(self, snapshot: MapSnapshot, text: str, rel: Relation, mode: str, threshold: float | None,
                     k: int | None, on_progress: Callable[[QueryProgress], None] | None,
